@@ -1,0 +1,1 @@
+"""ptp's wire contract: messages (proto.messages), arrays (proto.arrays), topics and keys."""

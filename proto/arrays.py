@@ -1,0 +1,61 @@
+"""The one typed-array model every image, map, mask and sample buffer travels in."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+DType = Literal["uint8", "uint16", "int16", "int32", "int64", "float16", "float32", "float64", "bool"]
+
+# Bounds keep a malformed or hostile payload from allocating unbounded memory.
+MAX_ARRAY_BYTES = 64 * 1024 * 1024
+MAX_NDIM = 4
+MAX_DIM = 1 << 20
+
+
+class NDArray(BaseModel):
+    """A dense row-major array: dtype from an allowed list, shape, raw little-endian bytes.
+
+    On the wire the bytes travel outside the msgpack body (see shared.codec), so an image
+    costs one copy, not a msgpack round trip.
+    """
+
+    model_config = ConfigDict(frozen=True, arbitrary_types_allowed=False)
+
+    dtype: DType
+    shape: tuple[int, ...] = Field(max_length=MAX_NDIM)
+    data: bytes = Field(repr=False, max_length=MAX_ARRAY_BYTES)
+
+    @model_validator(mode="after")
+    def _bytes_match_shape(self) -> NDArray:
+        for d in self.shape:
+            if d < 0 or d > MAX_DIM:
+                raise ValueError(f"dimension {d} outside [0, {MAX_DIM}]")
+        expected = math.prod(self.shape) * np.dtype(self.dtype).itemsize
+        if expected != len(self.data):
+            raise ValueError(
+                f"data has {len(self.data)} bytes but shape {self.shape} x {self.dtype} needs {expected}"
+            )
+        return self
+
+    @classmethod
+    def from_numpy(cls, array: np.ndarray) -> NDArray:
+        a = np.ascontiguousarray(array)
+        if a.dtype.byteorder == ">":
+            a = a.astype(a.dtype.newbyteorder("<"))
+        return cls(dtype=str(a.dtype), shape=tuple(int(d) for d in a.shape), data=a.tobytes())
+
+    def to_numpy(self) -> np.ndarray:
+        """A read-only view on the payload bytes (no copy)."""
+        return np.frombuffer(self.data, dtype=self.dtype).reshape(self.shape)
+
+    def expect(self, *, ndim: int | None = None, dtypes: tuple[str, ...] | None = None) -> NDArray:
+        """Check the array's rank and dtype; raises ValueError for the model validator calling it."""
+        if ndim is not None and len(self.shape) != ndim:
+            raise ValueError(f"expected a {ndim}-d array, got shape {self.shape}")
+        if dtypes is not None and self.dtype not in dtypes:
+            raise ValueError(f"expected dtype in {dtypes}, got {self.dtype}")
+        return self

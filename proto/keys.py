@@ -1,0 +1,94 @@
+"""Zenoh key expressions: built and parsed here, and nowhere else.
+
+Layout: ``ptp/<robot>/<service>/<topic>/v<schema>``. The schema version is a key chunk,
+so a subscriber of one version never matches a publisher of another.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+from proto.messages import SCHEMA_VERSION
+from proto.topics import ALL_TOPICS, Topic, status_topic
+
+ROOT = "ptp"
+LIVELINESS_CHUNK = "alive"
+_CHUNK = re.compile(r"^[A-Za-z0-9_\-]+$")
+_BY_NAME = {(t.service, t.name): t for t in ALL_TOPICS}
+
+
+class KeyError_(ValueError):
+    """A key that is not a ptp key of this schema version."""
+
+
+@dataclass(frozen=True)
+class ParsedKey:
+    robot: str
+    service: str
+    topic: str
+    version: int
+
+
+def _chunk(value: str, what: str) -> str:
+    if not _CHUNK.match(value):
+        raise KeyError_(f"{what} {value!r} is not a valid key chunk (letters, digits, _ and -)")
+    return value
+
+
+def _version_chunk() -> str:
+    return f"v{SCHEMA_VERSION}"
+
+
+def key(topic: Topic, robot: str) -> str:
+    return "/".join((ROOT, _chunk(robot, "robot"), topic.service, topic.name, _version_chunk()))
+
+
+def pattern(topic: Topic, robot: str | None = None) -> str:
+    """Key expression matching `topic` of one robot, or of every robot."""
+    robot_chunk = "*" if robot is None else _chunk(robot, "robot")
+    return "/".join((ROOT, robot_chunk, topic.service, topic.name, _version_chunk()))
+
+
+def everything() -> str:
+    return f"{ROOT}/**"
+
+
+def parse(key_expr: str) -> ParsedKey:
+    parts = str(key_expr).split("/")
+    if len(parts) != 5 or parts[0] != ROOT or not parts[4].startswith("v"):
+        raise KeyError_(f"{key_expr!r} is not of the form {ROOT}/<robot>/<service>/<topic>/v<N>")
+    robot, service, name, version = parts[1], parts[2], parts[3], parts[4][1:]
+    for value, what in ((robot, "robot"), (service, "service"), (name, "topic")):
+        _chunk(value, what)
+    if not version.isdigit():
+        raise KeyError_(f"{key_expr!r}: schema version chunk {parts[4]!r} is not v<N>")
+    return ParsedKey(robot, service, name, int(version))
+
+
+def topic_of(key_expr: str) -> tuple[str, Topic]:
+    """The robot and topic a concrete key belongs to; rejects other schema versions."""
+    parsed = parse(key_expr)
+    if parsed.version != SCHEMA_VERSION:
+        raise KeyError_(f"{key_expr!r} is schema v{parsed.version}, this build speaks v{SCHEMA_VERSION}")
+    if parsed.topic == "status":
+        return parsed.robot, status_topic(parsed.service)
+    try:
+        return parsed.robot, _BY_NAME[(parsed.service, parsed.topic)]
+    except KeyError:
+        raise KeyError_(f"{key_expr!r}: no topic {parsed.service}/{parsed.topic}") from None
+
+
+def liveliness(robot: str, service: str) -> str:
+    return "/".join((ROOT, LIVELINESS_CHUNK, _chunk(robot, "robot"), _chunk(service, "service")))
+
+
+def liveliness_pattern() -> str:
+    return f"{ROOT}/{LIVELINESS_CHUNK}/**"
+
+
+def parse_liveliness(key_expr: str) -> tuple[str, str]:
+    parts = str(key_expr).split("/")
+    if len(parts) != 4 or parts[:2] != [ROOT, LIVELINESS_CHUNK]:
+        raise KeyError_(f"{key_expr!r} is not a liveliness key")
+    return parts[2], parts[3]

@@ -1,0 +1,334 @@
+"""Every message ptp exchanges. One place, one common header, physical ranges in the types.
+
+Time: ``Header.stamp_ns`` is simulation/robot time in nanoseconds. Services never read the
+wall clock for data time, so a recorded mission replays deterministically.
+
+Masks: supervision masks and ground-truth maps use NaN for "no label / not applicable".
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+
+from proto.arrays import NDArray
+
+SCHEMA_VERSION = 1
+
+NUM_FEET = 4
+FOOT_NAMES = ("FR", "FL", "RR", "RL")
+NUM_JOINTS = 12
+
+FRICTION_MIN, FRICTION_MAX = 0.0, 1.0
+STIFFNESS_MIN, STIFFNESS_MAX = 1.0, 10.0
+
+
+def _finite(x: float) -> float:
+    if not math.isfinite(x):
+        raise ValueError("value must be finite")
+    return x
+
+
+Finite = Annotated[float, AfterValidator(_finite)]
+Friction = Annotated[float, Field(ge=FRICTION_MIN, le=FRICTION_MAX)]
+Stiffness = Annotated[float, Field(ge=STIFFNESS_MIN, le=STIFFNESS_MAX)]
+Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+Quat = Annotated[list[Finite], Field(min_length=4, max_length=4)]
+PerFoot = Annotated[list[Finite], Field(min_length=NUM_FEET, max_length=NUM_FEET)]
+PerJoint = Annotated[list[Finite], Field(min_length=NUM_JOINTS, max_length=NUM_JOINTS)]
+FrictionPerFoot = Annotated[list[Friction], Field(min_length=NUM_FEET, max_length=NUM_FEET)]
+StiffnessPerFoot = Annotated[list[Stiffness], Field(min_length=NUM_FEET, max_length=NUM_FEET)]
+Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-]+$")]
+
+
+class Header(BaseModel):
+    model_config = ConfigDict(frozen=True)
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+    stamp_ns: int = Field(ge=0, description="simulation/robot time in ns")
+    seq: int = Field(ge=0)
+    source: Name
+    frame_id: str = Field(default="world", max_length=64)
+
+
+class Message(BaseModel):
+    """Base of every message: unknown fields are errors, not silently dropped data."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    header: Header
+
+
+# --- robot ---------------------------------------------------------------------------------
+
+
+class VelocityCommand(Message):
+    """Base-frame velocity command (m/s, m/s, rad/s)."""
+
+    vx: Annotated[float, Field(ge=-3.0, le=3.0)]
+    vy: Annotated[float, Field(ge=-3.0, le=3.0)]
+    yaw_rate: Annotated[float, Field(ge=-3.0, le=3.0)]
+
+
+class Pose(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    position: Vec3
+    orientation_xyzw: Quat
+
+    @model_validator(mode="after")
+    def _unit_quaternion(self) -> Pose:
+        n = math.sqrt(sum(q * q for q in self.orientation_xyzw))
+        if abs(n - 1.0) > 1e-3:
+            raise ValueError(f"orientation must be a unit quaternion, norm is {n:.4f}")
+        return self
+
+
+class RobotPose(Message):
+    pose: Pose
+    linear_velocity_world: Vec3
+
+
+class Proprioception(Message):
+    """What the robot feels, at the control rate: the decoder's proprioceptive input."""
+
+    command: Vec3 = Field(description="vx, vy, yaw rate being tracked")
+    base_linear_velocity: Vec3 = Field(description="base frame, m/s")
+    base_angular_velocity: Vec3 = Field(description="base frame, rad/s")
+    projected_gravity: Vec3 = Field(description="unit gravity in the base frame")
+    joint_position: PerJoint
+    joint_velocity: PerJoint
+    joint_target: PerJoint
+    leg_phase: PerFoot = Field(description="gait phase of each leg in [0, 1)")
+    foot_contact: Annotated[list[bool], Field(min_length=NUM_FEET, max_length=NUM_FEET)]
+    foot_position_world: Annotated[list[Vec3], Field(min_length=NUM_FEET, max_length=NUM_FEET)]
+
+
+class HeightSamples(Message):
+    """Terrain height around each foot, relative to the foot (so sinkage is visible)."""
+
+    heights: NDArray = Field(description="float32 (4, N): terrain z minus foot z, m; NaN = no hit")
+    pattern_xy: NDArray = Field(description="float32 (N, 2): sample offsets around the foot, m")
+
+    @model_validator(mode="after")
+    def _shapes(self) -> HeightSamples:
+        self.heights.expect(ndim=2, dtypes=("float32",))
+        self.pattern_xy.expect(ndim=2, dtypes=("float32",))
+        if self.heights.shape[0] != NUM_FEET or self.pattern_xy.shape != (self.heights.shape[1], 2):
+            raise ValueError("heights must be (4, N) and pattern_xy (N, 2)")
+        return self
+
+
+class CameraModel(BaseModel):
+    """Pinhole intrinsics and the camera-to-world transform (OpenCV convention: x right,
+    y down, z forward) at capture time."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    width: Annotated[int, Field(gt=0, le=8192)]
+    height: Annotated[int, Field(gt=0, le=8192)]
+    fx: Annotated[float, Field(gt=0)]
+    fy: Annotated[float, Field(gt=0)]
+    cx: Finite
+    cy: Finite
+    T_world_camera: Annotated[list[Finite], Field(min_length=16, max_length=16, description="row-major 4x4")]
+
+
+class CameraFrame(Message):
+    image: NDArray = Field(description="uint8 (H, W, 3) RGB")
+    depth: NDArray | None = Field(default=None, description="float32 (H, W) metres along z")
+    camera: CameraModel
+    pose: Pose
+
+    @model_validator(mode="after")
+    def _shapes(self) -> CameraFrame:
+        self.image.expect(ndim=3, dtypes=("uint8",))
+        h, w, c = self.image.shape
+        if c != 3 or (h, w) != (self.camera.height, self.camera.width):
+            raise ValueError("image must be (camera.height, camera.width, 3)")
+        if self.depth is not None:
+            self.depth.expect(ndim=2, dtypes=("float32",))
+            if self.depth.shape != (h, w):
+                raise ValueError("depth must match the image size")
+        return self
+
+
+# --- ground truth: evaluation only -----------------------------------------------------------
+
+
+class GroundTruthFeet(Message):
+    """Terrain parameters under each foot (in swing: under the foot's projection)."""
+
+    friction: FrictionPerFoot
+    stiffness: StiffnessPerFoot
+    material_id: Annotated[list[int], Field(min_length=NUM_FEET, max_length=NUM_FEET)]
+
+
+class GroundTruthImage(Message):
+    """Per-pixel truth for the camera frame with the same header.seq. NaN / -1 = scenery."""
+
+    frame_seq: int = Field(ge=0)
+    friction: NDArray = Field(description="float32 (H, W), NaN where not terrain")
+    stiffness: NDArray = Field(description="float32 (H, W), NaN where not terrain")
+    material_id: NDArray = Field(description="int32 (H, W), -1 where not terrain")
+
+    @model_validator(mode="after")
+    def _shapes(self) -> GroundTruthImage:
+        self.friction.expect(ndim=2, dtypes=("float32",))
+        self.stiffness.expect(ndim=2, dtypes=("float32",))
+        self.material_id.expect(ndim=2, dtypes=("int32",))
+        if not (self.friction.shape == self.stiffness.shape == self.material_id.shape):
+            raise ValueError("friction, stiffness and material_id must have one shape")
+        return self
+
+
+# --- physical decoder ------------------------------------------------------------------------
+
+
+class DecoderEstimate(Message):
+    friction: FrictionPerFoot
+    stiffness: StiffnessPerFoot
+    valid: bool = Field(description="false until the history window holds data")
+    gate_friction: PerFoot = Field(description="weight of the proprioception-only path, per foot")
+    gate_stiffness: PerFoot
+
+
+class FootholdLabel(Message):
+    foot: Annotated[int, Field(ge=0, lt=NUM_FEET)]
+    position_world: Vec3
+    friction: Friction
+    stiffness: Stiffness
+    radius: Annotated[float, Field(gt=0.0, le=0.5)] = Field(description="contact footprint radius, m")
+
+
+# --- vision ----------------------------------------------------------------------------------
+
+
+class DenseFeatures(Message):
+    """Header stamp is the camera frame's stamp; frame_seq its sequence number."""
+
+    frame_seq: int = Field(ge=0)
+    features: NDArray = Field(description="float16/float32 (C, H, W) at the prediction resolution")
+    camera: CameraModel = Field(description="camera model at the feature resolution")
+    pose: Pose
+
+    @model_validator(mode="after")
+    def _shapes(self) -> DenseFeatures:
+        self.features.expect(ndim=3, dtypes=("float16", "float32"))
+        if self.features.shape[1:] != (self.camera.height, self.camera.width):
+            raise ValueError("features must be (C, camera.height, camera.width)")
+        return self
+
+
+class DensePrediction(Message):
+    """Header stamp is the camera frame's stamp; frame_seq its sequence number."""
+
+    frame_seq: int = Field(ge=0)
+    friction: NDArray = Field(description="float32 (H, W)")
+    stiffness: NDArray = Field(description="float32 (H, W)")
+    confidence: NDArray = Field(description="uint8 (H, W): 1 = in distribution (GMM), 0 = not")
+    confidence_baseline: NDArray = Field(description="uint8 (H, W): WVN running-Gaussian threshold")
+    reconstruction_error: NDArray = Field(description="float32 (H, W)")
+    camera: CameraModel
+    model_version: int = Field(ge=0)
+    threshold: Finite = Field(description="GMM reconstruction-error threshold used")
+
+    @model_validator(mode="after")
+    def _shapes(self) -> DensePrediction:
+        maps = (self.friction, self.stiffness, self.confidence, self.confidence_baseline, self.reconstruction_error)
+        for m in maps:
+            m.expect(ndim=2)
+        if len({m.shape for m in maps}) != 1:
+            raise ValueError("all maps must have one shape")
+        return self
+
+
+class ModelWeights(Message):
+    version: int = Field(ge=0)
+    step: int = Field(ge=0, description="training step that produced these weights")
+    supervised_error_mean: Finite = Field(description="running mean of reconstruction error on supervised pixels (WVN baseline)")
+    supervised_error_std: Annotated[float, Field(ge=0)] = Field(description="running std of the same")
+    architecture: dict[str, int] = Field(description="feature_dim and hidden sizes")
+    state: bytes = Field(description="torch state_dict serialised with torch.save", max_length=64 * 1024 * 1024)
+    sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+
+
+class TrainingStats(Message):
+    step: int = Field(ge=0)
+    loss_total: Finite
+    loss_reconstruction: Finite
+    loss_prediction: Finite
+    rate_hz: Finite
+    model_version: int = Field(ge=0)
+    batch_pixels: int = Field(ge=0)
+
+
+class TrainingBatchRequest(Message):
+    max_pixels: Annotated[int, Field(gt=0, le=1_000_000)]
+    max_nodes: Annotated[int, Field(gt=0, le=1000)]
+    seed: int = Field(ge=0)
+
+
+class TrainingBatch(Message):
+    """Supervised pixels (features + labels) and a sample of all pixels (for reconstruction)."""
+
+    features: NDArray = Field(description="float32 (N, C) features of supervised pixels")
+    labels: NDArray = Field(description="float32 (N, 2) friction, stiffness; NaN = unlabelled channel")
+    context_features: NDArray = Field(description="float32 (M, C) features of random pixels of the same nodes")
+    node_count: int = Field(ge=0)
+    supervised_node_count: int = Field(ge=0)
+
+    @model_validator(mode="after")
+    def _shapes(self) -> TrainingBatch:
+        self.features.expect(ndim=2, dtypes=("float32",))
+        self.labels.expect(ndim=2, dtypes=("float32",))
+        self.context_features.expect(ndim=2, dtypes=("float32",))
+        n, c = self.features.shape
+        if self.labels.shape != (n, 2) or self.context_features.shape[1] != c:
+            raise ValueError("labels must be (N, 2) and context features (M, C)")
+        return self
+
+
+class GraphStats(Message):
+    node_count: int = Field(ge=0)
+    supervised_node_count: int = Field(ge=0)
+    foothold_count: int = Field(ge=0)
+    labelled_pixels: int = Field(ge=0)
+
+
+# --- operations ------------------------------------------------------------------------------
+
+
+class ServiceStatus(Message):
+    service: Name
+    state: Literal["starting", "running", "waiting", "error", "stopping"]
+    received: int = Field(ge=0)
+    published: int = Field(ge=0)
+    rejected: int = Field(ge=0)
+    rate_hz: Finite = Field(description="core steps per wall-clock second over the last window")
+    latency_ms: Finite = Field(description="mean wall time of one core step")
+    last_error: str = Field(default="", max_length=500)
+    detail: dict[str, float | int | str] = Field(default_factory=dict)
+
+
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    VelocityCommand,
+    RobotPose,
+    Proprioception,
+    HeightSamples,
+    CameraFrame,
+    GroundTruthFeet,
+    GroundTruthImage,
+    DecoderEstimate,
+    FootholdLabel,
+    DenseFeatures,
+    DensePrediction,
+    ModelWeights,
+    TrainingStats,
+    TrainingBatchRequest,
+    TrainingBatch,
+    GraphStats,
+    ServiceStatus,
+)

@@ -1,0 +1,1 @@
+"""The runtime every ptp service uses: codec, buses, runner, service table, launcher."""

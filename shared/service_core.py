@@ -1,0 +1,73 @@
+"""The contract between a service's pure logic and the shell that carries it over a bus.
+
+A core never touches the network or the wall clock for data time: it receives envelopes,
+returns envelopes, and stamps what it emits with the time of what it received.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections import defaultdict
+from dataclasses import dataclass
+
+from proto.messages import Header, Message
+from proto.topics import Topic
+
+
+@dataclass(frozen=True)
+class Envelope:
+    """A message with the topic and robot it travels on.
+
+    An envelope whose topic is a queryable (``topic.request`` set) and whose message is that
+    request type is a query: the runner sends it and feeds each reply back through ``step``.
+    """
+
+    topic: Topic
+    robot: str
+    message: Message
+
+    @property
+    def is_query(self) -> bool:
+        return self.topic.request is not None and isinstance(self.message, self.topic.request)
+
+
+class HeaderFactory:
+    """Per-topic sequence numbers for one source."""
+
+    def __init__(self, source: str):
+        self.source = source
+        self._seq: dict[str, int] = defaultdict(int)
+
+    def make(self, topic: Topic, stamp_ns: int, frame_id: str = "world") -> Header:
+        key = f"{topic.service}/{topic.name}"
+        seq = self._seq[key]
+        self._seq[key] = seq + 1
+        return Header(stamp_ns=int(stamp_ns), seq=seq, source=self.source, frame_id=frame_id)
+
+
+class ServiceCore(ABC):
+    """Pure logic of one service. Subclasses set ``name`` to their service-table name."""
+
+    name: str = ""
+
+    @abstractmethod
+    def step(self, envelope: Envelope) -> list[Envelope]:
+        """React to one decoded, validated input message."""
+
+    def tick(self) -> list[Envelope]:
+        """Called by the runner at the service's rate (sources and loops); default: nothing."""
+        return []
+
+    def answer(self, envelope: Envelope) -> Message | None:
+        """Answer a query on one of the queryables this service serves; default: none."""
+        return None
+
+    def state(self) -> str:
+        """'running', or 'waiting' while the core has nothing to work on."""
+        return "running"
+
+    def status_detail(self) -> dict[str, float | int | str]:
+        return {}
+
+    def close(self) -> None:
+        """Flush and release what the core holds (files, stores)."""

@@ -1,0 +1,88 @@
+"""The one table of every ptp service: module, keys read and written, queries, rate.
+
+The launcher, docker-compose.yml and the tests are derived from or checked against it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from proto import topics as t
+from proto.topics import Topic
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    name: str
+    module: str  # `python -m <module>` runs it alone; <module>.service holds Settings and build_core
+    reads: tuple[Topic, ...]
+    writes: tuple[Topic, ...]
+    rate_hz: float  # the rate it must keep in real time
+    ticks: bool = False  # the runner calls core.tick() at rate_hz (sources and loops)
+    serves: tuple[Topic, ...] = ()  # queryables it answers
+    queries: tuple[Topic, ...] = ()  # queryables it asks
+    port: int = 0  # loopback listen port in peer mode
+
+    @property
+    def status_topic(self) -> Topic:
+        return t.status_topic(self.name)
+
+
+SERVICES: tuple[ServiceSpec, ...] = (
+    ServiceSpec(
+        name="simulator",
+        module="services.simulator",
+        reads=(t.COMMAND,),
+        writes=(t.PROPRIOCEPTION, t.HEIGHT_SAMPLES, t.POSE, t.CAMERA, t.GT_FEET, t.GT_IMAGE),
+        rate_hz=50.0,
+        ticks=True,
+        port=7451,
+    ),
+    ServiceSpec(
+        name="decoder",
+        module="services.decoder",
+        reads=(t.PROPRIOCEPTION, t.HEIGHT_SAMPLES),
+        writes=(t.DECODER_ESTIMATE, t.FOOTHOLD),
+        rate_hz=50.0,
+        port=7452,
+    ),
+    ServiceSpec(
+        name="inference",
+        module="services.inference",
+        reads=(t.CAMERA, t.WEIGHTS),
+        writes=(t.DENSE_FEATURES, t.DENSE_PREDICTION),
+        rate_hz=5.0,
+        port=7453,
+    ),
+    ServiceSpec(
+        name="self_supervision",
+        module="services.self_supervision",
+        reads=(t.DENSE_FEATURES, t.FOOTHOLD),
+        writes=(t.GRAPH_STATS,),
+        serves=(t.TRAINING_BATCH,),
+        rate_hz=5.0,
+        port=7454,
+    ),
+    ServiceSpec(
+        name="trainer",
+        module="services.trainer",
+        reads=(),
+        writes=(t.WEIGHTS, t.TRAINING_STATS),
+        queries=(t.TRAINING_BATCH,),
+        rate_hz=4.0,
+        ticks=True,
+        port=7455,
+    ),
+)
+
+# Producers outside the service table: a person or their tool (`ptp command`).
+EXTERNAL_PRODUCERS = ("operator",)
+
+BY_NAME = {s.name: s for s in SERVICES}
+
+
+def spec(name: str) -> ServiceSpec:
+    try:
+        return BY_NAME[name]
+    except KeyError:
+        raise SystemExit(f"unknown service {name!r}; services are: {', '.join(BY_NAME)}") from None
