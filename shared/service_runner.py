@@ -1,0 +1,313 @@
+"""The thin shell around a ServiceCore: subscribe, decode, queue, step, publish, report.
+
+Reliable topics queue in a bounded FIFO whose full state pushes back on the transport;
+latest-only topics keep one slot per key, so a slow core never works on a stale frame and
+memory never grows. Bad payloads are rejected here, before they reach the core.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from proto import keys
+from proto.messages import Message, ServiceStatus
+from proto.topics import QoS
+from shared.bus import Bus, Closeable
+from shared.codec import DecodeError, decode, encode
+from shared.service_core import Envelope, HeaderFactory, ServiceCore
+from shared.service_table import ServiceSpec
+from shared.settings import ServiceSettings
+
+log = logging.getLogger(__name__)
+
+QUERY_TIMEOUT_S = 5.0
+
+
+class Inbox:
+    """What arrived and is not processed yet. Callbacks push from transport threads."""
+
+    def __init__(self, capacity: int = 256):
+        self._cv = threading.Condition()
+        self._fifo: deque[tuple[str, bytes]] = deque()
+        self._latest: OrderedDict[str, bytes] = OrderedDict()
+        self._capacity = capacity
+        self._closing = False
+        self.superseded = 0  # latest-only samples replaced before they were processed
+
+    def push(self, key: str, payload: bytes, qos: QoS) -> bool:
+        with self._cv:
+            if qos is QoS.LATEST:
+                if self._latest.pop(key, None) is not None:
+                    self.superseded += 1
+                self._latest[key] = payload
+            else:
+                while len(self._fifo) >= self._capacity and not self._closing:
+                    self._cv.wait(0.05)
+                if self._closing:
+                    return False
+                self._fifo.append((key, payload))
+            self._cv.notify_all()
+            return True
+
+    def pop(self, timeout_s: float):
+        """The oldest reliable sample, else the oldest latest-only slot, as (key, payload); or None."""
+        with self._cv:
+            if not (self._fifo or self._latest) and timeout_s > 0:
+                self._cv.wait(timeout_s)
+            if self._fifo:
+                item = self._fifo.popleft()
+                self._cv.notify_all()
+                return item
+            if self._latest:
+                return self._latest.popitem(last=False)
+            return None
+
+    def close(self) -> None:
+        with self._cv:
+            self._closing = True
+            self._cv.notify_all()
+
+    def __len__(self) -> int:
+        with self._cv:
+            return len(self._fifo) + len(self._latest)
+
+
+class RateLimitedLog:
+    """At most one line per reason every `period_s`, with how many were suppressed."""
+
+    def __init__(self, logger: logging.Logger, period_s: float = 5.0, clock=time.monotonic):
+        self._logger, self._period, self._clock = logger, period_s, clock
+        self._last: dict[str, tuple[float, int]] = {}
+
+    def warning(self, reason: str, message: str) -> None:
+        now = self._clock()
+        last, suppressed = self._last.get(reason, (-1e18, 0))
+        if now - last >= self._period:
+            extra = f" ({suppressed} more suppressed)" if suppressed else ""
+            self._logger.warning("%s%s", message, extra)
+            self._last[reason] = (now, 0)
+        else:
+            self._last[reason] = (last, suppressed + 1)
+
+
+@dataclass
+class RunnerStats:
+    received: int = 0
+    published: int = 0
+    rejected: int = 0
+    errors: int = 0
+    steps: int = 0
+    step_seconds: float = 0.0
+    last_error: str = ""
+    window_steps: int = 0
+    window_seconds: float = 0.0
+    window_start: float = field(default_factory=time.monotonic)
+    last_stamp_ns: int = 0
+
+
+class ServiceRunner:
+    def __init__(
+        self,
+        core: ServiceCore,
+        spec: ServiceSpec,
+        bus: Bus,
+        settings: ServiceSettings,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        inbox_capacity: int = 256,
+    ):
+        if core.name != spec.name:
+            raise ValueError(f"core {core.name!r} does not implement service {spec.name!r}")
+        self.core, self.spec, self.bus, self.settings = core, spec, bus, settings
+        self.robot = settings.robot
+        self.inbox = Inbox(inbox_capacity)
+        self.stats = RunnerStats(window_start=clock())
+        self._clock = clock
+        self._handles: list[Closeable] = []
+        self._writes = {(t.service, t.name) for t in (*spec.writes, spec.status_topic)}
+        self._headers = HeaderFactory(spec.name)
+        self._log = RateLimitedLog(log)
+        self._state = "starting"
+        self._core_lock = threading.RLock()
+
+    # --- wiring --------------------------------------------------------------------------
+
+    def start(self) -> None:
+        for topic in self.spec.reads:
+            self._handles.append(
+                self.bus.subscribe(keys.pattern(topic), lambda k, p, q=topic.qos: self._on_sample(k, p, q))
+            )
+        for topic in self.spec.serves:
+            self._handles.append(self.bus.serve(keys.pattern(topic), self._on_query))
+        self._handles.append(self.bus.declare_liveliness(keys.liveliness(self.robot, self.spec.name)))
+        self._state = "running"
+
+    def _on_sample(self, key: str, payload: bytes, qos: QoS) -> None:
+        self.stats.received += 1
+        self.inbox.push(key, payload, qos)
+
+    def _on_query(self, key: str, payload: bytes, reply: Callable[[bytes | None], None]) -> None:
+        # Answered in the transport's thread, under the core lock, so a querier waits for the
+        # answer only, not for this service's whole inbox.
+        self.stats.received += 1
+        envelope = self._decode(key, payload, want_request=True)
+        answer = self._timed(self.core.answer, envelope) if envelope else None
+        reply(encode(answer) if answer is not None else None)
+
+    # --- processing ----------------------------------------------------------------------
+
+    def _reject(self, key: str, reason: str) -> None:
+        self.stats.rejected += 1
+        self.stats.last_error = reason[:500]
+        self._log.warning(f"reject:{key}", f"rejected payload on {key}: {reason}")
+
+    def _timed(self, fn, *args):
+        with self._core_lock:
+            return self._timed_unlocked(fn, *args)
+
+    def _timed_unlocked(self, fn, *args):
+        t0 = self._clock()
+        try:
+            return fn(*args)
+        except Exception as exc:  # a core bug must not take the service down
+            self.stats.errors += 1
+            self.stats.last_error = f"{type(exc).__name__}: {exc}"[:500]
+            log.exception("%s core raised; input dropped, service carries on", self.spec.name)
+            return None
+        finally:
+            dt = self._clock() - t0
+            self.stats.steps += 1
+            self.stats.step_seconds += dt
+            self.stats.window_steps += 1
+            self.stats.window_seconds += dt
+
+    def _decode(self, key: str, payload: bytes, want_request: bool) -> Envelope | None:
+        try:
+            robot, topic = keys.topic_of(key)
+            message_type = topic.request if want_request else topic.message
+            if message_type is None:
+                raise DecodeError(key, "", f"topic {topic.name} takes no queries")
+            message = decode(payload, message_type, key)
+        except (keys.KeyError_, DecodeError) as exc:
+            self._reject(key, str(exc))
+            return None
+        self.stats.last_stamp_ns = max(self.stats.last_stamp_ns, message.header.stamp_ns)
+        return Envelope(topic, robot, message)
+
+    def _handle(self, item: tuple[str, bytes]) -> None:
+        key, payload = item
+        envelope = self._decode(key, payload, want_request=False)
+        if envelope is not None:
+            self._emit(self._timed(self.core.step, envelope) or [])
+
+    def _emit(self, envelopes: list[Envelope]) -> None:
+        pending = deque(envelopes)
+        while pending:
+            env = pending.popleft()
+            if (env.topic.service, env.topic.name) not in self._writes and not env.is_query:
+                raise RuntimeError(f"{self.spec.name} emitted {env.topic.name}, which the service table does not list")
+            key = keys.key(env.topic, env.robot)
+            if env.is_query:
+                for reply_key, data in self.bus.query(key, encode(env.message), QUERY_TIMEOUT_S):
+                    reply = self._decode(reply_key, data, want_request=False)
+                    if reply is not None:
+                        pending.extend(self._timed(self.core.step, reply) or [])
+                continue
+            self.bus.put(key, encode(env.message), env.topic.qos)
+            self.stats.published += 1
+            self.stats.last_stamp_ns = max(self.stats.last_stamp_ns, env.message.header.stamp_ns)
+
+    def process_pending(self, limit: int | None = None) -> int:
+        """Process what is queued now, in this thread (deterministic unit tests, replay)."""
+        done = 0
+        while limit is None or done < limit:
+            item = self.inbox.pop(0.0)
+            if item is None:
+                break
+            self._handle(item)
+            done += 1
+        return done
+
+    def tick_once(self) -> None:
+        self._emit(self._timed(self.core.tick) or [])
+
+    def run_ticks(self, n: int) -> None:
+        for _ in range(n):
+            self.tick_once()
+            self.process_pending()
+
+    # --- status --------------------------------------------------------------------------
+
+    def status(self) -> ServiceStatus:
+        now = self._clock()
+        s = self.stats
+        elapsed = max(now - s.window_start, 1e-9)
+        rate = s.window_steps / elapsed
+        latency = 1000.0 * s.window_seconds / s.window_steps if s.window_steps else 0.0
+        s.window_steps, s.window_seconds, s.window_start = 0, 0.0, now
+        state = self._state if self._state != "running" else self.core.state()
+        detail = {"errors": s.errors, "superseded": self.inbox.superseded, "queued": len(self.inbox)}
+        detail.update(self.core.status_detail())
+        return ServiceStatus(
+            header=self._headers.make(self.spec.status_topic, s.last_stamp_ns),
+            service=self.spec.name,
+            state=state,
+            received=s.received,
+            published=s.published,
+            rejected=s.rejected,
+            rate_hz=rate,
+            latency_ms=latency,
+            last_error=s.last_error,
+            detail=detail,
+        )
+
+    def publish_status(self) -> ServiceStatus:
+        status = self.status()
+        self.bus.put(keys.key(self.spec.status_topic, self.robot), encode(status), QoS.RELIABLE)
+        return status
+
+    # --- the loop ------------------------------------------------------------------------
+
+    def tick_period_s(self) -> float | None:
+        if not self.spec.ticks:
+            return None
+        hz = self.settings.tick_hz if self.settings.tick_hz is not None else self.spec.rate_hz
+        return 0.0 if hz <= 0 else 1.0 / hz
+
+    def run(self, stop: threading.Event) -> None:
+        period = self.tick_period_s()
+        next_tick = self._clock()
+        next_status = self._clock()
+        while not stop.is_set():
+            now = self._clock()
+            if now >= next_status:
+                self.publish_status()
+                next_status = now + self.settings.status_period_s
+            if period is not None and now >= next_tick:
+                self.tick_once()
+                next_tick += period
+                if self._clock() - next_tick > 1.0:  # fell far behind: resync instead of bursting
+                    next_tick = self._clock()
+                continue
+            wait = next_status - now
+            if period is not None:
+                wait = min(wait, next_tick - now)
+            item = self.inbox.pop(max(0.0, min(wait, 0.1)))
+            if item is not None:
+                self._handle(item)
+
+    def close(self) -> None:
+        self._state = "stopping"
+        self.inbox.close()
+        for handle in reversed(self._handles):
+            handle.close()
+        self._handles.clear()
+        try:
+            self.publish_status()
+        except Exception:  # the transport may already be gone; closing must not fail
+            log.debug("final status not published", exc_info=True)

@@ -1,0 +1,57 @@
+"""The one helper that builds every Zenoh session config in ptp.
+
+Default: peer mode, multicast scouting off (no network here, and Docker does not carry
+multicast), explicit loopback endpoints: each service listens on its own port from the service
+table and connects to every other service's port; tools listen on an ephemeral loopback port.
+Overrides, for compose and multi-host:
+  ZENOH_CONFIG=path.json5    start from this Zenoh config file
+  PTP_ZENOH_MODE=client|peer
+  PTP_ZENOH_CONNECT=tcp/router:7447[,..]   replaces the default connect endpoints
+  PTP_ZENOH_LISTEN=tcp/0.0.0.0:7451[,..]    replaces the default listen endpoints
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+
+import zenoh
+
+from shared.service_table import SERVICES
+
+LOOPBACK = "127.0.0.1"
+
+
+def _endpoints(value: str) -> list[str]:
+    return [e.strip() for e in value.split(",") if e.strip()]
+
+
+def session_settings(own_port: int | None, env: Mapping[str, str] | None = None) -> dict:
+    """The effective settings as plain data (so tests can check them without a session)."""
+    env = os.environ if env is None else env
+    mode = env.get("PTP_ZENOH_MODE", "peer")
+    if mode not in ("peer", "client"):
+        raise ValueError(f"PTP_ZENOH_MODE must be 'peer' or 'client', not {mode!r}")
+    if "PTP_ZENOH_CONNECT" in env:
+        connect = _endpoints(env["PTP_ZENOH_CONNECT"])
+    else:
+        connect = [f"tcp/{LOOPBACK}:{s.port}" for s in SERVICES if s.port != own_port]
+    if "PTP_ZENOH_LISTEN" in env:
+        listen = _endpoints(env["PTP_ZENOH_LISTEN"])
+    elif mode == "client":
+        listen = []
+    else:
+        listen = [f"tcp/{LOOPBACK}:{own_port or 0}"]
+    return {"mode": mode, "connect": connect, "listen": listen, "file": env.get("ZENOH_CONFIG")}
+
+
+def build_config(own_port: int | None = None, env: Mapping[str, str] | None = None) -> zenoh.Config:
+    s = session_settings(own_port, env)
+    config = zenoh.Config.from_file(s["file"]) if s["file"] else zenoh.Config()
+    config.insert_json5("mode", json.dumps(s["mode"]))
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("connect/endpoints", json.dumps(s["connect"]))
+    if s["mode"] == "peer" or s["listen"]:
+        config.insert_json5("listen/endpoints", json.dumps(s["listen"]))
+    return config

@@ -1,0 +1,144 @@
+"""Round trips for every message, and the decoding path under hostile input."""
+
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from proto import messages as m
+from proto.arrays import NDArray
+from shared.codec import DecodeError, decode, encode
+from tests.message_samples import sample
+
+ALL = m.ALL_MESSAGES
+
+
+def _equal(a, b) -> bool:
+    # NaN-safe comparison of dumps
+    return encode(a) == encode(b)
+
+
+def test_every_message_has_a_sample():
+    assert {type(sample(t)) for t in ALL} == set(ALL)
+
+
+@pytest.mark.parametrize("message_type", ALL, ids=lambda t: t.__name__)
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**32 - 1), size=st.integers(1, 12))
+def test_round_trip(message_type, seed, size):
+    msg = sample(message_type, seed, size)
+    back = decode(encode(msg), message_type, "ptp/test")
+    assert back == msg or _equal(back, msg)
+
+
+def test_array_views_are_zero_copy_and_exact():
+    a = np.arange(24, dtype=np.float32).reshape(2, 3, 4)
+    arr = NDArray.from_numpy(a)
+    np.testing.assert_array_equal(arr.to_numpy(), a)
+    assert not arr.to_numpy().flags.writeable
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(dtype="float32", shape=(2, 2), data=b"\0" * 15),
+        dict(dtype="complex64", shape=(1,), data=b"\0" * 8),
+        dict(dtype="uint8", shape=(-1,), data=b""),
+        dict(dtype="uint8", shape=(1, 1, 1, 1, 1), data=b"\0"),
+    ],
+)
+def test_array_validation(kwargs):
+    with pytest.raises(ValueError):
+        NDArray(**kwargs)
+
+
+def test_physical_ranges_are_enforced():
+    good = sample(m.FootholdLabel)
+    for field, value in (("friction", 1.2), ("friction", -0.1), ("stiffness", 0.5), ("stiffness", 11.0)):
+        with pytest.raises(ValueError):
+            m.FootholdLabel.model_validate({**good.model_dump(), field: value})
+
+
+def test_error_names_key_field_and_reason():
+    msg = sample(m.FootholdLabel)
+    body = msgpack.packb(["FootholdLabel", {**msg.model_dump(), "friction": 7.0}], use_bin_type=True)
+    payload = b"PTP\x01" + len(body).to_bytes(4, "little") + body
+    with pytest.raises(DecodeError) as info:
+        decode(payload, m.FootholdLabel, "ptp/r/decoder/foothold/v1")
+    assert info.value.key == "ptp/r/decoder/foothold/v1"
+    assert info.value.field == "friction"
+    assert "less than or equal" in info.value.reason
+
+
+# --- fuzz: every failure is a DecodeError, nothing else escapes ---------------------------
+
+
+def _frame(type_name, tree, tail=b""):
+    body = msgpack.packb([type_name, tree], use_bin_type=True)
+    return b"PTP\x01" + len(body).to_bytes(4, "little") + body + tail
+
+
+def _mutations(msg: m.Message, rng: np.random.Generator):
+    good = encode(msg)
+    name = type(msg).__name__
+    body_len = int.from_bytes(good[4:8], "little")
+    tree = msgpack.unpackb(good[8 : 8 + body_len], raw=False)[1]
+    tail = good[8 + body_len :]
+    yield bytes(rng.integers(0, 256, int(rng.integers(0, 64)), dtype=np.uint8))  # random bytes
+    yield good[: int(rng.integers(0, len(good)))]  # truncated
+    yield good[:8] + bytes(rng.integers(0, 256, 16, dtype=np.uint8)) + good[24:]  # corrupt body
+    yield _frame("NotAType", tree)
+    for field in tree:
+        for bad in ("a string", 2**64 - 1, -5, [1, 2], {"x": 1}, None, 3.5e300, float("nan")):
+            if tree[field] == bad:
+                continue
+            yield _frame(name, {**tree, field: bad})
+    yield _frame(name, {**tree, "unexpected": 1})
+    for field in list(tree):
+        yield _frame(name, {k: v for k, v in tree.items() if k != field})
+    # wrong shapes: an array reference whose shape disagrees with its bytes
+    for field, value in tree.items():
+        if isinstance(value, dict) and "__nd__" in value:
+            dtype, shape, off, size = value["__nd__"]
+            yield _frame(name, {**tree, field: {"__nd__": [dtype, [*shape, 2], off, size]}}, tail)
+            yield _frame(name, {**tree, field: {"__nd__": [dtype, shape, off, size + 10**6]}})
+            yield _frame(name, {**tree, field: {"__nd__": "nonsense"}})
+
+
+@pytest.mark.parametrize("message_type", ALL, ids=lambda t: t.__name__)
+def test_fuzz_decoding_rejects_with_one_error_type(message_type):
+    rng = np.random.default_rng(7)
+    msg = sample(message_type, 3)
+    count = 0
+    for payload in _mutations(msg, rng):
+        try:
+            decoded = decode(payload, message_type, "ptp/fuzz")
+        except DecodeError:
+            count += 1
+            continue
+        # A mutation may happen to be valid (e.g. a float field given -5); it must then be a
+        # fully valid message of the right type.
+        assert isinstance(decoded, message_type)
+        message_type.model_validate(decoded.model_dump())
+    assert count > 10
+
+
+@pytest.mark.parametrize("message_type", ALL, ids=lambda t: t.__name__)
+@settings(max_examples=50, deadline=None)
+@given(data=st.binary(max_size=256))
+def test_fuzz_random_bytes(message_type, data):
+    with pytest.raises(DecodeError):
+        decode(data, message_type, "ptp/fuzz")
+
+
+def test_out_of_range_values_rejected_for_every_physical_field():
+    for message_type in (m.GroundTruthFeet, m.DecoderEstimate, m.FootholdLabel):
+        msg = sample(message_type)
+        tree = msg.model_dump()
+        for field in ("friction", "stiffness"):
+            bad = [20.0] * 4 if isinstance(tree[field], list) else 20.0
+            with pytest.raises(DecodeError):
+                decode(_frame(message_type.__name__, {**tree, field: bad}), message_type)

@@ -1,0 +1,144 @@
+"""The service runner over the in-memory bus: decoding, rejection, QoS, queries, status."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from proto import keys
+from proto import messages as m
+from proto import topics as t
+from proto.topics import QoS
+from shared.bus import InMemoryBus, key_matches
+from shared.codec import decode, encode
+from shared.service_core import Envelope
+from shared.service_runner import Inbox, ServiceRunner
+from shared.settings import ServiceSettings
+from tests.message_samples import sample
+from tests.probe_core import PROBE_SPEC, ProbeCore
+
+
+def _runner(core=None):
+    bus = InMemoryBus()
+    core = core or ProbeCore()
+    runner = ServiceRunner(core, PROBE_SPEC, bus, ServiceSettings(robot="r1"))
+    runner.start()
+    return bus, core, runner
+
+
+def _foothold(seq, foot=0):
+    msg = sample(m.FootholdLabel, seq)
+    return msg.model_copy(update={"foot": foot, "header": msg.header.model_copy(update={"seq": seq, "stamp_ns": 1000 + seq})})
+
+
+def test_key_matching():
+    assert key_matches("ptp/*/decoder/foothold/v1", "ptp/r1/decoder/foothold/v1")
+    assert key_matches("ptp/**", "ptp/r1/decoder/foothold/v1")
+    assert not key_matches("ptp/*/decoder/foothold/v1", "ptp/r1/decoder/foothold/v2")
+    assert not key_matches("ptp/*/decoder", "ptp/r1/decoder/foothold/v1")
+
+
+def test_messages_flow_through_the_core_and_out():
+    bus, core, runner = _runner()
+    key = keys.key(t.FOOTHOLD, "r1")
+    for i in range(3):
+        bus.put(key, encode(_foothold(i)), QoS.RELIABLE)
+    assert runner.process_pending() == 3
+    assert [f.header.seq for f in core.footholds] == [0, 1, 2]
+    out = [(k, p) for k, p in bus.published if k == keys.key(t.GRAPH_STATS, "r1")]
+    assert decode(out[-1][1], m.GraphStats).foothold_count == 3
+    assert runner.stats.published == 3
+
+
+def test_bad_payloads_are_rejected_counted_and_the_service_carries_on():
+    bus, core, runner = _runner()
+    key = keys.key(t.FOOTHOLD, "r1")
+    bus.put(key, b"garbage", QoS.RELIABLE)
+    bus.put(key, encode(sample(m.GraphStats)), QoS.RELIABLE)  # right bytes, wrong type for the key
+    bus.put("ptp/r1/decoder/foothold/v9", encode(_foothold(1)), QoS.RELIABLE)  # not subscribed: other schema
+    bus.put(key, encode(_foothold(5)), QoS.RELIABLE)
+    runner.process_pending()
+    assert runner.stats.rejected == 2
+    assert "foothold" in runner.stats.last_error
+    assert [f.header.seq for f in core.footholds] == [5]
+    status = runner.status()
+    assert status.rejected == 2 and status.state == "running"
+
+
+def test_a_core_exception_is_contained():
+    bus, core, runner = _runner(ProbeCore(fail_on_foot=2))
+    key = keys.key(t.FOOTHOLD, "r1")
+    bus.put(key, encode(_foothold(0, foot=2)), QoS.RELIABLE)
+    bus.put(key, encode(_foothold(1, foot=1)), QoS.RELIABLE)
+    runner.process_pending()
+    assert runner.stats.errors == 1 and "probe told to fail" in runner.stats.last_error
+    assert len(core.footholds) == 1
+
+
+def test_latest_only_topics_never_process_a_stale_frame():
+    bus, core, runner = _runner()
+    key = keys.key(t.CAMERA, "r1")
+    for seq in range(5):
+        frame = sample(m.CameraFrame, seq)
+        bus.put(key, encode(frame.model_copy(update={"header": frame.header.model_copy(update={"seq": seq})})), QoS.LATEST)
+    runner.process_pending()
+    assert core.frames == [4]
+    assert runner.inbox.superseded == 4
+
+
+def test_reliable_inbox_is_bounded_and_pushes_back():
+    inbox = Inbox(capacity=2)
+    assert inbox.push("a", b"1", QoS.RELIABLE) and inbox.push("a", b"2", QoS.RELIABLE)
+    done = threading.Event()
+    threading.Thread(target=lambda: (inbox.push("a", b"3", QoS.RELIABLE), done.set()), daemon=True).start()
+    assert not done.wait(0.2)  # blocked: full
+    assert inbox.pop(0) == ("a", b"1")
+    assert done.wait(1.0)  # room again: nothing was lost
+    assert [inbox.pop(0)[1] for _ in range(2)] == [b"2", b"3"]
+    inbox.close()
+    assert inbox.push("a", b"4", QoS.RELIABLE) is False  # closing never blocks
+
+
+def test_queries_are_answered_and_replies_fed_back():
+    bus, core, runner = _runner()
+    bus.put(keys.key(t.FOOTHOLD, "r1"), encode(_foothold(0)), QoS.RELIABLE)
+    runner.process_pending()
+    request = sample(m.TrainingBatchRequest)
+    replies = bus.query(keys.key(t.TRAINING_BATCH, "r1"), encode(request), 1.0)
+    assert len(replies) == 1
+    batch = decode(replies[0][1], m.TrainingBatch)
+    assert batch.node_count == 1 and float(batch.features.to_numpy()[0, 0]) == request.seed
+    assert bus.query(keys.key(t.TRAINING_BATCH, "r1"), b"junk", 1.0) == []
+    assert runner.stats.rejected == 1
+
+
+def test_cores_may_only_emit_what_the_table_declares():
+    bus, core, runner = _runner()
+    with pytest.raises(RuntimeError, match="does not list"):
+        runner._emit([Envelope(t.WEIGHTS, "r1", sample(m.ModelWeights))])
+
+
+def test_status_reports_rate_and_liveliness():
+    bus, core, runner = _runner()
+    assert bus.alive(keys.liveliness_pattern()) == [keys.liveliness("r1", "self_supervision")]
+    runner.run_ticks(4)
+    status = runner.publish_status()
+    assert status.service == "self_supervision" and status.rate_hz > 0
+    assert decode(bus.published[-1][1], m.ServiceStatus) == status
+    runner.close()
+    assert bus.alive(keys.liveliness_pattern()) == []
+
+
+def test_run_loop_ticks_at_rate_and_stops_promptly():
+    bus, core, runner = _runner()
+    stop = threading.Event()
+    th = threading.Thread(target=runner.run, args=(stop,))
+    th.start()
+    time.sleep(0.55)
+    t0 = time.monotonic()
+    stop.set()
+    th.join(2.0)
+    assert not th.is_alive() and time.monotonic() - t0 < 0.5
+    assert 3 <= core.ticks <= 8  # 10 Hz for ~0.55 s
