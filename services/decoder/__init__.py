@@ -1,0 +1,1 @@
+"""Physical decoder: per-foot friction and stiffness from proprioception and height samples."""

@@ -1,0 +1,161 @@
+"""Recorded decoder episodes (see the recorder's HDF5 format) as 50-step training windows.
+
+A window ending at step t holds the steps since the later of t-49 and the start of t's
+continuous segment, front-padded: windows never cross a fall/reset, exactly like the live
+service's window after a reset.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from services.decoder.observation import observation
+
+LABEL_FIELDS = {
+    "friction": ("gt_friction",),
+    "stiffness": ("gt_stiffness",),
+    "baseline": ("gt_friction", "gt_stiffness"),
+}
+SPLITS = ("train", "val", "test", "scenarios")
+
+
+@dataclass
+class Episode:
+    name: str
+    scenario: str
+    seed: int
+    dt: float
+    proprio: np.ndarray  # (T, Dp)
+    extero: np.ndarray  # (T, Dg)
+    friction: np.ndarray  # (T, 4)
+    stiffness: np.ndarray  # (T, 4)
+    contact: np.ndarray  # (T, 4) bool
+    segment_first: np.ndarray  # (T,) index of the first step of t's segment
+
+    @property
+    def steps(self) -> int:
+        return self.proprio.shape[0]
+
+    def labels(self, target: str) -> np.ndarray:
+        return np.concatenate(
+            [self.friction if f == "gt_friction" else self.stiffness for f in LABEL_FIELDS[target]], axis=1
+        )
+
+
+def load_episode(path: Path) -> Episode:
+    with h5py.File(path, "r") as f:
+        fields = {name: f[name][()] for name in f if name != "pattern_xy"}
+        attrs = dict(f.attrs)
+    proprio, extero = observation(fields)
+    steps = proprio.shape[0]
+    starts = fields["segment_start"].astype(bool).copy()
+    starts[0] = True
+    segment_first = np.maximum.accumulate(np.where(starts, np.arange(steps), 0))
+    return Episode(
+        name=path.stem,
+        scenario=str(attrs.get("scenario", "")),
+        seed=int(attrs.get("seed", -1)),
+        dt=float(attrs.get("dt", 0.02)),
+        proprio=proprio,
+        extero=extero,
+        friction=fields["gt_friction"].astype(np.float32),
+        stiffness=fields["gt_stiffness"].astype(np.float32),
+        contact=fields["foot_contact"].astype(bool),
+        segment_first=segment_first,
+    )
+
+
+def split_files(root: Path, split: str) -> list[Path]:
+    return sorted((Path(root) / split).glob("*.h5"))
+
+
+def load_split(root: Path, split: str, max_hours: float | None = None) -> list[Episode]:
+    """Episodes of one split in file order, stopping once ``max_hours`` of steps are loaded."""
+    episodes: list[Episode] = []
+    hours = 0.0
+    for path in split_files(root, split):
+        if max_hours is not None and hours >= max_hours:
+            break
+        ep = load_episode(path)
+        episodes.append(ep)
+        hours += ep.steps * ep.dt / 3600.0
+    return episodes
+
+
+def manifest(root: Path) -> dict:
+    path = Path(root) / "manifest.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+class WindowSet:
+    """Episodes concatenated; windows are addressed by the global index of their last step."""
+
+    def __init__(self, episodes: list[Episode], history: int, target: str):
+        if not episodes:
+            raise ValueError("no episodes to build windows from")
+        self.history = history
+        self.episodes = episodes
+        offsets = np.cumsum([0] + [e.steps for e in episodes])
+        self.offsets = offsets
+        self.proprio = np.concatenate([e.proprio for e in episodes])
+        self.extero = np.concatenate([e.extero for e in episodes])
+        self.labels = np.concatenate([e.labels(target) for e in episodes])
+        self.segment_first = np.concatenate([e.segment_first + o for e, o in zip(episodes, offsets[:-1], strict=True)])
+        self._back = np.arange(history - 1, -1, -1)
+
+    def __len__(self) -> int:
+        return self.proprio.shape[0]
+
+    @property
+    def hours(self) -> float:
+        return sum(e.steps * e.dt for e in self.episodes) / 3600.0
+
+    def ends(self, stride: int = 1, offset: int = 0) -> np.ndarray:
+        return np.arange(offset % stride, len(self), stride)
+
+    def batch(self, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """proprio (B, T, Dp), extero (B, T, Dg), valid (B, T), labels (B, L)."""
+        idx = ends[:, None] - self._back[None, :]
+        valid = idx >= self.segment_first[ends][:, None]
+        idx = np.where(valid, idx, ends[:, None])
+        return self.proprio[idx], self.extero[idx], valid, self.labels[ends]
+
+
+class IntervalWeights:
+    """Loss weights inverse to the frequency of each label interval (friction bins of 0.1,
+    stiffness bins of 1.0), normalised to mean 1 over the training labels, capped so an almost
+    empty interval cannot dominate."""
+
+    def __init__(self, edges: np.ndarray, labels: np.ndarray, cap: float = 10.0):
+        self.edges = np.asarray(edges, dtype=np.float64)
+        counts = np.bincount(self._bin(labels.ravel()), minlength=len(self.edges) - 1).astype(np.float64)
+        freq = counts / max(counts.sum(), 1.0)
+        inv = np.where(freq > 0, 1.0 / np.maximum(freq, 1e-12), 0.0)
+        inv = np.minimum(inv, cap * inv[freq > 0].min() if (freq > 0).any() else 1.0)
+        mean = (freq * inv).sum()
+        self.weights = (inv / mean if mean > 0 else inv).astype(np.float32)
+        self.counts = counts
+
+    def _bin(self, x: np.ndarray) -> np.ndarray:
+        return np.clip(np.searchsorted(self.edges, x, side="right") - 1, 0, len(self.edges) - 2)
+
+    def __call__(self, labels: np.ndarray) -> np.ndarray:
+        return self.weights[self._bin(labels)]
+
+
+FRICTION_EDGES = np.round(np.arange(0.0, 1.0 + 1e-9, 0.1), 6)
+STIFFNESS_EDGES = np.arange(1.0, 10.0 + 1e-9, 1.0)
+
+
+def label_weights(target: str, labels: np.ndarray) -> list[IntervalWeights]:
+    """One weighting per label group of ``target``, in LABEL_FIELDS order."""
+    out = []
+    for i, name in enumerate(LABEL_FIELDS[target]):
+        edges = FRICTION_EDGES if name == "gt_friction" else STIFFNESS_EDGES
+        out.append(IntervalWeights(edges, labels[:, 4 * i : 4 * i + 4]))
+    return out

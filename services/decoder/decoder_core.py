@@ -1,0 +1,171 @@
+"""The decoder service's core: proprioception + height samples in, per-foot estimates and
+foothold labels out, every 50 Hz control step.
+
+Proprioception and height samples of one control step carry the same stamp and are paired by
+it; each robot has its own rolling window. Estimates are published every step (``valid`` only
+once the window is full enough) and foothold labels for feet in stable contact.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from proto import topics
+from proto.messages import DecoderEstimate, FootholdLabel, HeightSamples, Proprioception
+from services.decoder.history_window import Admit, HistoryWindow, Step
+from services.decoder.observation import live_fields, observation
+from services.decoder.stable_contact import StableContactFilter
+from services.decoder.twin_estimator import TwinEstimator
+from shared.service_core import Envelope, HeaderFactory, ServiceCore
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CoreParams:
+    period_ns: int = 20_000_000
+    gap_factor: float = 1.5
+    min_valid_steps: int = 50
+    contact_window: int = 5
+    contact_min: int = 3
+    label_period_steps: int = 5
+    foot_radius_m: float = 0.02
+    max_pending: int = 8  # unpaired stamps kept per robot and kind
+
+
+@dataclass
+class _Robot:
+    window: HistoryWindow
+    contacts: StableContactFilter
+    proprio: dict[int, Proprioception] = field(default_factory=dict)
+    heights: dict[int, HeightSamples] = field(default_factory=dict)
+
+
+class DecoderCore(ServiceCore):
+    name = "decoder"
+
+    def __init__(self, estimator: TwinEstimator, params: CoreParams = CoreParams()):
+        self.estimator = estimator
+        self.params = params
+        self.headers = HeaderFactory(self.name)
+        self.robots: dict[str, _Robot] = {}
+        self.counts = {"steps": 0, "resets": 0, "stale": 0, "unpaired_dropped": 0, "bad_input": 0, "labels": 0}
+
+    def _robot(self, robot: str) -> _Robot:
+        if robot not in self.robots:
+            p = self.params
+            self.robots[robot] = _Robot(
+                HistoryWindow(self.estimator.history, p.period_ns, p.gap_factor),
+                StableContactFilter(p.contact_window, p.contact_min, p.label_period_steps),
+            )
+        return self.robots[robot]
+
+    def step(self, envelope: Envelope) -> list[Envelope]:
+        msg = envelope.message
+        r = self._robot(envelope.robot)
+        stamp = msg.header.stamp_ns
+        newest = r.window.newest_stamp_ns
+        if newest is not None and stamp <= newest:
+            self.counts["stale"] += 1
+            log.warning(
+                "%s: %s at %d ns is not newer than the window (%d ns): dropped",
+                envelope.robot,
+                envelope.topic.name,
+                stamp,
+                newest,
+            )
+            return []
+        pending = r.proprio if isinstance(msg, Proprioception) else r.heights
+        pending[stamp] = msg
+        if stamp not in r.proprio or stamp not in r.heights:
+            self._bound_pending(envelope.robot, r)
+            return []
+        proprio, heights = r.proprio.pop(stamp), r.heights.pop(stamp)
+        # A completed pair makes every older unpaired message late for good.
+        for d in (r.proprio, r.heights):
+            for s in [s for s in d if s < stamp]:
+                del d[s]
+                self.counts["unpaired_dropped"] += 1
+        return self._process(envelope.robot, r, proprio, heights)
+
+    def _bound_pending(self, robot: str, r: _Robot) -> None:
+        for d in (r.proprio, r.heights):
+            while len(d) > self.params.max_pending:
+                del d[min(d)]
+                self.counts["unpaired_dropped"] += 1
+                log.warning("%s: message without its pair dropped (pending > %d)", robot, self.params.max_pending)
+
+    def _process(self, robot: str, r: _Robot, proprio: Proprioception, heights: HeightSamples) -> list[Envelope]:
+        o_p, o_g = observation(live_fields(proprio, heights))
+        if o_g.shape[-1] != self.estimator.extero_dim:
+            self.counts["bad_input"] += 1
+            log.warning(
+                "%s: %d height samples, the decoder was trained on %d: step dropped",
+                robot,
+                o_g.shape[-1],
+                self.estimator.extero_dim,
+            )
+            return []
+        stamp = proprio.header.stamp_ns
+        admitted = r.window.admit(
+            Step(
+                stamp,
+                o_p,
+                o_g,
+                np.asarray(proprio.foot_contact, dtype=bool),
+                np.asarray(proprio.foot_position_world, dtype=np.float64),
+            )
+        )
+        if admitted is Admit.RESET:
+            self.counts["resets"] += 1
+            r.contacts.reset()
+            log.warning("%s: gap in the input stream before %d ns: history window reset", robot, stamp)
+        self.counts["steps"] += 1
+        window_p, window_g, valid_mask = r.window.arrays()
+        est = self.estimator.estimate(window_p[None], window_g[None], valid_mask[None])
+        valid = len(r.window) >= min(self.params.min_valid_steps, r.window.history)
+        out = [
+            Envelope(
+                topics.DECODER_ESTIMATE,
+                robot,
+                DecoderEstimate(
+                    header=self.headers.make(topics.DECODER_ESTIMATE, stamp),
+                    friction=est.friction[0].tolist(),
+                    stiffness=est.stiffness[0].tolist(),
+                    valid=valid,
+                    gate_friction=est.gate_friction[0].tolist(),
+                    gate_stiffness=est.gate_stiffness[0].tolist(),
+                ),
+            )
+        ]
+        due = r.contacts.update(r.window.contacts(self.params.contact_window))
+        if not valid:
+            return out
+        for foot in np.flatnonzero(due):
+            out.append(
+                Envelope(
+                    topics.FOOTHOLD,
+                    robot,
+                    FootholdLabel(
+                        header=self.headers.make(topics.FOOTHOLD, stamp),
+                        foot=int(foot),
+                        position_world=[float(x) for x in proprio.foot_position_world[foot]],
+                        friction=float(est.friction[0, foot]),
+                        stiffness=float(est.stiffness[0, foot]),
+                        radius=self.params.foot_radius_m,
+                    ),
+                )
+            )
+            self.counts["labels"] += 1
+        return out
+
+    def state(self) -> str:
+        return "running" if self.counts["steps"] else "waiting"
+
+    def status_detail(self) -> dict[str, float | int | str]:
+        detail: dict[str, float | int | str] = dict(self.counts)
+        detail["robots"] = len(self.robots)
+        return detail

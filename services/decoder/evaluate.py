@@ -1,0 +1,213 @@
+"""Decoder report on the held-out test split: ``python -m services.decoder.evaluate``.
+
+Writes ``report.json`` and the figures ``histboth.png`` (MAE per label interval, ours against
+the baseline), ``phy_sim.png`` (per-foot estimates in the whiteboard and foam scenarios) and,
+when ``data_curve.json`` exists (``python -m services.decoder.data_curve``), ``data_curve.png``.
+It also refreshes each model card's test-metrics section.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.decoder.dataset import FRICTION_EDGES, STIFFNESS_EDGES, WindowSet, load_split
+from services.decoder.model_card import write_card
+from services.decoder.physical_decoder import Checkpoint
+from services.decoder.report_figures import plot_data_curve, plot_histboth, plot_phy_sim
+
+NAMES = ("friction", "stiffness", "baseline")
+TARGETS = {"friction_mae": 0.15, "friction_vs_baseline": 0.75, "stiffness_mae": 0.46}
+
+
+def load_models(models_dir: Path) -> dict[str, Checkpoint]:
+    return {n: Checkpoint.load(Path(models_dir) / f"{n}.pt") for n in NAMES if (Path(models_dir) / f"{n}.pt").exists()}
+
+
+@torch.no_grad()
+def predict(
+    checkpoints: dict[str, Checkpoint], windows: WindowSet, ends: np.ndarray, batch: int = 512
+) -> dict[str, np.ndarray]:
+    """friction / stiffness (N, 4) and their gates from ours; baseline_friction / _stiffness."""
+    models = {n: c.build() for n, c in checkpoints.items()}
+    out: dict[str, list[np.ndarray]] = {}
+    for i in range(0, len(ends), batch):
+        p, g, v, _ = (torch.from_numpy(a) for a in windows.batch(ends[i : i + batch]))
+        for name, model in models.items():
+            pred = model.predict(p, g, v)
+            if name == "baseline":
+                out.setdefault("baseline_friction", []).append(pred["value"][:, :4].numpy())
+                out.setdefault("baseline_stiffness", []).append(pred["value"][:, 4:].numpy())
+            else:
+                out.setdefault(name, []).append(pred["value"].numpy())
+                out.setdefault(f"gate_{name}", []).append(pred["gate"].numpy())
+    result = {k: np.concatenate(v) for k, v in out.items()}
+    # The service clamps to the physical ranges; evaluate what it would publish.
+    for k in ("friction", "baseline_friction"):
+        if k in result:
+            result[k] = np.clip(result[k], 0.0, 1.0)
+    for k in ("stiffness", "baseline_stiffness"):
+        if k in result:
+            result[k] = np.clip(result[k], 1.0, 10.0)
+    return result
+
+
+def interval_mae(truth: np.ndarray, ours: np.ndarray | None, base: np.ndarray | None, edges: np.ndarray) -> list[dict]:
+    t = truth.ravel()
+    b = np.clip(np.searchsorted(edges, t, side="right") - 1, 0, len(edges) - 2)
+    rows = []
+    for i in range(len(edges) - 1):
+        sel = b == i
+        n = int(sel.sum())
+        mae = [
+            None if pred is None or n == 0 else float(np.abs(pred.ravel()[sel] - t[sel]).mean())
+            for pred in (ours, base)
+        ]
+        rows.append(
+            {"interval": f"{edges[i]:.1f}-{edges[i + 1]:.1f}", "count": n, "mae_ours": mae[0], "mae_baseline": mae[1]}
+        )
+    return rows
+
+
+def transition_delays(truth: np.ndarray, pred: np.ndarray, settle: int = 10) -> list[dict]:
+    """Per foot: the step the truth first drops below its mid level, and the first step after it
+    from which the estimate stays below the same level for ``settle`` steps."""
+    rows = []
+    for foot in range(truth.shape[1]):
+        hi, lo = truth[:, foot].max(), truth[:, foot].min()
+        if hi - lo < 1e-6:
+            rows.append({"foot": foot, "truth_step": None, "pred_step": None, "delay": None})
+            continue
+        mid = 0.5 * (hi + lo)
+        t_step = int(np.argmax(truth[:, foot] < mid))
+        below = pred[:, foot] < mid
+        p_step = next((s for s in range(t_step, len(below) - settle + 1) if below[s : s + settle].all()), None)
+        rows.append(
+            {
+                "foot": foot,
+                "truth_step": t_step,
+                "pred_step": p_step,
+                "delay": None if p_step is None else p_step - t_step,
+            }
+        )
+    return rows
+
+
+def evaluate(args: argparse.Namespace) -> dict:
+    torch.set_num_threads(args.threads)
+    args.out.mkdir(parents=True, exist_ok=True)
+    checkpoints = load_models(args.models)
+    history = next(iter(checkpoints.values())).config.history
+    test = WindowSet(load_split(args.data, "test"), history, "baseline")
+    ends = test.ends(args.stride)
+    print(f"evaluating {sorted(checkpoints)} on {len(ends)} test windows ({test.hours:.2f} h)", file=sys.stderr)
+    pred = predict(checkpoints, test, ends)
+    truth = {"friction": test.labels[ends, :4], "stiffness": test.labels[ends, 4:]}
+    report: dict = {
+        "test_hours": round(test.hours, 3),
+        "test_windows": int(len(ends)),
+        "test_seeds": sorted({e.seed for e in test.episodes}),
+        "mae": {},
+        "intervals": {},
+        "gate_proprio_weight": {},
+        "targets": TARGETS,
+    }
+    for name, edges in (("friction", FRICTION_EDGES), ("stiffness", STIFFNESS_EDGES)):
+        ours, base = pred.get(name), pred.get(f"baseline_{name}")
+        report["mae"][name] = {
+            "ours": None if ours is None else float(np.abs(ours - truth[name]).mean()),
+            "baseline": None if base is None else float(np.abs(base - truth[name]).mean()),
+        }
+        report["intervals"][name] = interval_mae(truth[name], ours, base, edges)
+        if f"gate_{name}" in pred:
+            gate = pred[f"gate_{name}"]
+            report["gate_proprio_weight"][name] = {
+                "proprio_path": float(gate.mean()),
+                "proprio_exteroception_path": float(1 - gate.mean()),
+                "per_foot_proprio": [float(x) for x in gate.mean(0)],
+            }
+    f, s = report["mae"]["friction"], report["mae"]["stiffness"]
+    report["checks"] = {
+        "friction_mae_le_0.15": f["ours"] is not None and f["ours"] <= TARGETS["friction_mae"],
+        "friction_le_0.75x_baseline": None
+        if f["baseline"] is None or f["ours"] is None
+        else f["ours"] <= TARGETS["friction_vs_baseline"] * f["baseline"],
+        "stiffness_mae_le_0.46": s["ours"] is not None and s["ours"] <= TARGETS["stiffness_mae"],
+    }
+    plot_histboth(report["intervals"], args.out / "histboth.png")
+    report["scenarios"] = scenario_series(checkpoints, args, history)
+    curve = args.models / "data_curve.json"
+    if curve.exists():
+        report["data_curve"] = json.loads(curve.read_text())
+        plot_data_curve(report["data_curve"], args.out / "data_curve.png")
+    (args.out / "report.json").write_text(json.dumps(report, indent=1))
+    if args.update_cards:
+        for name, ck in checkpoints.items():
+            metrics = {
+                "mae": report["mae"],
+                "checks": report["checks"],
+                "test_hours": report["test_hours"],
+                "test_seeds": report["test_seeds"],
+            }
+            if name in report["gate_proprio_weight"]:
+                metrics["gate"] = report["gate_proprio_weight"][name]
+            write_card(args.models / f"{name}.pt", ck.card, metrics)
+    print(
+        json.dumps({"mae": report["mae"], "checks": report["checks"], "gate": report["gate_proprio_weight"]}, indent=1)
+    )
+    return report
+
+
+def scenario_series(checkpoints: dict[str, Checkpoint], args: argparse.Namespace, history: int) -> dict:
+    """phy_sim: every step of the whiteboard (friction) and foam (stiffness) episodes."""
+    series, summary = {}, {}
+    for ep in load_split(args.data, "scenarios"):
+        parameter = {"whiteboard": "friction", "foam": "stiffness"}.get(ep.scenario)
+        if parameter is None or parameter not in checkpoints:
+            continue
+        windows = WindowSet([ep], history, "baseline")
+        pred = predict(checkpoints, windows, windows.ends(1))
+        truth = ep.friction if parameter == "friction" else ep.stiffness
+        series[ep.scenario] = {
+            "parameter": parameter,
+            "truth": truth,
+            "ours": pred[parameter],
+            "baseline": pred.get(f"baseline_{parameter}"),
+        }
+        summary[ep.scenario] = {
+            "episode": ep.name,
+            "parameter": parameter,
+            "steps": ep.steps,
+            "mae_ours": float(np.abs(pred[parameter] - truth).mean()),
+            "mae_baseline": None
+            if f"baseline_{parameter}" not in pred
+            else float(np.abs(pred[f"baseline_{parameter}"] - truth).mean()),
+            "transitions": transition_delays(truth, pred[parameter]),
+        }
+    if series:
+        plot_phy_sim(series, args.out / "phy_sim.png")
+    return summary
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path, default=Path("data/decoder_dataset"))
+    p.add_argument("--models", type=Path, default=Path("models/decoder"))
+    p.add_argument("--out", type=Path, default=Path("models/decoder/report"))
+    p.add_argument("--stride", type=int, default=2, help="evaluate every stride-th test window")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-update-cards", dest="update_cards", action="store_false")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> None:
+    evaluate(parse_args(argv))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,44 @@
+"""Model cards: a short markdown file next to each shipped checkpoint."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def write_card(checkpoint: Path, card: dict, test_metrics: dict | None = None) -> Path:
+    """``<checkpoint>.md``: data, seeds, command and metrics; test metrics once evaluated."""
+    path = Path(checkpoint).with_suffix(".md")
+    lines = [
+        f"# Physical decoder: `{card['model']}`",
+        "",
+        f"Checkpoint `{Path(checkpoint).name}` (paper Sec. III-A; trained by `services/decoder/train.py`).",
+        "",
+        "## Reproduce",
+        "",
+        f"    {card['command']}",
+        "",
+        "## Data",
+        "",
+        "```json",
+        json.dumps(card["data"], indent=1),
+        "```",
+        "",
+        "## Training",
+        "",
+        "```json",
+        json.dumps(card["training"], indent=1),
+        "```",
+        "",
+        "## Validation (best epoch)",
+        "",
+        "```json",
+        json.dumps(card["validation"], indent=1),
+        "```",
+        "",
+        f"Learning curve: `{card['model']}_training.png`.",
+    ]
+    if test_metrics:
+        lines += ["", "## Test split (`make eval-decoder`)", "", "```json", json.dumps(test_metrics, indent=1), "```"]
+    path.write_text("\n".join(lines) + "\n")
+    return path

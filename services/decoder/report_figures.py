@@ -1,0 +1,82 @@
+"""Matplotlib (Agg) figures of the decoder's training and evaluation reports."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from proto.messages import FOOT_NAMES  # noqa: E402
+
+
+def plot_training_curve(history: list[dict], path: Path, title: str) -> None:
+    epochs = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
+    ax[0].plot(epochs, [h["train_loss"] for h in history], label="train")
+    ax[0].plot(epochs, [h["val_loss"] for h in history], label="validation")
+    ax[0].set(xlabel="epoch", ylabel="weighted loss", title=f"{title}: loss")
+    ax[0].legend()
+    for key in [k for k in history[0] if k.startswith("val_mae_")]:
+        ax[1].plot(epochs, [h[key] for h in history], label=key.removeprefix("val_mae_"))
+    ax[1].set(xlabel="epoch", ylabel="validation MAE", title=f"{title}: MAE")
+    ax[1].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def plot_histboth(intervals: dict, path: Path) -> None:
+    """Paper figure `histboth`: MAE per label interval, ours against the baseline."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+    for ax, name in zip(axes, ("friction", "stiffness"), strict=True):
+        rows = intervals[name]
+        x = np.arange(len(rows))
+        w = 0.4
+        ax.bar(x - w / 2, [r["mae_ours"] if r["mae_ours"] is not None else 0 for r in rows], w, label="ours")
+        ax.bar(
+            x + w / 2, [r["mae_baseline"] if r["mae_baseline"] is not None else 0 for r in rows], w, label="baseline"
+        )
+        ax.set_xticks(x, [r["interval"] for r in rows], rotation=45, fontsize=7)
+        ax.set(xlabel=f"true {name}", ylabel="MAE", title=f"{name}: test MAE per interval")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def plot_phy_sim(series: dict, path: Path) -> None:
+    """Paper figure `phy_sim`: per-foot prediction vs truth in the whiteboard and foam episodes."""
+    names = list(series)
+    fig, axes = plt.subplots(4, len(names), figsize=(6 * len(names), 8), sharex="col", squeeze=False)
+    for c, name in enumerate(names):
+        s = series[name]
+        for foot in range(4):
+            ax = axes[foot, c]
+            ax.plot(s["truth"][:, foot], "k-", lw=1.2, label="truth")
+            ax.plot(s["ours"][:, foot], "C0-", lw=1.0, label="ours")
+            if s.get("baseline") is not None:
+                ax.plot(s["baseline"][:, foot], "C1--", lw=0.8, label="baseline")
+            ax.set_ylabel(f"{FOOT_NAMES[foot]} {s['parameter']}")
+            if foot == 0:
+                ax.set_title(f"{name} ({s['parameter']})")
+                ax.legend(fontsize=7, loc="best")
+        axes[3, c].set_xlabel("step (20 ms)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def plot_data_curve(points: list[dict], path: Path) -> None:
+    """Test MAE against the amount of training data."""
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    for key in [k for k in points[0] if k.startswith("mae_")]:
+        ax.plot([p["train_hours"] for p in points], [p[key] for p in points], "o-", label=key.removeprefix("mae_"))
+    ax.set(xlabel="training data (sim-hours)", ylabel="MAE", title="learning curve vs data")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

@@ -1,0 +1,45 @@
+"""Decoder service settings and wiring."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from pydantic import Field
+
+from services.decoder.decoder_core import CoreParams, DecoderCore
+from services.decoder.twin_estimator import TwinEstimator
+from shared.settings import ServiceSettings, service_config
+
+SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models" / "decoder"
+
+
+class Settings(ServiceSettings):
+    model_config = service_config("decoder")
+
+    friction_checkpoint: Path = SHIPPED_MODELS / "friction.pt"
+    stiffness_checkpoint: Path = SHIPPED_MODELS / "stiffness.pt"
+    control_period_s: float = Field(default=0.02, gt=0)
+    gap_factor: float = Field(default=1.5, ge=1.0, description="a stamp gap above gap_factor periods resets the window")
+    min_valid_steps: int = Field(default=50, ge=1, description="window length from which estimates are valid")
+    contact_window: int = Field(default=5, ge=1)
+    contact_min: int = Field(default=3, ge=1)
+    label_period_steps: int = Field(
+        default=5, ge=1, description="while stable, one foothold label per foot every N steps"
+    )
+    foot_radius_m: float = Field(default=0.02, gt=0, le=0.5, description="A1 toe radius")
+    torch_threads: int = Field(default=1, ge=1)
+
+
+def build_core(settings: Settings) -> DecoderCore:
+    torch.set_num_threads(settings.torch_threads)
+    params = CoreParams(
+        period_ns=round(settings.control_period_s * 1e9),
+        gap_factor=settings.gap_factor,
+        min_valid_steps=settings.min_valid_steps,
+        contact_window=settings.contact_window,
+        contact_min=settings.contact_min,
+        label_period_steps=settings.label_period_steps,
+        foot_radius_m=settings.foot_radius_m,
+    )
+    return DecoderCore(TwinEstimator.load(settings.friction_checkpoint, settings.stiffness_checkpoint), params)

@@ -1,0 +1,46 @@
+"""The twin networks at inference: a batch of windows in, clamped per-foot estimates out."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from proto.messages import FRICTION_MAX, FRICTION_MIN, STIFFNESS_MAX, STIFFNESS_MIN
+from services.decoder.physical_decoder import Checkpoint, PhysicalDecoder
+
+
+@dataclass(frozen=True)
+class TwinEstimate:
+    friction: np.ndarray  # (B, 4) in [0, 1]
+    stiffness: np.ndarray  # (B, 4) in [1, 10]
+    gate_friction: np.ndarray  # (B, 4) weight of the proprioception-only path
+    gate_stiffness: np.ndarray
+
+
+class TwinEstimator:
+    def __init__(self, friction: PhysicalDecoder, stiffness: PhysicalDecoder):
+        if friction.cfg.history != stiffness.cfg.history or friction.cfg.extero_dim != stiffness.cfg.extero_dim:
+            raise ValueError("friction and stiffness networks must share history length and input sizes")
+        self.friction, self.stiffness = friction.eval(), stiffness.eval()
+        self.history = friction.cfg.history
+        self.proprio_dim, self.extero_dim = friction.cfg.proprio_dim, friction.cfg.extero_dim
+
+    @classmethod
+    def load(cls, friction_path: Path, stiffness_path: Path) -> TwinEstimator:
+        return cls(Checkpoint.load(friction_path).build(), Checkpoint.load(stiffness_path).build())
+
+    @torch.inference_mode()
+    def estimate(self, proprio: np.ndarray, extero: np.ndarray, valid: np.ndarray) -> TwinEstimate:
+        """Windows (B, T, Dp), (B, T, Dg), mask (B, T), the current step last."""
+        p, g, v = torch.from_numpy(proprio), torch.from_numpy(extero), torch.from_numpy(valid)
+        f = self.friction.predict(p, g, v)
+        s = self.stiffness.predict(p, g, v)
+        return TwinEstimate(
+            friction=f["value"].clamp(FRICTION_MIN, FRICTION_MAX).numpy(),
+            stiffness=s["value"].clamp(STIFFNESS_MIN, STIFFNESS_MAX).numpy(),
+            gate_friction=f["gate"].numpy(),
+            gate_stiffness=s["gate"].numpy(),
+        )

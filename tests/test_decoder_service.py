@@ -1,0 +1,145 @@
+"""The decoder service core: streaming equals batch, foothold labels, broken input streams."""
+
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+from proto import keys, topics
+from proto.arrays import NDArray
+from proto.messages import DecoderEstimate, HeightSamples
+from services.decoder import service
+from services.decoder.dataset import WindowSet, load_episode
+from services.decoder.episode_replay import episode_messages
+from services.decoder.physical_decoder import Checkpoint, DecoderConfig, PhysicalDecoder
+from services.decoder.synthetic_dataset import write_dataset
+from services.decoder.twin_estimator import TwinEstimator
+from shared.bus import InMemoryBus
+from shared.codec import decode, encode
+from shared.service_runner import ServiceRunner
+from shared.service_table import spec
+
+torch.set_num_threads(1)
+STEPS = 100  # the synthetic episode's first segment is longer: the live stream has no restart in it
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("decoder_service")
+    write_dataset(root / "data", steps=3 * STEPS, seeds={"train": [7]})
+    episode_path = next((root / "data" / "train").glob("*.h5"))
+    ws = WindowSet([load_episode(episode_path)], 50, "friction")
+    p, g, v, _ = ws.batch(ws.ends())
+    paths = {}
+    for name, seed in (("friction", 1), ("stiffness", 2)):
+        torch.manual_seed(seed)
+        net = PhysicalDecoder(DecoderConfig(proprio_dim=p.shape[-1], extero_dim=g.shape[-1]))
+        labels = torch.from_numpy(ws.episodes[0].friction if name == "friction" else ws.episodes[0].stiffness)
+        net.update_statistics(torch.from_numpy(p), torch.from_numpy(g), torch.from_numpy(v), labels)
+        paths[name] = root / f"{name}.pt"
+        Checkpoint(name, "twin", net.cfg, net.state_dict()).save(paths[name])
+    return {"episode": episode_path, "windows": ws, "paths": paths}
+
+
+def make_runner(setup, **overrides):
+    settings = service.Settings(
+        friction_checkpoint=setup["paths"]["friction"], stiffness_checkpoint=setup["paths"]["stiffness"], **overrides
+    )
+    bus = InMemoryBus()
+    runner = ServiceRunner(service.build_core(settings), spec("decoder"), bus, settings)
+    runner.start()
+    return bus, runner
+
+
+def feed(bus, runner, pairs, robot="robot0"):
+    for proprio, heights in pairs:
+        bus.put(keys.key(topics.PROPRIOCEPTION, robot), encode(proprio), topics.PROPRIOCEPTION.qos)
+        bus.put(keys.key(topics.HEIGHT_SAMPLES, robot), encode(heights), topics.HEIGHT_SAMPLES.qos)
+    runner.process_pending()
+
+
+def outputs(bus, topic):
+    prefix = keys.key(topic, "robot0")
+    return [decode(p, topic.message, k) for k, p in bus.published if k == prefix]
+
+
+def test_streaming_output_equals_the_batch_model(setup):
+    bus, runner = make_runner(setup)
+    feed(bus, runner, episode_messages(setup["episode"], 0, STEPS))
+    estimates = outputs(bus, topics.DECODER_ESTIMATE)
+    assert [e.header.stamp_ns for e in estimates] == [t * 20_000_000 for t in range(STEPS)]
+    assert [e.valid for e in estimates] == [t >= 49 for t in range(STEPS)]
+    batch = TwinEstimator.load(setup["paths"]["friction"], setup["paths"]["stiffness"]).estimate(
+        *setup["windows"].batch(np.arange(STEPS))[:3]
+    )
+    np.testing.assert_allclose([e.friction for e in estimates], batch.friction, atol=1e-5)
+    np.testing.assert_allclose([e.stiffness for e in estimates], batch.stiffness, atol=1e-4)
+    np.testing.assert_allclose([e.gate_friction for e in estimates], batch.gate_friction, atol=1e-5)
+    assert runner.stats.errors == 0 and runner.stats.rejected == 0
+
+
+def test_foothold_labels_only_for_stable_contacts(setup):
+    bus, runner = make_runner(setup, label_period_steps=3)
+    pairs = list(episode_messages(setup["episode"], 0, STEPS))
+    # Foot 3 only flickers (one touching step in five): never stable, never labelled.
+    pairs = [
+        (p.model_copy(update={"foot_contact": [*p.foot_contact[:3], t % 5 == 0]}), h) for t, (p, h) in enumerate(pairs)
+    ]
+    feed(bus, runner, pairs)
+    labels = outputs(bus, topics.FOOTHOLD)
+    estimates = {e.header.stamp_ns: e for e in outputs(bus, topics.DECODER_ESTIMATE)}
+    contact = np.array([p.foot_contact for p, _ in pairs])
+    assert labels and {lab.foot for lab in labels} == {0, 1, 2}
+    last_label: dict[int, int] = {}
+    for lab in labels:
+        t = lab.header.stamp_ns // 20_000_000
+        assert t >= 49 and estimates[lab.header.stamp_ns].valid
+        assert contact[t, lab.foot] and contact[max(0, t - 4) : t + 1, lab.foot].sum() >= 3
+        assert lab.position_world == pytest.approx(pairs[t][0].foot_position_world[lab.foot])
+        assert lab.friction == pytest.approx(estimates[lab.header.stamp_ns].friction[lab.foot])
+        assert lab.stiffness == pytest.approx(estimates[lab.header.stamp_ns].stiffness[lab.foot])
+        assert lab.radius == pytest.approx(0.02)
+        assert t - last_label.get(lab.foot, -99) >= 3  # bounded rate
+        last_label[lab.foot] = t
+
+
+def test_gaps_late_and_malformed_input_repair_the_window_without_crashing(setup, caplog):
+    bus, runner = make_runner(setup, min_valid_steps=10)
+    pairs = list(episode_messages(setup["episode"], 0, STEPS))
+    with caplog.at_level(logging.WARNING):
+        feed(bus, runner, pairs[:30])
+        feed(bus, runner, pairs[40:45])  # a 10-step gap: reset
+        feed(bus, runner, [pairs[35], pairs[44]])  # late and repeated: dropped
+        p, h = pairs[45]
+        bad = HeightSamples(
+            header=h.header,
+            heights=NDArray.from_numpy(np.zeros((4, 3), np.float32)),
+            pattern_xy=NDArray.from_numpy(np.zeros((3, 2), np.float32)),
+        )
+        feed(bus, runner, [(p, bad)])  # wrong sample count: dropped
+        feed(bus, runner, [(pairs[46][0], pairs[46][1])])
+        for q, _ in pairs[47:60]:  # heights never arrive: pending stays bounded
+            bus.put(keys.key(topics.PROPRIOCEPTION, "robot0"), encode(q), topics.PROPRIOCEPTION.qos)
+        runner.process_pending()
+    estimates = outputs(bus, topics.DECODER_ESTIMATE)
+    stamps = [e.header.stamp_ns // 20_000_000 for e in estimates]
+    assert stamps == [*range(30), *range(40, 45), 46]
+    valid = {s: e.valid for s, e in zip(stamps, estimates, strict=True)}
+    assert valid[29] and not valid[40] and not valid[46]  # window restarted at step 40
+    text = caplog.text
+    assert "history window reset" in text and "not newer than the window" in text and "height samples" in text
+    core = runner.core
+    # the dropped step 45 leaves a gap before 46: a second reset
+    assert core.counts["resets"] == 2 and core.counts["stale"] >= 2 and core.counts["bad_input"] == 1
+    assert len(core.robots["robot0"].proprio) <= core.params.max_pending
+    assert runner.stats.errors == 0
+
+
+def test_robots_have_separate_windows(setup):
+    bus, runner = make_runner(setup)
+    pairs = list(episode_messages(setup["episode"], 0, 5))
+    feed(bus, runner, pairs, robot="robot0")
+    feed(bus, runner, pairs[:2], robot="robot1")
+    assert len(runner.core.robots["robot0"].window) == 5 and len(runner.core.robots["robot1"].window) == 2
+    assert all(isinstance(e, DecoderEstimate) for e in outputs(bus, topics.DECODER_ESTIMATE))

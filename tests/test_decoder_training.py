@@ -1,0 +1,116 @@
+"""Decoder data path and training on a tiny synthetic dataset in the recorder's format."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from services.decoder import evaluate, train
+from services.decoder.dataset import FRICTION_EDGES, IntervalWeights, WindowSet, load_split
+from services.decoder.episode_replay import episode_messages
+from services.decoder.observation import live_fields, observation, proprio_dim
+from services.decoder.synthetic_dataset import SAMPLES_PER_FOOT, write_dataset
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_dataset(tmp_path_factory.mktemp("decoder_data"), steps=400)
+
+
+def test_live_messages_and_dataset_rows_give_one_observation(dataset):
+    path = next((dataset / "train").glob("*.h5"))
+    with h5py.File(path) as f:
+        batch_p, batch_g = observation({n: f[n][()] for n in f})
+    for t, pair in enumerate(episode_messages(path)):
+        live_p, live_g = observation(live_fields(*pair))
+        np.testing.assert_allclose(live_p, batch_p[t], rtol=1e-6)
+        np.testing.assert_allclose(live_g, batch_g[t], rtol=1e-6)
+    assert batch_p.shape == (400, proprio_dim()) and batch_g.shape == (400, 4 * SAMPLES_PER_FOOT)
+
+
+def test_windows_never_cross_a_segment_start(dataset):
+    ws = WindowSet(load_split(dataset, "train"), 50, "friction")
+    seg = ws.episodes[0].steps // 3  # synthetic episodes restart a segment there
+    p, _, valid, _ = ws.batch(np.array([seg, seg + 10, seg + 60, 5]))
+    assert valid[0].sum() == 1 and valid[1].sum() == 11 and valid[2].all() and valid[3].sum() == 6
+    np.testing.assert_array_equal(p[1, -1], ws.proprio[seg + 10])
+    np.testing.assert_array_equal(p[1, -11], ws.proprio[seg])
+
+
+def test_interval_weights_balance_rare_ranges():
+    labels = np.concatenate([np.full(900, 0.85), np.full(100, 0.05)])
+    w = IntervalWeights(FRICTION_EDGES, labels)
+    assert w(np.array([0.05]))[0] == pytest.approx(9 * w(np.array([0.85]))[0])
+    assert w(labels).mean() == pytest.approx(1.0)
+
+
+def _train(dataset, tmp_path, model, epochs, extra=()):
+    args = train.parse_args(
+        [
+            "--model",
+            model,
+            "--data",
+            str(dataset),
+            "--out",
+            str(tmp_path / model),
+            "--export",
+            str(tmp_path / "models" / f"{model}.pt"),
+            "--epochs",
+            str(epochs),
+            "--stride",
+            "1",
+            "--val-stride",
+            "4",
+            "--hidden",
+            "24",
+            "--patience",
+            "50",
+            *extra,
+        ]
+    )
+    return train.train(args)
+
+
+def test_training_lowers_the_loss_and_resumes(dataset, tmp_path):
+    result = _train(dataset, tmp_path, "friction", 4)
+    losses = [h["train_loss"] for h in result["state"]["history"]]
+    assert losses[-1] < 0.8 * losses[0]
+    assert (tmp_path / "friction" / "last.pt").exists() and (tmp_path / "friction" / "curve.png").exists()
+    card = (tmp_path / "models" / "friction.md").read_text()
+    assert "python -m services.decoder.train" in card and "train_seeds" in card
+    resumed = _train(dataset, tmp_path, "friction", 5)
+    assert [h["epoch"] for h in resumed["state"]["history"]] == [1, 2, 3, 4, 5]
+    assert resumed["state"]["history"][:4] == result["state"]["history"]
+
+
+def test_evaluation_report_has_every_part(dataset, tmp_path):
+    for model in ("friction", "stiffness", "baseline"):
+        _train(dataset, tmp_path, model, 1)
+    report = evaluate.evaluate(
+        evaluate.parse_args(
+            [
+                "--data",
+                str(dataset),
+                "--models",
+                str(tmp_path / "models"),
+                "--out",
+                str(tmp_path / "report"),
+                "--stride",
+                "3",
+            ]
+        )
+    )
+    for name in ("friction", "stiffness"):
+        assert report["mae"][name]["ours"] is not None and report["mae"][name]["baseline"] is not None
+        assert len(report["intervals"][name]) == (10 if name == "friction" else 9)
+        assert 0 < report["gate_proprio_weight"][name]["proprio_path"] < 1
+    assert set(report["scenarios"]) == {"whiteboard", "foam"}
+    assert len(report["scenarios"]["whiteboard"]["transitions"]) == 4
+    for fig in ("histboth.png", "phy_sim.png", "report.json"):
+        assert (tmp_path / "report" / fig).stat().st_size > 0
+    assert json.loads((tmp_path / "report" / "report.json").read_text())["checks"].keys() == report["checks"].keys()
+    assert "Test split" in (tmp_path / "models" / "friction.md").read_text()
