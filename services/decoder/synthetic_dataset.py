@@ -17,7 +17,7 @@ SAMPLES_PER_FOOT = 8
 DT = 0.02
 
 
-def _episode(rng: np.random.Generator, steps: int, scenario: str) -> dict[str, np.ndarray]:
+def _episode(rng: np.random.Generator, steps: int, scenario: str, samples: int) -> dict[str, np.ndarray]:
     t = np.arange(steps)
     phase = (t[:, None] * DT / 0.36 + np.array([0.0, 0.5, 0.5, 0.0])) % 1.0
     contact = (phase < 0.6).astype(np.uint8)
@@ -38,7 +38,7 @@ def _episode(rng: np.random.Generator, steps: int, scenario: str) -> dict[str, n
         1.0 + rng.normal(0, 0.2, (steps, 12))
     )
     sink = 0.014 * (10.0 - stiffness) / 9.0 * contact
-    heights = -0.05 * (1 - contact)[:, :, None] + sink[:, :, None] + rng.normal(0, 0.002, (steps, 4, SAMPLES_PER_FOOT))
+    heights = -0.05 * (1 - contact)[:, :, None] + sink[:, :, None] + rng.normal(0, 0.002, (steps, 4, samples))
     segment_start = np.zeros(steps, np.uint8)
     segment_start[0] = 1
     segment_start[steps // 3] = 1
@@ -56,7 +56,7 @@ def _episode(rng: np.random.Generator, steps: int, scenario: str) -> dict[str, n
         "foot_contact": contact,
         "foot_position_world": foot_xy.astype(f32),
         "heights": heights.astype(f32),
-        "pattern_xy": rng.normal(0, 0.1, (SAMPLES_PER_FOOT, 2)).astype(f32),
+        "pattern_xy": rng.normal(0, 0.1, (samples, 2)).astype(f32),
         "gt_friction": friction,
         "gt_stiffness": stiffness,
         "gt_material": np.zeros((steps, 4), np.int32),
@@ -64,7 +64,9 @@ def _episode(rng: np.random.Generator, steps: int, scenario: str) -> dict[str, n
     }
 
 
-def write_dataset(root: Path, steps: int = 600, seeds: dict[str, list[int]] | None = None) -> Path:
+def write_dataset(
+    root: Path, steps: int = 600, seeds: dict[str, list[int]] | None = None, samples_per_foot: int = SAMPLES_PER_FOOT
+) -> Path:
     """Write train/val/test `random` episodes and the two `scenarios` episodes under ``root``."""
     root = Path(root)
     seeds = seeds or {"train": [1, 2, 3], "val": [4], "test": [5]}
@@ -72,7 +74,7 @@ def write_dataset(root: Path, steps: int = 600, seeds: dict[str, list[int]] | No
     plan += [("scenarios", "whiteboard", 100), ("scenarios", "foam", 101)]
     splits: dict[str, dict] = {}
     for split, scenario, seed in plan:
-        arrays = _episode(np.random.default_rng(seed), steps, scenario)
+        arrays = _episode(np.random.default_rng(seed), steps, scenario, samples_per_foot)
         path = root / split / f"{scenario}_{seed}.h5"
         path.parent.mkdir(parents=True, exist_ok=True)
         with h5py.File(path, "w") as f:
