@@ -1,0 +1,1 @@
+"""Simulator service: a PyBullet A1 trotting over patches of varied friction, stiffness and look."""

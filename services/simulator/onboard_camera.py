@@ -1,0 +1,87 @@
+"""The robot's forward camera: pinhole model, pose at capture time, ER_TINY_RENDERER images.
+
+Convention of the published model (OpenCV): camera x right, y down, z forward; pixel (u, v)
+has its centre at integer coordinates, so the optical axis is at ((W - 1) / 2, (H - 1) / 2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as pb
+
+# Mount in the base (CoM) frame: in front of the trunk, pitched down to see the ground ahead.
+MOUNT_XYZ = np.array([0.28, 0.0, 0.05])
+PITCH_DOWN = np.radians(22.0)
+VERTICAL_FOV_DEG = 70.0
+NEAR, FAR = 0.05, 40.0
+# Columns: camera x (right), y (down), z (forward) in the base frame.
+R_BASE_CAMERA = np.array(
+    [
+        [0.0, -np.sin(PITCH_DOWN), np.cos(PITCH_DOWN)],
+        [-1.0, 0.0, 0.0],
+        [0.0, -np.cos(PITCH_DOWN), -np.sin(PITCH_DOWN)],
+    ]
+)
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, vertical_fov_deg: float = VERTICAL_FOV_DEG) -> Intrinsics:
+        f = (height / 2) / np.tan(np.radians(vertical_fov_deg) / 2)
+        return cls(width, height, float(f), float(f), (width - 1) / 2, (height - 1) / 2)
+
+    def project(self, T_world_camera: np.ndarray, points_world: np.ndarray) -> np.ndarray:
+        """(K, 3) world points to (K, 3) pixel u, v and depth z."""
+        T_camera_world = np.linalg.inv(T_world_camera)
+        p = points_world @ T_camera_world[:3, :3].T + T_camera_world[:3, 3]
+        return np.column_stack([self.fx * p[:, 0] / p[:, 2] + self.cx, self.fy * p[:, 1] / p[:, 2] + self.cy, p[:, 2]])
+
+
+@dataclass(frozen=True)
+class Capture:
+    rgb: np.ndarray  # (H, W, 3) uint8
+    depth: np.ndarray  # (H, W) float32, metres along the optical axis
+    body_ids: np.ndarray  # (H, W) int, -1 = background (sky)
+    intrinsics: Intrinsics
+    T_world_camera: np.ndarray  # (4, 4)
+
+
+def camera_pose(base_position: np.ndarray, base_rotation: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = base_rotation @ R_BASE_CAMERA
+    T[:3, 3] = base_position + base_rotation @ MOUNT_XYZ
+    return T
+
+
+def capture(client: int, intrinsics: Intrinsics, T_world_camera: np.ndarray) -> Capture:
+    eye = T_world_camera[:3, 3]
+    forward, down = T_world_camera[:3, 2], T_world_camera[:3, 1]
+    view = pb.computeViewMatrix(eye.tolist(), (eye + forward).tolist(), (-down).tolist(), physicsClientId=client)
+    fov = np.degrees(2 * np.arctan((intrinsics.height / 2) / intrinsics.fy))
+    proj = pb.computeProjectionMatrixFOV(
+        float(fov), intrinsics.width / intrinsics.height, NEAR, FAR, physicsClientId=client
+    )
+    w, h, rgba, depth_buffer, seg = pb.getCameraImage(
+        intrinsics.width,
+        intrinsics.height,
+        view,
+        proj,
+        renderer=pb.ER_TINY_RENDERER,
+        lightDirection=[0.4, 0.3, 1.0],
+        shadow=0,
+        physicsClientId=client,
+    )
+    rgba = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)
+    d = np.asarray(depth_buffer, dtype=np.float32).reshape(h, w)
+    depth = (FAR * NEAR / (FAR - (FAR - NEAR) * d)).astype(np.float32)
+    return Capture(rgba[..., :3].copy(), depth, np.asarray(seg).reshape(h, w), intrinsics, T_world_camera)
