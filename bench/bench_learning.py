@@ -1,0 +1,226 @@
+"""The learning loop: trainer <-> self-supervision over real Zenoh (the self-supervision service
+as its own process), the trainer step by batch size, and the cost of projecting one foothold.
+
+Features are DINOv2-sized (384 channels) at the inference service's default 56 x 56, the
+Mission Graph at its reference size of 40 nodes.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from proto import keys
+from proto import topics as t
+from proto.arrays import NDArray
+from proto.messages import DenseFeatures, FootholdLabel, GraphStats, Header, TrainingBatch
+from services.self_supervision.foothold_projector import footprint_pixels
+from services.self_supervision.graph_store import GraphStore
+from services.self_supervision.mission_graph import MissionGraph
+from services.self_supervision.synthetic_mission import SyntheticMission
+from services.trainer.service import Settings, build_core
+from shared.codec import decode, encode
+from shared.service_core import Envelope
+from shared.service_runner import ServiceRunner
+from shared.service_table import spec
+from tests.zenoh_peers import free_port, peer, peer_env
+
+ROOT = Path(__file__).resolve().parents[1]
+ROBOT = "bench"
+FEATURE_DIM, SIZE, NODES = 384, 56, 40
+LOOP_STEPS = 40
+
+
+def _say(text: str) -> None:
+    print(f"[bench_learning] {text}", file=sys.stderr, flush=True)
+
+
+def _wait_for(cond, timeout_s: float = 60.0) -> None:
+    end = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > end:
+            raise TimeoutError("self_supervision did not catch up")
+        time.sleep(0.01)
+
+
+def _mission() -> tuple[list[DenseFeatures], list[FootholdLabel]]:
+    # Frames 0.1 m apart with d_main 0.05: every frame a node, 40 nodes in 8 s.
+    messages = list(SyntheticMission(feature_dim=FEATURE_DIM, size=SIZE).messages(NODES / 5.0))
+    frames = [m for m in messages if isinstance(m, DenseFeatures)]
+    return frames, [m for m in messages if isinstance(m, FootholdLabel)]
+
+
+def learning_loop(workdir: Path) -> list[tuple[str, str, str]]:
+    graph_port, trainer_port = free_port(), free_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "services.self_supervision",
+            "--robot",
+            ROBOT,
+            "--d-main",
+            "0.05",
+            "--store-path",
+            str(workdir / "graph.sqlite"),
+            "--log-level",
+            "WARNING",
+        ],
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT), **peer_env(graph_port, [trainer_port])},
+    )
+    bus = peer(trainer_port, [graph_port])
+    last: list[GraphStats] = []
+    bus.subscribe(keys.pattern(t.GRAPH_STATS, ROBOT), lambda k, p: last.append(decode(p, GraphStats, k)))
+    settings = Settings(robot=ROBOT, checkpoint_path=workdir / "ckpt.pt")
+    core = build_core(settings)
+    runner = ServiceRunner(core, spec("trainer"), bus, settings)
+    runner.start()
+    rows = []
+    try:
+        _wait_for(lambda: keys.liveliness(ROBOT, "self_supervision") in bus.alive(keys.liveliness_pattern()))
+        frames, footholds = _mission()
+        for i, frame in enumerate(frames):
+            bus.put(keys.key(t.DENSE_FEATURES, ROBOT), encode(frame), t.DENSE_FEATURES.qos)
+            _wait_for(lambda n=i + 1: last and last[-1].node_count == n)
+        for foothold in footholds:
+            bus.put(keys.key(t.FOOTHOLD, ROBOT), encode(foothold), t.FOOTHOLD.qos)
+        _wait_for(lambda: last[-1].foothold_count == len(footholds))
+        g = last[-1]
+        _say(f"graph: {g.node_count} nodes, {g.supervised_node_count} supervised, {g.labelled_pixels} labelled px")
+        runner.run_ticks(3)  # warm-up: first network, first allocations
+        t0 = time.perf_counter()
+        runner.run_ticks(LOOP_STEPS)
+        elapsed = time.perf_counter() - t0
+        rate = LOOP_STEPS / elapsed
+        _say(
+            f"learning loop: {LOOP_STEPS} steps in {elapsed:.2f} s = {rate:.1f} Hz "
+            f"({core.status_detail()['step']} steps in all)"
+        )
+        pixels = settings.batch_pixels
+        rows.append(
+            (
+                f"learning loop over Zenoh (C={FEATURE_DIM}, <= {pixels} px + context, query + step)",
+                ">= 4 Hz",
+                f"{rate:.1f} Hz ({1e3 / rate:.0f} ms/step)",
+            )
+        )
+    finally:
+        runner.close()
+        core.close()
+        bus.close()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(30)
+    return rows
+
+
+def trainer_step(workdir: Path) -> list[tuple[str, str, str]]:
+    rng = np.random.default_rng(0)
+    rows = []
+    for pixels in (1024, 2048, 4096, 8192):
+        core = build_core(
+            Settings(
+                robot=ROBOT, checkpoint_path=workdir / f"step{pixels}.pt", checkpoint_every=10**9, publish_every=10**9
+            )
+        )
+        x = rng.normal(size=(pixels, FEATURE_DIM)).astype(np.float32)
+        y = np.column_stack([rng.uniform(0, 1, pixels), rng.uniform(1, 10, pixels)]).astype(np.float32)
+        batch = Envelope(
+            t.TRAINING_BATCH,
+            ROBOT,
+            TrainingBatch(
+                header=Header(stamp_ns=0, seq=0, source="bench"),
+                features=NDArray.from_numpy(x),
+                labels=NDArray.from_numpy(y),
+                context_features=NDArray.from_numpy(x),
+                node_count=40,
+                supervised_node_count=40,
+            ),
+        )
+        core.step(batch)
+        times = []
+        for _ in range(10):
+            t0 = time.perf_counter()
+            core.step(batch)
+            times.append(time.perf_counter() - t0)
+        ms = 1e3 * statistics.median(times)
+        _say(f"trainer step, {pixels} px: {ms:.1f} ms")
+        rows.append((f"trainer step alone, {pixels} px (C={FEATURE_DIM}, 1 thread)", "(report)", f"{ms:.1f} ms"))
+    return rows
+
+
+def projection(workdir: Path) -> list[tuple[str, str, str]]:
+    frames, footholds = _mission()
+    graph = MissionGraph(GraphStore(workdir / "projection.sqlite"), d_main=0.05, max_nodes=NODES)
+    node_times = []
+    for frame in frames:
+        t0 = time.perf_counter()
+        graph.add_features(frame)
+        node_times.append(time.perf_counter() - t0)
+    cameras = [n.camera for n in graph.nodes.values()]
+    # Footholds ahead of the last camera: inside d_reproj of most nodes, visible in many.
+    rng = np.random.default_rng(0)
+    x0 = max(float(n.position[0]) for n in graph.nodes.values())
+    points = np.column_stack([x0 + rng.uniform(0.3, 3.0, 200), rng.uniform(-0.3, 0.3, 200), np.zeros(200)])
+    t0 = time.perf_counter()
+    for p in points:
+        for cam in cameras:
+            footprint_pixels(cam, p, 0.03)
+    per_node = (time.perf_counter() - t0) / (len(points) * len(cameras))
+    write_times, labelled = [], 0
+    for k, p in enumerate(points):
+        label = FootholdLabel(
+            header=Header(stamp_ns=10**10 + k, seq=k, source="bench"),
+            foot=k % 4,
+            position_world=p.tolist(),
+            friction=0.5,
+            stiffness=5.0,
+            radius=0.03,
+        )
+        t0 = time.perf_counter()
+        labelled += graph.add_foothold(label)
+        write_times.append(time.perf_counter() - t0)
+    graph.close()
+    per_foothold = statistics.mean(write_times)
+    _say(
+        f"projection: {per_node * 1e6:.0f} us per node; foothold into {len(cameras)} nodes incl. commit "
+        f"{per_foothold * 1e3:.2f} ms ({labelled / len(points):.0f} px labelled per foothold); "
+        f"node insert {1e3 * statistics.median(node_times):.1f} ms"
+    )
+    return [
+        ("foothold projection per node (rim + polygon fill)", "(report)", f"{per_node * 1e6:.0f} us"),
+        (
+            f"foothold write into a {len(cameras)}-node graph (project + SQLite commit)",
+            "(report)",
+            f"{per_foothold * 1e3:.2f} ms",
+        ),
+        (
+            f"node insert (C={FEATURE_DIM}, {SIZE}x{SIZE}, SQLite commit)",
+            "(report)",
+            f"{1e3 * statistics.median(node_times):.1f} ms",
+        ),
+    ]
+
+
+def run() -> list[tuple[str, str, str]]:
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as tmp:
+        workdir = Path(tmp)
+        rows = projection(workdir)
+        rows += trainer_step(workdir)
+        rows += learning_loop(workdir)
+    return rows
+
+
+if __name__ == "__main__":
+    for row in run():
+        print(" | ".join(row))

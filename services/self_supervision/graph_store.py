@@ -1,0 +1,236 @@
+"""The Mission Graph's durable store: SQLite (stdlib ``sqlite3``) in WAL mode.
+
+Layout:
+- ``nodes``: one row per node: stamp, frame_seq, camera and pose as JSON, the camera position
+  (for range queries after a restart) and the dense features as one BLOB, pixel-major
+  (H*W, C) so a pixel's feature vector is contiguous.
+- ``labels``: the supervision mask, sparse: one row per labelled pixel of a node with the
+  running sums of friction and stiffness and the number of footprints that covered it.
+  The mask is sum / count (the mean of every footprint at that pixel); unlabelled pixels
+  have no row. Writing a foothold touches only the pixels it covers.
+- ``footholds``: every foothold kept, so a node added later is labelled by footholds already
+  walked.
+
+Every mutation of the graph is one transaction, committed before the call returns, with
+``synchronous=FULL``: once a method returns, its node or label survives kill -9 (and power loss).
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from proto.messages import CameraModel, Pose
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS nodes (
+    id INTEGER PRIMARY KEY,
+    stamp_ns INTEGER NOT NULL,
+    frame_seq INTEGER NOT NULL,
+    camera TEXT NOT NULL,
+    pose TEXT NOT NULL,
+    cam_x REAL NOT NULL, cam_y REAL NOT NULL, cam_z REAL NOT NULL,
+    feature_dtype TEXT NOT NULL,
+    channels INTEGER NOT NULL,
+    features BLOB NOT NULL
+);
+CREATE TABLE IF NOT EXISTS labels (
+    node_id INTEGER NOT NULL REFERENCES nodes(id) ON DELETE CASCADE,
+    pixel INTEGER NOT NULL,
+    friction_sum REAL NOT NULL,
+    stiffness_sum REAL NOT NULL,
+    count INTEGER NOT NULL,
+    PRIMARY KEY (node_id, pixel)
+) WITHOUT ROWID;
+CREATE TABLE IF NOT EXISTS footholds (
+    id INTEGER PRIMARY KEY,
+    stamp_ns INTEGER NOT NULL,
+    foot INTEGER NOT NULL,
+    x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL,
+    friction REAL NOT NULL,
+    stiffness REAL NOT NULL,
+    radius REAL NOT NULL
+);
+"""
+
+_UPSERT_LABEL = """
+INSERT INTO labels (node_id, pixel, friction_sum, stiffness_sum, count) VALUES (?, ?, ?, ?, 1)
+ON CONFLICT (node_id, pixel) DO UPDATE SET
+    friction_sum = friction_sum + excluded.friction_sum,
+    stiffness_sum = stiffness_sum + excluded.stiffness_sum,
+    count = count + 1
+"""
+
+
+@dataclass(frozen=True)
+class StoredFoothold:
+    id: int
+    stamp_ns: int
+    foot: int
+    position: tuple[float, float, float]
+    friction: float
+    stiffness: float
+    radius: float
+
+
+@dataclass(frozen=True)
+class StoredNode:
+    id: int
+    stamp_ns: int
+    frame_seq: int
+    camera: CameraModel
+    pose: Pose
+    features: np.ndarray  # (H*W, C), the dtype it arrived in
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """One foothold's footprint in one node's image: the pixels it covers and the values it adds."""
+
+    pixels: np.ndarray
+    friction: float
+    stiffness: float
+
+
+class GraphStore:
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        # isolation_level=None: transactions are explicit (BEGIN IMMEDIATE ... COMMIT).
+        self._db = sqlite3.connect(self.path, isolation_level=None)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.execute("PRAGMA foreign_keys=ON")
+        self._db.executescript(SCHEMA)
+
+    def close(self) -> None:
+        self._db.close()
+
+    @contextmanager
+    def _transaction(self) -> Iterator[sqlite3.Connection]:
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            yield self._db
+        except BaseException:
+            self._db.execute("ROLLBACK")
+            raise
+        self._db.execute("COMMIT")
+
+    # --- writes: one transaction each --------------------------------------------------------
+
+    def add_node(
+        self,
+        stamp_ns: int,
+        frame_seq: int,
+        camera: CameraModel,
+        pose: Pose,
+        features: np.ndarray,
+        footprints: list[Footprint],
+        evict_node_ids: list[int],
+    ) -> int:
+        """Insert a node with the labels of stored footholds and evict nodes, atomically."""
+        position = np.asarray(camera.T_world_camera, dtype=np.float64).reshape(4, 4)[:3, 3]
+        with self._transaction() as db:
+            self._delete_nodes(db, evict_node_ids)
+            cur = db.execute(
+                "INSERT INTO nodes (stamp_ns, frame_seq, camera, pose, cam_x, cam_y, cam_z, "
+                "feature_dtype, channels, features) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    stamp_ns,
+                    frame_seq,
+                    camera.model_dump_json(),
+                    pose.model_dump_json(),
+                    *(float(p) for p in position),
+                    str(features.dtype),
+                    int(features.shape[1]),
+                    np.ascontiguousarray(features).tobytes(),
+                ),
+            )
+            node_id = int(cur.lastrowid)
+            self._write_labels(db, [(node_id, f) for f in footprints])
+        return node_id
+
+    def add_foothold(
+        self,
+        stamp_ns: int,
+        foot: int,
+        position,
+        friction: float,
+        stiffness: float,
+        radius: float,
+        footprints: list[tuple[int, Footprint]],
+        evict_foothold_ids: list[int],
+    ) -> int:
+        """Insert a foothold with the labels it gives existing nodes, atomically."""
+        with self._transaction() as db:
+            if evict_foothold_ids:
+                db.executemany("DELETE FROM footholds WHERE id = ?", [(i,) for i in evict_foothold_ids])
+            cur = db.execute(
+                "INSERT INTO footholds (stamp_ns, foot, x, y, z, friction, stiffness, radius) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (stamp_ns, foot, *(float(p) for p in position), friction, stiffness, radius),
+            )
+            self._write_labels(db, footprints)
+        return int(cur.lastrowid)
+
+    @staticmethod
+    def _delete_nodes(db: sqlite3.Connection, node_ids: list[int]) -> None:
+        if node_ids:
+            db.executemany("DELETE FROM nodes WHERE id = ?", [(i,) for i in node_ids])
+
+    @staticmethod
+    def _write_labels(db: sqlite3.Connection, footprints: list[tuple[int, Footprint]]) -> None:
+        rows = [(node_id, p, f.friction, f.stiffness) for node_id, f in footprints for p in f.pixels.tolist()]
+        if rows:
+            db.executemany(_UPSERT_LABEL, rows)
+
+    # --- reads: used once, at start-up ----------------------------------------------------
+
+    def load_nodes(self) -> list[StoredNode]:
+        nodes = []
+        for row in self._db.execute(
+            "SELECT id, stamp_ns, frame_seq, camera, pose, feature_dtype, channels, features FROM nodes ORDER BY id"
+        ):
+            node_id, stamp_ns, frame_seq, camera, pose, dtype, channels, blob = row
+            features = np.frombuffer(blob, dtype=dtype).reshape(-1, channels)
+            nodes.append(
+                StoredNode(
+                    id=node_id,
+                    stamp_ns=stamp_ns,
+                    frame_seq=frame_seq,
+                    camera=CameraModel.model_validate_json(camera),
+                    pose=Pose.model_validate_json(pose),
+                    features=features,
+                )
+            )
+        return nodes
+
+    def load_labels(self, node_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(pixels, friction sums, stiffness sums, counts) of one node's labelled pixels."""
+        rows = self._db.execute(
+            "SELECT pixel, friction_sum, stiffness_sum, count FROM labels WHERE node_id = ? ORDER BY pixel",
+            (node_id,),
+        ).fetchall()
+        a = np.array(rows, dtype=np.float64).reshape(-1, 4)
+        return a[:, 0].astype(np.int64), a[:, 1], a[:, 2], a[:, 3].astype(np.int64)
+
+    def load_footholds(self) -> list[StoredFoothold]:
+        return [
+            StoredFoothold(
+                id=r[0],
+                stamp_ns=r[1],
+                foot=r[2],
+                position=(r[3], r[4], r[5]),
+                friction=r[6],
+                stiffness=r[7],
+                radius=r[8],
+            )
+            for r in self._db.execute(
+                "SELECT id, stamp_ns, foot, x, y, z, friction, stiffness, radius FROM footholds ORDER BY id"
+            )
+        ]

@@ -1,0 +1,250 @@
+"""The Mission Graph (Sec. III-D): nodes of dense features with supervision masks filled by
+projected footholds, kept in memory for sampling and mirrored write-through in a GraphStore.
+
+- A node is added when the camera is farther than ``d_main`` from the last added node's camera.
+- A foothold is projected into every node whose camera is within ``d_reproj`` of it; footholds
+  are kept (up to ``max_footholds``, oldest evicted) so a node added later is labelled by the
+  footholds already walked within ``d_reproj`` of its camera.
+- Overlapping footprints at a pixel combine as the mean of all of them (running sum / count),
+  which does not depend on the order labels arrive in.
+- At most ``max_nodes`` nodes: adding one more evicts by ``eviction``: 'oldest' (the reference
+  code's policy) or 'farthest' (the node whose camera is farthest from the new one, which keeps
+  the neighbourhood of the robot when a mission loops back).
+
+Every change is written to the store before memory changes, so memory never holds a node or
+label the store would lose.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from proto.arrays import MAX_ARRAY_BYTES
+from proto.messages import CameraModel, DenseFeatures, FootholdLabel, Pose
+from services.self_supervision.foothold_projector import camera_position, footprint_pixels
+from services.self_supervision.graph_store import Footprint, GraphStore, StoredFoothold, StoredNode
+
+Eviction = Literal["oldest", "farthest"]
+
+
+@dataclass
+class MissionNode:
+    id: int
+    stamp_ns: int
+    frame_seq: int
+    camera: CameraModel
+    pose: Pose
+    features: np.ndarray  # (H*W, C), pixel-major
+    position: np.ndarray = field(init=False)  # camera position in the world
+    label_sum: np.ndarray = field(init=False)  # (H*W, 2) float64: friction, stiffness sums
+    label_count: np.ndarray = field(init=False)  # (H*W,) footprints covering each pixel
+
+    def __post_init__(self) -> None:
+        self.position = camera_position(self.camera)
+        pixels = self.camera.height * self.camera.width
+        self.label_sum = np.zeros((pixels, 2))
+        self.label_count = np.zeros(pixels, dtype=np.int64)
+
+    def add(self, footprint: Footprint) -> None:
+        # A footprint's pixels are unique, so fancy-index addition needs no np.add.at.
+        self.label_sum[footprint.pixels, 0] += footprint.friction
+        self.label_sum[footprint.pixels, 1] += footprint.stiffness
+        self.label_count[footprint.pixels] += 1
+
+    def labelled_pixels(self) -> np.ndarray:
+        return np.flatnonzero(self.label_count)
+
+    def labels_at(self, pixels: np.ndarray) -> np.ndarray:
+        """(N, 2) float32 mean friction and stiffness at labelled ``pixels``."""
+        return (self.label_sum[pixels] / self.label_count[pixels, None]).astype(np.float32)
+
+    def supervision_mask(self) -> np.ndarray:
+        """(2, H, W) float32 friction and stiffness, NaN where unlabelled."""
+        mask = np.full((self.label_count.size, 2), np.nan, dtype=np.float32)
+        pixels = self.labelled_pixels()
+        mask[pixels] = self.labels_at(pixels)
+        return mask.T.reshape(2, self.camera.height, self.camera.width)
+
+    @property
+    def supervised(self) -> bool:
+        return bool(self.label_count.any())
+
+
+@dataclass(frozen=True)
+class BatchArrays:
+    features: np.ndarray  # (N, C) float32, supervised pixels
+    labels: np.ndarray  # (N, 2) float32
+    context_features: np.ndarray  # (M, C) float32, random pixels of the same nodes
+    node_count: int
+    supervised_node_count: int
+
+
+class MissionGraph:
+    def __init__(
+        self,
+        store: GraphStore,
+        *,
+        d_main: float = 1.0,
+        d_reproj: float = 5.0,
+        max_nodes: int = 40,
+        eviction: Eviction = "oldest",
+        max_footholds: int = 20_000,
+    ):
+        if d_main <= 0 or d_reproj <= 0 or max_nodes < 1 or max_footholds < 1:
+            raise ValueError("d_main, d_reproj must be > 0 and max_nodes, max_footholds >= 1")
+        self.store = store
+        self.d_main = d_main
+        self.d_reproj = d_reproj
+        self.max_nodes = max_nodes
+        self.eviction = eviction
+        self.max_footholds = max_footholds
+        self.nodes: dict[int, MissionNode] = {}
+        self.footholds: deque[StoredFoothold] = deque()
+        self._last_node_id: int | None = None
+        self._load()
+
+    def _load(self) -> None:
+        for stored in self.store.load_nodes():
+            node = self._node_from(stored)
+            pixels, f_sum, s_sum, count = self.store.load_labels(stored.id)
+            node.label_sum[pixels, 0] = f_sum
+            node.label_sum[pixels, 1] = s_sum
+            node.label_count[pixels] = count
+            self.nodes[node.id] = node
+            self._last_node_id = node.id
+        self.footholds.extend(self.store.load_footholds())
+
+    @staticmethod
+    def _node_from(stored: StoredNode) -> MissionNode:
+        return MissionNode(stored.id, stored.stamp_ns, stored.frame_seq, stored.camera, stored.pose, stored.features)
+
+    def close(self) -> None:
+        self.store.close()
+
+    # --- inputs ----------------------------------------------------------------------------
+
+    def add_features(self, msg: DenseFeatures) -> MissionNode | None:
+        """Store ``msg`` as a node if its camera is farther than d_main from the last node's."""
+        position = camera_position(msg.camera)
+        last = self.nodes.get(self._last_node_id) if self._last_node_id is not None else None
+        if last is not None and np.linalg.norm(position - last.position) <= self.d_main:
+            return None
+        chw = msg.features.to_numpy()
+        features = np.ascontiguousarray(chw.reshape(chw.shape[0], -1).T)
+        footprints = [
+            fp
+            for fh in self.footholds
+            if np.linalg.norm(np.asarray(fh.position) - position) <= self.d_reproj
+            and (fp := _footprint(msg.camera, fh.position, fh.radius, fh.friction, fh.stiffness)) is not None
+        ]
+        evicted = self._eviction_victims(position)
+        node_id = self.store.add_node(
+            msg.header.stamp_ns, msg.frame_seq, msg.camera, msg.pose, features, footprints, evicted
+        )
+        for victim in evicted:
+            del self.nodes[victim]
+        node = MissionNode(node_id, msg.header.stamp_ns, msg.frame_seq, msg.camera, msg.pose, features)
+        for fp in footprints:
+            node.add(fp)
+        self.nodes[node_id] = node
+        self._last_node_id = node_id
+        return node
+
+    def _eviction_victims(self, new_position: np.ndarray) -> list[int]:
+        excess = len(self.nodes) + 1 - self.max_nodes
+        if excess <= 0:
+            return []
+        if self.eviction == "oldest":
+            return sorted(self.nodes)[:excess]
+        by_distance = sorted(self.nodes, key=lambda i: (-np.linalg.norm(self.nodes[i].position - new_position), i))
+        return by_distance[:excess]
+
+    def add_foothold(self, label: FootholdLabel) -> int:
+        """Project ``label`` into every node within d_reproj; returns the pixels it labelled."""
+        position = np.asarray(label.position_world, dtype=np.float64)
+        footprints = [
+            (node.id, fp)
+            for node in self.nodes.values()
+            if np.linalg.norm(node.position - position) <= self.d_reproj
+            and (fp := _footprint(node.camera, position, label.radius, label.friction, label.stiffness)) is not None
+        ]
+        excess = len(self.footholds) + 1 - self.max_footholds
+        evicted = [self.footholds[i].id for i in range(max(excess, 0))]
+        foothold_id = self.store.add_foothold(
+            label.header.stamp_ns,
+            label.foot,
+            label.position_world,
+            label.friction,
+            label.stiffness,
+            label.radius,
+            footprints,
+            evicted,
+        )
+        for _ in evicted:
+            self.footholds.popleft()
+        self.footholds.append(
+            StoredFoothold(
+                foothold_id,
+                label.header.stamp_ns,
+                label.foot,
+                tuple(label.position_world),
+                label.friction,
+                label.stiffness,
+                label.radius,
+            )
+        )
+        for node_id, fp in footprints:
+            self.nodes[node_id].add(fp)
+        return sum(int(fp.pixels.size) for _, fp in footprints)
+
+    # --- outputs ---------------------------------------------------------------------------
+
+    def supervised_nodes(self) -> list[MissionNode]:
+        return [n for n in self.nodes.values() if n.supervised]
+
+    def labelled_pixel_count(self) -> int:
+        return sum(int(np.count_nonzero(n.label_count)) for n in self.nodes.values())
+
+    def sample_batch(self, rng: np.random.Generator, max_nodes: int, max_pixels: int) -> BatchArrays:
+        """Supervised pixels of up to ``max_nodes`` randomly chosen supervised nodes (at most
+        ``max_pixels``, drawn uniformly among them) and as many random pixels of the same nodes
+        as context (for the trainer's out-of-distribution monitoring)."""
+        supervised = self.supervised_nodes()
+        chosen_idx = rng.choice(len(supervised), size=min(max_nodes, len(supervised)), replace=False)
+        chosen = [supervised[i] for i in sorted(chosen_idx.tolist())]
+        channels = chosen[0].features.shape[1] if chosen else 0
+        if chosen and any(n.features.shape[1] != channels for n in chosen):
+            raise ValueError("supervised nodes hold features of different dimensions")
+        # Keep each array inside the wire's per-array bound.
+        max_pixels = min(max_pixels, MAX_ARRAY_BYTES // max(4 * channels, 1))
+        owners, pixels = [], []
+        for k, node in enumerate(chosen):
+            p = node.labelled_pixels()
+            owners.append(np.full(p.size, k))
+            pixels.append(p)
+        owner = np.concatenate(owners) if owners else np.empty(0, dtype=np.int64)
+        pixel = np.concatenate(pixels) if pixels else np.empty(0, dtype=np.int64)
+        if owner.size > max_pixels:
+            keep = np.sort(rng.choice(owner.size, size=max_pixels, replace=False))
+            owner, pixel = owner[keep], pixel[keep]
+        features = np.empty((owner.size, channels), dtype=np.float32)
+        labels = np.empty((owner.size, 2), dtype=np.float32)
+        for k, node in enumerate(chosen):
+            sel = owner == k
+            features[sel] = node.features[pixel[sel]]
+            labels[sel] = node.labels_at(pixel[sel])
+        context_owner = rng.integers(0, len(chosen), size=owner.size) if chosen else owner
+        context = np.empty((owner.size, channels), dtype=np.float32)
+        for k, node in enumerate(chosen):
+            sel = context_owner == k
+            context[sel] = node.features[rng.integers(0, node.features.shape[0], size=int(sel.sum()))]
+        return BatchArrays(features, labels, context, len(self.nodes), len(supervised))
+
+
+def _footprint(camera: CameraModel, position, radius: float, friction: float, stiffness: float) -> Footprint | None:
+    pixels = footprint_pixels(camera, position, radius)
+    return Footprint(pixels, float(friction), float(stiffness)) if pixels.size else None

@@ -1,0 +1,77 @@
+"""The self-supervision task (Sec. III-D): fills the Mission Graph from dense features and
+foothold labels, and serves training batches to the trainer over the bus.
+
+Outputs are stamped with the newest input stamp the core has seen (the graph's data time).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from proto import topics as t
+from proto.arrays import NDArray
+from proto.messages import DenseFeatures, FootholdLabel, GraphStats, Message, TrainingBatch, TrainingBatchRequest
+from services.self_supervision.mission_graph import MissionGraph
+from shared.service_core import Envelope, HeaderFactory, ServiceCore
+
+
+class SelfSupervisionCore(ServiceCore):
+    name = "self_supervision"
+
+    def __init__(self, graph: MissionGraph, robot: str):
+        self.graph = graph
+        self.robot = robot
+        self._headers = HeaderFactory(self.name)
+        self._stamp_ns = max((n.stamp_ns for n in graph.nodes.values()), default=0)
+        self._served = 0
+
+    def step(self, envelope: Envelope) -> list[Envelope]:
+        msg = envelope.message
+        self._stamp_ns = max(self._stamp_ns, msg.header.stamp_ns)
+        if isinstance(msg, DenseFeatures):
+            if self.graph.add_features(msg) is None:
+                return []
+        elif isinstance(msg, FootholdLabel):
+            self.graph.add_foothold(msg)
+        else:
+            raise TypeError(f"self_supervision does not read {type(msg).__name__}")
+        return [Envelope(t.GRAPH_STATS, self.robot, self.graph_stats(msg.header.stamp_ns))]
+
+    def graph_stats(self, stamp_ns: int) -> GraphStats:
+        return GraphStats(
+            header=self._headers.make(t.GRAPH_STATS, stamp_ns),
+            node_count=len(self.graph.nodes),
+            supervised_node_count=len(self.graph.supervised_nodes()),
+            foothold_count=len(self.graph.footholds),
+            labelled_pixels=self.graph.labelled_pixel_count(),
+        )
+
+    def answer(self, envelope: Envelope) -> Message | None:
+        request = envelope.message
+        if envelope.topic != t.TRAINING_BATCH or not isinstance(request, TrainingBatchRequest):
+            return None
+        batch = self.graph.sample_batch(np.random.default_rng(request.seed), request.max_nodes, request.max_pixels)
+        self._served += 1
+        return TrainingBatch(
+            header=self._headers.make(t.TRAINING_BATCH, self._stamp_ns),
+            features=NDArray.from_numpy(batch.features),
+            labels=NDArray.from_numpy(batch.labels),
+            context_features=NDArray.from_numpy(batch.context_features),
+            node_count=batch.node_count,
+            supervised_node_count=batch.supervised_node_count,
+        )
+
+    def state(self) -> str:
+        return "running" if self.graph.nodes else "waiting"
+
+    def status_detail(self) -> dict[str, float | int | str]:
+        return {
+            "nodes": len(self.graph.nodes),
+            "supervised_nodes": len(self.graph.supervised_nodes()),
+            "footholds": len(self.graph.footholds),
+            "labelled_pixels": self.graph.labelled_pixel_count(),
+            "batches_served": self._served,
+        }
+
+    def close(self) -> None:
+        self.graph.close()

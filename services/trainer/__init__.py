@@ -1,0 +1,1 @@
+"""Trainer service: online learning of the visual network from Mission Graph batches."""

@@ -1,0 +1,43 @@
+"""Settings and wiring of the trainer service."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from pydantic import Field
+
+from services.trainer.trainer_core import TrainerConfig, TrainerCore
+from shared.service_core import ServiceCore
+from shared.settings import ServiceSettings, service_config
+
+
+class Settings(ServiceSettings):
+    model_config = service_config("trainer")
+
+    learning_rate: float = Field(default=1e-3, gt=0)
+    weight_decay: float = Field(default=1e-3, ge=0)
+    batch_nodes: int = Field(default=100, gt=0, le=1000, description="supervised nodes sampled per step (paper: 100)")
+    batch_pixels: int = Field(default=2048, gt=0, le=1_000_000, description="supervised pixels per step, at most")
+    publish_every: int = Field(default=5, ge=1, description="publish weights every N steps")
+    checkpoint_every: int = Field(default=10, ge=1, description="checkpoint every N steps (and on close)")
+    error_momentum: float = Field(default=0.1, gt=0, le=1, description="running supervised-error statistics")
+    seed: int = Field(default=0, ge=0)
+    torch_threads: int = Field(default=1, ge=1, description="intra-op threads; the stack shares few cores")
+    checkpoint_path: Path = Path("var/trainer/checkpoint.pt")
+
+
+def build_core(settings: Settings) -> ServiceCore:
+    torch.set_num_threads(settings.torch_threads)
+    config = TrainerConfig(
+        checkpoint_path=settings.checkpoint_path,
+        learning_rate=settings.learning_rate,
+        weight_decay=settings.weight_decay,
+        batch_nodes=settings.batch_nodes,
+        batch_pixels=settings.batch_pixels,
+        publish_every=settings.publish_every,
+        checkpoint_every=settings.checkpoint_every,
+        error_momentum=settings.error_momentum,
+        seed=settings.seed,
+    )
+    return TrainerCore(config, robot=settings.robot)

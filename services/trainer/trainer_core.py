@@ -1,0 +1,255 @@
+"""The learning task (Sec. III-D): each tick asks the Mission Graph for a batch of supervised
+pixels from randomly selected supervised nodes, and each batch is one Adam step on the visual
+network (0.9 * reconstruction + 0.1 * prediction; both on supervised pixels, as the paper trains
+the reconstruction of features *with* physical labels so that other pixels reconstruct badly).
+
+The batch's context pixels (random pixels of the same nodes) are not trained on: they measure
+how much worse unlabelled pixels reconstruct, reported in the status.
+
+Outputs carry the batch's stamp (the graph's data time). ``TrainingStats.rate_hz`` is learning
+steps per second of that data time over the last steps, 0 while it has not advanced (e.g. a
+replayed, frozen graph); the runner's status reports the wall-clock rate.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from proto import topics as t
+from proto.messages import TrainingBatch, TrainingBatchRequest, TrainingStats
+from services.inference.visual_network import VisualNetwork, visual_loss, weights_message
+from services.trainer.checkpoint import load_checkpoint, save_checkpoint
+from shared.service_core import Envelope, HeaderFactory, ServiceCore
+
+log = logging.getLogger(__name__)
+
+RATE_WINDOW_STEPS = 20
+
+
+@dataclass(frozen=True)
+class TrainerConfig:
+    checkpoint_path: Path
+    learning_rate: float = 1e-3
+    weight_decay: float = 1e-3
+    batch_nodes: int = 100
+    batch_pixels: int = 2048
+    publish_every: int = 5
+    checkpoint_every: int = 10
+    error_momentum: float = 0.1
+    seed: int = 0
+
+
+class RunningError:
+    """Exponential running mean and std of supervised pixels' reconstruction errors (the WVN
+    baseline's statistics); exponential because the network, and so its errors, keep changing."""
+
+    def __init__(self, momentum: float, mean: float = 0.0, second_moment: float = 0.0, seen: bool = False):
+        self.momentum, self.mean, self.second_moment, self.seen = momentum, mean, second_moment, seen
+
+    def update(self, errors: torch.Tensor) -> None:
+        m, m2 = float(errors.mean()), float((errors**2).mean())
+        a = self.momentum if self.seen else 1.0
+        self.mean += a * (m - self.mean)
+        self.second_moment += a * (m2 - self.second_moment)
+        self.seen = True
+
+    @property
+    def std(self) -> float:
+        return math.sqrt(max(self.second_moment - self.mean**2, 0.0))
+
+
+class TrainerCore(ServiceCore):
+    name = "trainer"
+
+    def __init__(self, config: TrainerConfig, robot: str):
+        self.config = config
+        self.robot = robot
+        self._headers = HeaderFactory(self.name)
+        self.net: VisualNetwork | None = None
+        self.optimizer: torch.optim.Optimizer | None = None
+        self.step_count = 0
+        self.version = 0
+        self.requests = 0
+        self.errors = RunningError(config.error_momentum)
+        self._stamp_ns = 0
+        self._stamps: deque[int] = deque(maxlen=RATE_WINDOW_STEPS)
+        self._waiting_for = "a first training batch"  # empty while training
+        self._unanswered = False
+        self._last_losses: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+        self._context_error = math.nan
+        self._resume()
+
+    # --- checkpoint ------------------------------------------------------------------------
+
+    def _resume(self) -> None:
+        state = load_checkpoint(self.config.checkpoint_path)
+        if state is None:
+            return
+        self._build(VisualNetwork.from_architecture(state["architecture"]))
+        self.net.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step_count, self.version, self.requests = state["step"], state["version"], state["requests"]
+        self.errors = RunningError(self.config.error_momentum, state["error_mean"], state["error_second_moment"], True)
+        log.info(
+            "resumed from %s at step %d, weights version %d", self.config.checkpoint_path, self.step_count, self.version
+        )
+
+    def checkpoint(self) -> None:
+        if self.net is None:
+            return
+        save_checkpoint(
+            self.config.checkpoint_path,
+            {
+                "architecture": self.net.architecture(),
+                "model": self.net.state_dict(),
+                "optimizer": self.optimizer.state_dict(),
+                "step": self.step_count,
+                "version": self.version,
+                "requests": self.requests,
+                "error_mean": self.errors.mean,
+                "error_second_moment": self.errors.second_moment,
+            },
+        )
+
+    def _build(self, net: VisualNetwork) -> None:
+        self.net = net
+        self.optimizer = torch.optim.Adam(
+            net.parameters(), lr=self.config.learning_rate, weight_decay=self.config.weight_decay
+        )
+
+    def _ensure_network(self, feature_dim: int) -> VisualNetwork:
+        if self.net is not None and self.net.feature_dim == feature_dim:
+            return self.net
+        if self.net is not None:
+            # The backbone changed: old weights cannot read these features. Versions keep
+            # counting up so inference still takes the new weights as newer.
+            log.warning(
+                "features are %d-dimensional, the network takes %d: starting a new network",
+                feature_dim,
+                self.net.feature_dim,
+            )
+        with torch.random.fork_rng():
+            torch.manual_seed(self.config.seed)
+            self._build(VisualNetwork(feature_dim))
+        self.errors = RunningError(self.config.error_momentum)
+        return self.net
+
+    # --- the loop --------------------------------------------------------------------------
+
+    def tick(self) -> list[Envelope]:
+        # A query the previous tick sent and no batch answered means the graph is not serving.
+        if self._unanswered:
+            self._waiting_for = "a reply from self_supervision"
+        self._unanswered = True
+        request = TrainingBatchRequest(
+            header=self._headers.make(t.TRAINING_BATCH, self._stamp_ns),
+            max_pixels=self.config.batch_pixels,
+            max_nodes=self.config.batch_nodes,
+            seed=self.config.seed + self.requests,
+        )
+        self.requests += 1
+        return [Envelope(t.TRAINING_BATCH, self.robot, request)]
+
+    def step(self, envelope: Envelope) -> list[Envelope]:
+        batch = envelope.message
+        if not isinstance(batch, TrainingBatch):
+            raise TypeError(f"trainer does not read {type(batch).__name__}")
+        self._unanswered = False
+        self._stamp_ns = max(self._stamp_ns, batch.header.stamp_ns)
+        if batch.features.shape[0] == 0:
+            self._waiting_for = "supervised pixels in the Mission Graph"
+            return []
+        self._waiting_for = ""
+        features = torch.from_numpy(batch.features.to_numpy().copy())
+        labels = torch.from_numpy(batch.labels.to_numpy().copy())
+        context = torch.from_numpy(batch.context_features.to_numpy().copy())
+        net = self._ensure_network(features.shape[1])
+
+        net.train()
+        total, recon, pred = visual_loss(net(features), features, labels)
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        self.optimizer.step()
+        self.step_count += 1
+        self._last_losses = (total.item(), recon.item(), pred.item())
+        self._measure_errors(features, context)
+
+        stamp = batch.header.stamp_ns
+        self._stamps.append(stamp)
+        out = [
+            Envelope(
+                t.TRAINING_STATS,
+                self.robot,
+                TrainingStats(
+                    header=self._headers.make(t.TRAINING_STATS, stamp),
+                    step=self.step_count,
+                    loss_total=self._last_losses[0],
+                    loss_reconstruction=self._last_losses[1],
+                    loss_prediction=self._last_losses[2],
+                    rate_hz=self.rate_hz(),
+                    model_version=self.version,
+                    batch_pixels=int(features.shape[0]),
+                ),
+            )
+        ]
+        if self.step_count % self.config.publish_every == 0:
+            self.version += 1
+            out.append(
+                Envelope(
+                    t.WEIGHTS,
+                    self.robot,
+                    weights_message(
+                        net,
+                        version=self.version,
+                        step=self.step_count,
+                        supervised_error_mean=self.errors.mean,
+                        supervised_error_std=self.errors.std,
+                        header=self._headers.make(t.WEIGHTS, stamp),
+                    ),
+                )
+            )
+        if self.step_count % self.config.checkpoint_every == 0:
+            self.checkpoint()
+        return out
+
+    @torch.no_grad()
+    def _measure_errors(self, features: torch.Tensor, context: torch.Tensor) -> None:
+        """Per-pixel reconstruction error (mean squared over channels, as inference computes it)
+        of the updated network: supervised pixels feed the running statistics, context pixels
+        the monitoring figure."""
+        self.net.eval()
+        self.errors.update(((self.net(features)[0] - features) ** 2).mean(dim=1))
+        if context.shape[0]:
+            self._context_error = float(((self.net(context)[0] - context) ** 2).mean())
+
+    def rate_hz(self) -> float:
+        if len(self._stamps) < 2 or self._stamps[-1] <= self._stamps[0]:
+            return 0.0
+        return (len(self._stamps) - 1) / ((self._stamps[-1] - self._stamps[0]) * 1e-9)
+
+    # --- status ----------------------------------------------------------------------------
+
+    def state(self) -> str:
+        return "waiting" if self._waiting_for else "running"
+
+    def status_detail(self) -> dict[str, float | int | str]:
+        detail: dict[str, float | int | str] = {
+            "step": self.step_count,
+            "model_version": self.version,
+            "supervised_error_mean": self.errors.mean,
+            "supervised_error_std": self.errors.std,
+        }
+        if self._waiting_for:
+            detail["waiting_for"] = self._waiting_for
+        if self.step_count:
+            detail.update(loss_total=self._last_losses[0], context_error=self._context_error)
+        return detail
+
+    def close(self) -> None:
+        self.checkpoint()

@@ -1,0 +1,49 @@
+"""The self-supervision core: graph stats on change, batches served, stamps, status."""
+
+import numpy as np
+
+from proto import topics as t
+from proto.messages import DenseFeatures, GraphStats, Header, TrainingBatch, TrainingBatchRequest
+from services.self_supervision.service import Settings, build_core
+from services.self_supervision.synthetic_mission import SyntheticMission
+from shared.service_core import Envelope
+
+
+def request(seed: int = 0, max_pixels: int = 500) -> Envelope:
+    msg = TrainingBatchRequest(
+        header=Header(stamp_ns=0, seq=0, source="trainer"), max_pixels=max_pixels, max_nodes=100, seed=seed
+    )
+    return Envelope(t.TRAINING_BATCH, "r1", msg)
+
+
+def test_core_fills_the_graph_and_serves_batches(tmp_path):
+    core = build_core(Settings(robot="r1", store_path=tmp_path / "g.sqlite", d_main=0.45))
+    assert core.state() == "waiting"
+    empty = core.answer(request())
+    assert isinstance(empty, TrainingBatch) and empty.features.shape[0] == 0
+
+    stats: list[GraphStats] = []
+    last_stamp = 0
+    for msg in SyntheticMission(feature_dim=8, size=24).messages(10.0):
+        topic = t.DENSE_FEATURES if isinstance(msg, DenseFeatures) else t.FOOTHOLD
+        for out in core.step(Envelope(topic, "r1", msg)):
+            assert out.topic == t.GRAPH_STATS and out.robot == "r1"
+            assert out.message.header.stamp_ns == msg.header.stamp_ns
+            stats.append(out.message)
+        last_stamp = msg.header.stamp_ns
+    assert core.state() == "running"
+    final = stats[-1]
+    # frames every 0.1 m (0.5 m/s at 5 Hz) for 10 s: a node every 5th of the 50 frames
+    assert final.node_count == 10 and final.supervised_node_count > 0 and final.labelled_pixels > 0
+    assert final.foothold_count == 80  # 10 s x 2 steps/s x 4 feet
+    assert [s.header.seq for s in stats] == list(range(len(stats)))
+
+    batch = core.answer(request(seed=3))
+    assert batch.header.stamp_ns == last_stamp  # the graph's data time
+    n = batch.features.shape[0]
+    assert 0 < n <= 500 and batch.labels.shape == (n, 2) and batch.context_features.shape == (n, 8)
+    assert np.isfinite(batch.labels.to_numpy()).all()
+    again = core.answer(request(seed=3))
+    assert again.features == batch.features  # a seed gives one batch
+    assert core.status_detail()["batches_served"] == 3
+    core.close()

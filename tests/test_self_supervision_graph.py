@@ -1,0 +1,184 @@
+"""Mission Graph: d_main, d_reproj, late nodes, overlap rule, eviction, restart, batches."""
+
+import numpy as np
+import pytest
+
+from proto.arrays import NDArray
+from proto.messages import DenseFeatures, FootholdLabel, Header, Pose
+from services.self_supervision.foothold_projector import footprint_pixels
+from services.self_supervision.graph_store import GraphStore
+from services.self_supervision.mission_graph import MissionGraph
+from services.self_supervision.synthetic_mission import CAMERA_HEIGHT_M, SyntheticMission, forward_camera
+
+C = 8
+SIZE = 32
+
+
+def features_at(x: float, stamp_ns: int = 0, y: float = 0.0, value: float | None = None) -> DenseFeatures:
+    cam = forward_camera(x, y, size=SIZE)
+    rng = np.random.default_rng(stamp_ns)
+    f = (
+        rng.normal(size=(C, SIZE, SIZE)).astype(np.float32)
+        if value is None
+        else np.full((C, SIZE, SIZE), value, np.float32)
+    )
+    return DenseFeatures(
+        header=Header(stamp_ns=stamp_ns, seq=0, source="inference"),
+        frame_seq=stamp_ns,
+        features=NDArray.from_numpy(f),
+        camera=cam,
+        pose=Pose(position=[x, y, 0.5], orientation_xyzw=[0, 0, 0, 1]),
+    )
+
+
+def foothold_at(x, y=0.0, friction=0.5, stiffness=5.0, stamp_ns=0, radius=0.1):
+    return FootholdLabel(
+        header=Header(stamp_ns=stamp_ns, seq=0, source="decoder"),
+        foot=0,
+        position_world=[x, y, 0.0],
+        friction=friction,
+        stiffness=stiffness,
+        radius=radius,
+    )
+
+
+@pytest.fixture
+def make_graph(tmp_path):
+    graphs = []
+
+    def make(**kw):
+        g = MissionGraph(GraphStore(tmp_path / "graph.sqlite"), **kw)
+        graphs.append(g)
+        return g
+
+    yield make
+    for g in graphs:
+        g.close()
+
+
+def test_d_main_adds_a_node_only_farther_than_d_main(make_graph):
+    g = make_graph(d_main=1.0)
+    added = [g.add_features(features_at(x, i)) is not None for i, x in enumerate([0.0, 0.5, 1.0, 1.2, 1.5, 2.3])]
+    # 1.0 is exactly d_main from the first node: not farther, so not added
+    assert added == [True, False, False, True, False, True]
+    indoor = make_graph(d_main=0.2)
+    assert indoor.d_main == 0.2
+
+
+def test_d_reproj_limits_which_nodes_a_foothold_labels(make_graph):
+    def labelled_nodes(d_reproj):
+        g = make_graph(d_main=0.1, d_reproj=d_reproj)
+        near, far = g.add_features(features_at(0.0, 1)), g.add_features(features_at(-0.5, 2))
+        # 1.9 m from the near camera, 2.38 m from the far one; both cameras see it
+        dx = np.sqrt(1.9**2 - CAMERA_HEIGHT_M**2)
+        g.add_foothold(foothold_at(dx))
+        result = {n.id for n in (near, far) if n.supervised}, (near.id, far.id)
+        g.close()
+        (g.store.path).unlink()
+        return result
+
+    wide, (near, far) = labelled_nodes(10.0)
+    assert wide == {near, far}  # both see it
+    narrow, (near, far) = labelled_nodes(2.0)
+    assert narrow == {near}
+
+
+def test_node_added_after_a_foothold_receives_its_label(make_graph):
+    g = make_graph(d_main=1.0, d_reproj=5.0)
+    g.add_foothold(foothold_at(2.0, friction=0.3, stiffness=4.0))
+    g.add_foothold(foothold_at(20.0))  # far beyond d_reproj of the node
+    node = g.add_features(features_at(0.0))
+    expected = footprint_pixels(node.camera, (2.0, 0.0, 0.0), 0.1)
+    assert expected.size > 0
+    assert np.array_equal(node.labelled_pixels(), np.sort(expected))
+    mask = node.supervision_mask()
+    rows, cols = np.divmod(expected, SIZE)
+    assert np.allclose(mask[0, rows, cols], 0.3) and np.allclose(mask[1, rows, cols], 4.0)
+    assert np.isnan(mask).sum() == 2 * (SIZE * SIZE - expected.size)
+
+
+def test_overlapping_footprints_average(make_graph):
+    g = make_graph()
+    node = g.add_features(features_at(0.0))
+    g.add_foothold(foothold_at(1.5, friction=0.2, stiffness=2.0))
+    g.add_foothold(foothold_at(1.5, friction=0.6, stiffness=6.0))
+    g.add_foothold(foothold_at(1.5, friction=0.7, stiffness=7.0))
+    mask = node.supervision_mask()
+    labelled = ~np.isnan(mask[0])
+    assert labelled.any()
+    assert np.allclose(mask[0][labelled], 0.5) and np.allclose(mask[1][labelled], 5.0)
+
+
+@pytest.mark.parametrize("eviction", ["oldest", "farthest"])
+def test_node_count_is_bounded_by_the_eviction_policy(make_graph, eviction):
+    g = make_graph(d_main=0.5, max_nodes=3, eviction=eviction)
+    ids = [g.add_features(features_at(x, i)).id for i, x in enumerate([0.0, 10.0, 1.0])]
+    g.add_features(features_at(2.0, 3))
+    assert len(g.nodes) == 3
+    # oldest evicts the node at x=0; farthest from the new camera at x=2 evicts the one at x=10
+    gone = ids[0] if eviction == "oldest" else ids[1]
+    assert gone not in g.nodes
+
+
+def test_foothold_count_is_bounded(make_graph):
+    g = make_graph(max_footholds=3)
+    for i in range(5):
+        g.add_foothold(foothold_at(float(i), stamp_ns=i))
+    assert [f.stamp_ns for f in g.footholds] == [2, 3, 4]
+
+
+def test_graph_survives_a_restart(tmp_path):
+    path = tmp_path / "graph.sqlite"
+    mission = SyntheticMission(feature_dim=C, size=SIZE)
+    g = MissionGraph(GraphStore(path), max_nodes=5)
+    for msg in mission.messages(20.0):
+        (g.add_features if isinstance(msg, DenseFeatures) else g.add_foothold)(msg)
+    assert len(g.nodes) == 5 and g.labelled_pixel_count() > 0
+    before = {i: (n.features.copy(), n.supervision_mask(), n.camera, n.stamp_ns) for i, n in g.nodes.items()}
+    footholds = list(g.footholds)
+    g.close()
+    h = MissionGraph(GraphStore(path), max_nodes=5)
+    try:
+        assert set(h.nodes) == set(before)
+        for i, (features, mask, camera, stamp) in before.items():
+            n = h.nodes[i]
+            assert np.array_equal(n.features, features)
+            assert np.array_equal(n.supervision_mask(), mask, equal_nan=True)
+            assert n.camera == camera and n.stamp_ns == stamp
+        assert list(h.footholds) == footholds
+        # the d_main reference survives too: a frame at the last node's camera adds nothing
+        last = max(h.nodes.values(), key=lambda n: n.id)
+        again = features_at(float(last.position[0]), 10**12)
+        assert h.add_features(again) is None
+    finally:
+        h.close()
+
+
+def test_batch_holds_supervised_pixels_with_their_features_and_labels(make_graph):
+    g = make_graph(d_main=0.5)
+    a = g.add_features(features_at(0.0, 1, value=1.0))
+    b = g.add_features(features_at(3.0, 2, value=2.0))
+    g.add_features(features_at(30.0, 3, value=3.0))  # never supervised
+    g.add_foothold(foothold_at(1.5, friction=0.25, stiffness=3.0, radius=0.3))  # seen by a only
+    g.add_foothold(foothold_at(4.5, friction=0.75, stiffness=9.0, radius=0.3))  # seen by a and b
+    assert {n.id for n in g.supervised_nodes()} == {a.id, b.id}
+    batch = g.sample_batch(np.random.default_rng(0), max_nodes=100, max_pixels=10_000)
+    assert batch.node_count == 3 and batch.supervised_node_count == 2
+    assert batch.features.shape == (a.labelled_pixels().size + b.labelled_pixels().size, C)
+    # features identify the node (1.0 or 2.0), labels are the footholds'
+    assert set(np.unique(batch.features)) == {1.0, 2.0}
+    assert {tuple(r) for r in batch.labels.tolist()} == {(0.25, 3.0), (0.75, 9.0)}
+    assert batch.context_features.shape == batch.features.shape
+    assert 3.0 not in batch.context_features  # context comes from the chosen nodes only
+
+    capped = g.sample_batch(np.random.default_rng(0), max_nodes=1, max_pixels=3)
+    assert capped.features.shape == (3, C) and len(np.unique(capped.features)) == 1
+    again = g.sample_batch(np.random.default_rng(0), max_nodes=1, max_pixels=3)
+    assert np.array_equal(capped.features, again.features) and np.array_equal(capped.labels, again.labels)
+
+
+def test_batch_from_an_unsupervised_graph_is_empty(make_graph):
+    g = make_graph()
+    g.add_features(features_at(0.0))
+    batch = g.sample_batch(np.random.default_rng(0), max_nodes=10, max_pixels=100)
+    assert batch.features.shape == (0, 0) and batch.supervised_node_count == 0 and batch.node_count == 1

@@ -1,0 +1,75 @@
+"""Foothold footprint projection: known cameras, known pixels, and the skip rules."""
+
+import numpy as np
+import pytest
+
+from proto.messages import CameraModel
+from services.self_supervision.foothold_projector import RIM_POINTS, footprint_pixels, project_points
+from services.self_supervision.synthetic_mission import forward_camera, ground_hits
+
+
+def fronto_parallel_camera(size: int = 100, f: float = 100.0) -> CameraModel:
+    """Camera frame = world frame: the ground plane z = const faces the camera, so a footprint
+    projects to a circle of radius f * r / z around (f x / z + c, f y / z + c)."""
+    return CameraModel(
+        width=size, height=size, fx=f, fy=f, cx=size / 2, cy=size / 2, T_world_camera=np.eye(4).ravel().tolist()
+    )
+
+
+def test_known_world_point_lands_at_the_expected_pixels():
+    cam = fronto_parallel_camera()
+    pixels = footprint_pixels(cam, (0.2, -0.1, 2.0), 0.1)
+    # centre u = 100 * 0.2 / 2 + 50 = 60, v = 100 * -0.1 / 2 + 50 = 45, radius 5 px
+    rows, cols = np.divmod(pixels, cam.width)
+    d = np.hypot(cols - 60, rows - 45)
+    assert d.max() <= 5.0
+    inscribed = 5.0 * np.cos(np.pi / RIM_POINTS)  # the rim polygon is inscribed in the circle
+    jj, ii = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
+    expected_inside = np.flatnonzero(np.hypot(jj - 60, ii - 45).ravel() <= inscribed)
+    assert set(expected_inside) <= set(pixels.tolist())
+    assert 60 * 1 + 45 * cam.width in pixels
+
+
+def test_rotated_camera_footprint_matches_ray_casting():
+    """Independent check with a pitched camera: a pixel is labelled iff its centre's ray meets the
+    ground inside the footprint disk (up to the inscribed polygon's margin)."""
+    cam = forward_camera(0.0, size=96)
+    centre, radius = np.array([1.2, 0.1, 0.0]), 0.1
+    pixels = set(footprint_pixels(cam, centre, radius).tolist())
+    hits, ok = ground_hits(cam)
+    dist = np.linalg.norm(hits[:, :2] - centre[:2], axis=1)
+    surely_in = set(np.flatnonzero(ok & (dist < radius * np.cos(np.pi / RIM_POINTS) - 1e-9)).tolist())
+    surely_out = set(np.flatnonzero(~ok | (dist > radius)).tolist())
+    assert len(surely_in) >= 20
+    assert surely_in <= pixels
+    assert not (pixels & surely_out)
+
+
+def test_projection_matches_pinhole_formula():
+    cam = forward_camera(0.0, size=64)
+    uv, z = project_points(cam, np.array([[2.0, 0.0, 0.0]]))
+    # On the optical axis' vertical plane: u is the principal point's column.
+    assert uv[0, 0] == pytest.approx(cam.cx)
+    assert z[0] > 0
+
+
+def test_behind_camera_is_skipped():
+    cam = fronto_parallel_camera()
+    assert footprint_pixels(cam, (0.0, 0.0, -2.0), 0.1).size == 0
+    # straddling the camera plane counts as behind
+    assert footprint_pixels(cam, (0.0, 0.0, 0.0), 0.1).size == 0
+
+
+def test_outside_image_is_skipped_and_partial_is_clipped():
+    cam = fronto_parallel_camera()
+    assert footprint_pixels(cam, (10.0, 0.0, 2.0), 0.1).size == 0  # u = 550
+    assert footprint_pixels(cam, (0.0, -1.5, 2.0), 0.1).size == 0  # v = -25
+    partial = footprint_pixels(cam, (-1.0, 0.0, 2.0), 0.1)  # centre at u = 0: right half visible
+    rows, cols = np.divmod(partial, cam.width)
+    assert partial.size > 0 and cols.min() == 0 and cols.max() <= 5
+
+
+def test_subpixel_footprint_labels_its_centre_pixel():
+    cam = fronto_parallel_camera()
+    pixels = footprint_pixels(cam, (0.2, -0.1, 2.0), 0.001)  # 0.05 px radius, between pixel centres
+    assert pixels.tolist() == [45 * cam.width + 60]

@@ -1,0 +1,136 @@
+"""The trainer core: waits without data, learns on a synthetic graph, publishes versioned weights,
+checkpoints and resumes."""
+
+import numpy as np
+import pytest
+import torch
+
+from proto import topics as t
+from proto.arrays import NDArray
+from proto.messages import DenseFeatures, Header, ModelWeights, TrainingBatch, TrainingStats
+from services.inference.visual_network import load_weights, visual_loss
+from services.self_supervision.service import Settings as GraphSettings
+from services.self_supervision.service import build_core as build_graph_core
+from services.self_supervision.synthetic_mission import FRICTION, SyntheticMission
+from services.trainer.service import Settings, build_core
+from shared.service_core import Envelope
+
+C = 16
+
+
+@pytest.fixture(scope="module")
+def graph_core(tmp_path_factory):
+    core = build_graph_core(GraphSettings(robot="r1", store_path=tmp_path_factory.mktemp("g") / "g.sqlite"))
+    for msg in SyntheticMission(feature_dim=C, size=32).messages(30.0):
+        topic = t.DENSE_FEATURES if isinstance(msg, DenseFeatures) else t.FOOTHOLD
+        core.step(Envelope(topic, "r1", msg))
+    yield core
+    core.close()
+
+
+def trainer(tmp_path, **kw):
+    return build_core(Settings(robot="r1", checkpoint_path=tmp_path / "ckpt.pt", **kw))
+
+
+def serve(graph_core, query: Envelope) -> Envelope:
+    assert query.is_query and query.topic == t.TRAINING_BATCH
+    return Envelope(t.TRAINING_BATCH, "r1", graph_core.answer(query))
+
+
+def train(core, graph_core, steps: int) -> list:
+    out = []
+    for _ in range(steps):
+        (query,) = core.tick()
+        out += core.step(serve(graph_core, query))
+    return out
+
+
+def empty_batch(stamp_ns: int = 0) -> Envelope:
+    z = NDArray.from_numpy(np.zeros((0, 0), np.float32))
+    msg = TrainingBatch(
+        header=Header(stamp_ns=stamp_ns, seq=0, source="self_supervision"),
+        features=z,
+        labels=NDArray.from_numpy(np.zeros((0, 2), np.float32)),
+        context_features=z,
+        node_count=1,
+        supervised_node_count=0,
+    )
+    return Envelope(t.TRAINING_BATCH, "r1", msg)
+
+
+def test_waits_and_says_so_without_supervised_data(tmp_path):
+    core = trainer(tmp_path)
+    assert core.state() == "waiting"
+    (query,) = core.tick()
+    assert query.message.max_nodes == 100
+    assert core.step(empty_batch()) == []
+    assert core.state() == "waiting" and "supervised" in core.status_detail()["waiting_for"]
+    core.tick()
+    core.tick()  # the previous query got no reply
+    assert core.state() == "waiting" and "reply" in core.status_detail()["waiting_for"]
+
+
+def test_queries_vary_their_seed(tmp_path):
+    core = trainer(tmp_path)
+    seeds = [core.tick()[0].message.seed for _ in range(3)]
+    assert len(set(seeds)) == 3
+
+
+def test_a_step_lowers_the_loss_on_a_synthetic_graph(tmp_path, graph_core):
+    core = trainer(tmp_path)
+    (query,) = core.tick()
+    batch = serve(graph_core, query)
+    x = torch.from_numpy(batch.message.features.to_numpy().copy())
+    y = torch.from_numpy(batch.message.labels.to_numpy().copy())
+    out = core.step(batch)
+    assert core.state() == "running"
+    stats = out[0].message
+    assert isinstance(stats, TrainingStats) and stats.step == 1 and stats.batch_pixels == x.shape[0]
+    with torch.no_grad():
+        after = float(visual_loss(core.net(x), x, y)[0])
+    assert after < stats.loss_total  # the loss of the same batch, before the step
+
+
+def test_training_learns_the_materials_and_publishes_versioned_weights(tmp_path, graph_core):
+    core = trainer(tmp_path, publish_every=10)
+    out = train(core, graph_core, 150)
+    stats = [e.message for e in out if e.topic == t.TRAINING_STATS]
+    weights = [e.message for e in out if e.topic == t.WEIGHTS]
+    assert [s.step for s in stats] == list(range(1, 151))
+    assert stats[-1].loss_total < 0.2 * stats[0].loss_total
+    assert [w.version for w in weights] == list(range(1, 16)) and weights[-1].step == 150
+    assert all(e.message.header.stamp_ns == stats[-1].header.stamp_ns for e in out[-2:])
+    last: ModelWeights = weights[-1]
+    assert last.supervised_error_mean > 0 and last.supervised_error_std > 0
+    net = load_weights(last, feature_dim=C)
+    mission = SyntheticMission(feature_dim=C)
+    _, friction, _ = net.predict_physical(torch.from_numpy(mission.embeddings[:2]))
+    assert friction.numpy() == pytest.approx(FRICTION, abs=0.1)
+    # unlabelled (sky) features reconstruct worse than supervised ones
+    assert core.status_detail()["context_error"] > core.status_detail()["supervised_error_mean"]
+
+
+def test_resumes_from_the_last_checkpoint(tmp_path, graph_core):
+    core = trainer(tmp_path, checkpoint_every=4, publish_every=4)
+    train(core, graph_core, 8)
+    state = {k: v.clone() for k, v in core.net.state_dict().items()}
+    seed_next = core.requests
+    train(core, graph_core, 2)  # after the checkpoint: lost by a crash
+    resumed = trainer(tmp_path, checkpoint_every=4, publish_every=4)
+    assert resumed.step_count == 8 and resumed.version == 2 and resumed.requests == seed_next
+    assert all(torch.equal(resumed.net.state_dict()[k], v) for k, v in state.items())
+    out = train(resumed, graph_core, 4)
+    assert [e.message.version for e in out if e.topic == t.WEIGHTS] == [3]
+    resumed.close()  # close checkpoints what it has
+    assert trainer(tmp_path).step_count == 12
+
+
+def test_rate_is_steps_per_second_of_data_time(tmp_path, graph_core):
+    core = trainer(tmp_path)
+    (query,) = core.tick()
+    batch = serve(graph_core, query).message
+    rates = []
+    for k in range(5):
+        msg = batch.model_copy(update={"header": Header(stamp_ns=k * 250_000_000, seq=k, source="self_supervision")})
+        rates.append(core.step(Envelope(t.TRAINING_BATCH, "r1", msg))[0].message.rate_hz)
+    assert rates[0] == 0.0 and rates[-1] == pytest.approx(4.0)
