@@ -102,10 +102,8 @@ def visual_loss(
     loss_recon = torch.mean((recon - features) ** 2)
     target = normalise_labels(labels_nan)
     mask = torch.isfinite(target)
-    if bool(mask.any()):
-        loss_pred = torch.mean((pred[mask] - target[mask]) ** 2)
-    else:
-        loss_pred = pred.sum() * 0.0  # keeps the graph connected for a batch without labels
+    # Without labels the term is a zero that keeps the graph connected.
+    loss_pred = torch.mean((pred[mask] - target[mask]) ** 2) if bool(mask.any()) else pred.sum() * 0.0
     total = RECONSTRUCTION_WEIGHT * loss_recon + PREDICTION_WEIGHT * loss_pred
     return total, loss_recon, loss_pred
 
@@ -142,8 +140,9 @@ def load_weights(msg: ModelWeights, *, feature_dim: int | None = None) -> Visual
     """
     digest = hashlib.sha256(msg.state).hexdigest()
     if digest != msg.sha256:
-        raise WeightsRejected(f"sha256 mismatch (payload {len(msg.state)} bytes, digest {digest[:12]}..., "
-                              f"declared {msg.sha256[:12]}...)")
+        raise WeightsRejected(
+            f"sha256 mismatch (payload {len(msg.state)} bytes, digest {digest[:12]}..., declared {msg.sha256[:12]}...)"
+        )
     arch = msg.architecture
     try:
         net = VisualNetwork.from_architecture(arch)

@@ -1,0 +1,118 @@
+"""Which pixels to trust: anomaly detection on the visual network's reconstruction error (Sec. III-C).
+
+- ``GmmThreshold``: per image, a 2-component Gaussian mixture (scikit-learn, full covariance) is
+  fitted to the pixels' errors; pixels of the low-error component are confident. The threshold is
+  where the two weighted component densities cross between the component means, so no parameter
+  is tuned. The mixture is fitted to log errors, a monotone change of variable that keeps the
+  rule parameter-free: out-of-distribution errors span decades (unvisited ground vs. sky), and in
+  raw units the widest of them would pull one component on their own.
+- ``gaussian_threshold``: the WVN baseline (Frey et al. 2023), mean + k * std of the errors on
+  supervised pixels, statistics the trainer keeps and ships in ModelWeights.
+
+Unimodal errors (as before training, or an image that is all one kind of terrain): when the
+fitted mixture density has a single mode there are not two populations to separate, and the
+GMM threshold falls back to the baseline threshold if the model has supervised statistics,
+otherwise no pixel is confident.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.mixture import GaussianMixture
+
+_DENSITY_GRID = 257  # points between the two means when counting the mixture's modes
+_LOG_FLOOR = 1e-12
+
+
+def reconstruction_error(features: np.ndarray, reconstruction: np.ndarray) -> np.ndarray:
+    """Mean squared error over the channel axis: (N, C), (N, C) -> (N,)."""
+    return np.mean((reconstruction - features) ** 2, axis=1)
+
+
+def gaussian_threshold(mean: float, std: float, k: float) -> float | None:
+    """WVN's threshold mean + k * std, or None when there are no statistics yet (std == 0)."""
+    return mean + k * std if std > 0 else None
+
+
+@dataclass(frozen=True)
+class Threshold:
+    value: float  # error at and below which a pixel is confident; 0 with an empty mask
+    mask: np.ndarray  # bool, the shape of the errors
+    bimodal: bool  # whether the GMM found two populations (False: the fallback decided)
+
+
+def apply_threshold(errors: np.ndarray, threshold: float | None) -> Threshold:
+    if threshold is None:
+        return Threshold(0.0, np.zeros(errors.shape, dtype=bool), False)
+    return Threshold(float(threshold), errors <= threshold, False)
+
+
+class GmmThreshold:
+    """Per-image GMM threshold; fits on at most ``samples`` pixels drawn with a fixed seed."""
+
+    def __init__(self, samples: int = 1024, seed: int = 0):
+        if samples < 16:
+            raise ValueError("the GMM needs at least 16 samples")
+        self.samples, self.seed = samples, seed
+
+    def fit_log(self, errors: np.ndarray) -> tuple[float, float] | None:
+        """The log-error crossing of the two components and the low component's mean, or None
+        when the mixture density is unimodal."""
+        z = np.log(np.maximum(errors[np.isfinite(errors)].ravel(), _LOG_FLOOR)).astype(np.float64)
+        if z.size > self.samples:
+            z = np.random.default_rng(self.seed).choice(z, self.samples, replace=False)
+        if z.size < 16 or float(np.ptp(z)) <= 0.0:
+            return None
+        gmm = GaussianMixture(2, covariance_type="full", random_state=self.seed, reg_covar=1e-6)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            gmm.fit(z[:, None])
+        w = gmm.weights_
+        mu = gmm.means_[:, 0]
+        var = gmm.covariances_[:, 0, 0]
+        lo, hi = (0, 1) if mu[0] <= mu[1] else (1, 0)
+        if not _two_modes(w[[lo, hi]], mu[[lo, hi]], var[[lo, hi]]):
+            return None
+        crossing = _crossing(w[[lo, hi]], mu[[lo, hi]], var[[lo, hi]])
+        return None if crossing is None else (crossing, float(mu[lo]))
+
+    def __call__(self, errors: np.ndarray, fallback: float | None) -> Threshold:
+        fit = self.fit_log(errors)
+        if fit is None:
+            return apply_threshold(errors, fallback)
+        value = math.exp(fit[0])
+        return Threshold(value, errors <= value, True)
+
+
+def _weighted_log_density(x: np.ndarray, w: np.ndarray, mu: np.ndarray, var: np.ndarray) -> np.ndarray:
+    """log(w_i N(x; mu_i, var_i)) for each component: (..., 2)."""
+    x = x[..., None]
+    return np.log(w) - 0.5 * np.log(2 * np.pi * var) - 0.5 * (x - mu) ** 2 / var
+
+
+def _two_modes(w: np.ndarray, mu: np.ndarray, var: np.ndarray) -> bool:
+    """Whether the mixture density has two modes. Left of the lower mean both components rise
+    and right of the upper one both fall, so every mode lies between the means."""
+    if mu[1] - mu[0] <= 0:
+        return False
+    x = np.linspace(mu[0], mu[1], _DENSITY_GRID)
+    p = np.exp(_weighted_log_density(x, w, mu, var)).sum(axis=1)
+    d = np.diff(p)
+    peaks = int(d[0] < 0) + int(d[-1] > 0) + int(np.sum((d[:-1] > 0) & (d[1:] <= 0)))
+    return peaks >= 2
+
+
+def _crossing(w: np.ndarray, mu: np.ndarray, var: np.ndarray) -> float | None:
+    """The x in [mu_lo, mu_hi] where the two weighted densities are equal (a quadratic)."""
+    a = 0.5 / var[1] - 0.5 / var[0]
+    b = mu[0] / var[0] - mu[1] / var[1]
+    c = 0.5 * mu[1] ** 2 / var[1] - 0.5 * mu[0] ** 2 / var[0] + np.log(w[0] / w[1]) - 0.5 * np.log(var[0] / var[1])
+    # a x^2 + b x + c = 0 is log(w0 N0) - log(w1 N1) = 0.
+    roots = [-c / b] if abs(a) < 1e-12 else [r.real for r in np.roots([a, b, c]) if abs(r.imag) < 1e-9]
+    inside = [float(r) for r in roots if mu[0] <= r <= mu[1]]
+    return min(inside) if inside else None

@@ -1,0 +1,161 @@
+"""The inference service's core (Sec. III-D, Task 1): camera frame -> dense features and a dense,
+confidence-masked prediction of friction and stiffness; hot-swaps the visual network on new weights.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+import torch
+
+from proto import topics
+from proto.arrays import NDArray
+from proto.messages import CameraFrame, DenseFeatures, DensePrediction, ModelWeights
+from services.inference.confidence import GmmThreshold, apply_threshold, gaussian_threshold, reconstruction_error
+from services.inference.features import FeatureExtractor
+from services.inference.visual_network import VisualNetwork, WeightsRejected, load_weights
+from shared.service_core import Envelope, HeaderFactory, ServiceCore
+
+log = logging.getLogger(__name__)
+
+
+class ServedModel:
+    """The network in service and what came with it."""
+
+    def __init__(self, net: VisualNetwork, version: int, error_mean: float, error_std: float):
+        self.net, self.version = net.eval(), version
+        self.error_mean, self.error_std = error_mean, error_std
+
+    @classmethod
+    def untrained(cls, feature_dim: int, seed: int) -> ServedModel:
+        """Version 0: a seeded random network, served until the trainer's first weights arrive."""
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            net = VisualNetwork(feature_dim)
+        return cls(net, 0, 0.0, 0.0)
+
+
+class InferenceCore(ServiceCore):
+    name = "inference"
+
+    def __init__(
+        self,
+        extractor: FeatureExtractor,
+        *,
+        robot: str,
+        gmm: GmmThreshold,
+        baseline_k: float = 2.0,
+        seed: int = 0,
+        features_dtype: str = "float16",
+    ):
+        self.extractor = extractor
+        self.robot = robot
+        self.gmm = gmm
+        self.baseline_k = baseline_k
+        self.features_dtype = np.dtype(features_dtype)
+        self.model = ServedModel.untrained(extractor.feature_dim, seed)
+        self.headers = HeaderFactory(self.name)
+        self.frames = 0
+        self.stale_frames = 0
+        self.weights_accepted = 0
+        self.weights_rejected = 0
+        self.last_rejection = ""
+        self.last_stamp_ns = -1
+        self.timing_ms = {"features": 0.0, "network": 0.0, "confidence": 0.0}
+
+    def step(self, envelope: Envelope) -> list[Envelope]:
+        msg = envelope.message
+        if isinstance(msg, ModelWeights):
+            self._swap(msg)
+            return []
+        if isinstance(msg, CameraFrame):
+            return self._infer(msg)
+        return []
+
+    def _swap(self, msg: ModelWeights) -> None:
+        try:
+            if msg.version <= self.model.version:
+                raise WeightsRejected(f"stale version {msg.version} (serving {self.model.version})")
+            net = load_weights(msg, feature_dim=self.extractor.feature_dim)
+        except WeightsRejected as e:
+            self.weights_rejected += 1
+            self.last_rejection = f"v{msg.version}: {e.reason}"[:200]
+            log.warning(
+                "rejected weights version %d, keeping version %d: %s", msg.version, self.model.version, e.reason
+            )
+            return
+        self.model = ServedModel(net, msg.version, msg.supervised_error_mean, msg.supervised_error_std)
+        self.weights_accepted += 1
+        log.info("serving weights version %d (training step %d)", msg.version, msg.step)
+
+    def _infer(self, frame: CameraFrame) -> list[Envelope]:
+        stamp = frame.header.stamp_ns
+        if stamp <= self.last_stamp_ns:  # an out-of-order frame: a newer one was already served
+            self.stale_frames += 1
+            return []
+        self.last_stamp_ns = stamp
+        t0 = time.perf_counter()
+        image = frame.image.to_numpy()
+        feats = self.extractor(image)  # (C, h, w) float32
+        camera = self.extractor.geometry(image.shape[0], image.shape[1]).camera(frame.camera)
+        t1 = time.perf_counter()
+
+        c, h, w = feats.shape
+        x = torch.from_numpy(feats.reshape(c, h * w).T.copy())
+        model = self.model
+        recon, friction, stiffness = model.net.predict_physical(x)
+        errors = reconstruction_error(x.numpy(), recon.numpy()).reshape(h, w)
+        t2 = time.perf_counter()
+
+        if model.version == 0:
+            # An untrained network has seen no supervision: nothing is in distribution.
+            gmm = baseline = apply_threshold(errors, None)
+        else:
+            wvn = gaussian_threshold(model.error_mean, model.error_std, self.baseline_k)
+            baseline = apply_threshold(errors, wvn)
+            gmm = self.gmm(errors, fallback=wvn)
+        t3 = time.perf_counter()
+
+        self.frames += 1
+        for key, dt in zip(self.timing_ms, (t1 - t0, t2 - t1, t3 - t2), strict=True):
+            self.timing_ms[key] = 1e3 * dt
+        frame_id = frame.header.frame_id
+        features_msg = DenseFeatures(
+            header=self.headers.make(topics.DENSE_FEATURES, stamp, frame_id),
+            frame_seq=frame.header.seq,
+            features=NDArray.from_numpy(feats.astype(self.features_dtype)),
+            camera=camera,
+            pose=frame.pose,
+        )
+        prediction = DensePrediction(
+            header=self.headers.make(topics.DENSE_PREDICTION, stamp, frame_id),
+            frame_seq=frame.header.seq,
+            friction=NDArray.from_numpy(friction.numpy().reshape(h, w).astype(np.float32)),
+            stiffness=NDArray.from_numpy(stiffness.numpy().reshape(h, w).astype(np.float32)),
+            confidence=NDArray.from_numpy(gmm.mask.astype(np.uint8)),
+            confidence_baseline=NDArray.from_numpy(baseline.mask.astype(np.uint8)),
+            reconstruction_error=NDArray.from_numpy(errors.astype(np.float32)),
+            camera=camera,
+            model_version=model.version,
+            threshold=gmm.value,
+        )
+        return [
+            Envelope(topics.DENSE_FEATURES, self.robot, features_msg),
+            Envelope(topics.DENSE_PREDICTION, self.robot, prediction),
+        ]
+
+    def state(self) -> str:
+        return "running" if self.frames else "waiting"
+
+    def status_detail(self) -> dict[str, float | int | str]:
+        return {
+            "model_version": self.model.version,
+            "frames": self.frames,
+            "stale_frames": self.stale_frames,
+            "weights_accepted": self.weights_accepted,
+            "weights_rejected": self.weights_rejected,
+            "last_rejection": self.last_rejection,
+            **{f"{k}_ms": round(v, 2) for k, v in self.timing_ms.items()},
+        }

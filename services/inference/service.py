@@ -1,0 +1,55 @@
+"""Settings and wiring of the inference service."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import torch
+from pydantic import Field
+
+from services.inference.confidence import GmmThreshold
+from services.inference.dinov2_backbone import load_dinov2
+from services.inference.features import Dinov2Extractor, FeatureExtractor, FilterBankExtractor
+from services.inference.inference_core import InferenceCore
+from shared.service_core import ServiceCore
+from shared.settings import ServiceSettings, service_config
+
+
+class Settings(ServiceSettings):
+    model_config = service_config("inference")
+
+    backend: Literal["filterbank", "dinov2"] = Field(
+        default="filterbank", description="dense feature backbone: weight-free filter bank, or DINOv2 ViT-S/14"
+    )
+    dinov2_path: Path | None = Field(
+        default=None,
+        description="DINOv2 checkpoint file or torch hub directory; default <torch hub dir>/checkpoints",
+    )
+    resize: int = Field(default=224, ge=14, le=2048, description="short image side after resizing, px")
+    crop: int = Field(default=224, ge=14, le=2048, description="centre-crop size, px (DINOv2: a multiple of 14)")
+    resolution: int = Field(default=56, ge=4, le=512, description="prediction (feature map) size, px")
+    gmm_samples: int = Field(default=1024, ge=16, description="pixels the per-image GMM is fitted to")
+    baseline_k: float = Field(default=2.0, gt=0, description="WVN baseline threshold: mean + k * std")
+    features_dtype: Literal["float16", "float32"] = "float16"
+    seed: int = Field(default=0, ge=0)
+    torch_threads: int = Field(default=1, ge=1, description="CPU threads for torch (the stack shares 2 cores)")
+
+
+def build_extractor(settings: Settings) -> FeatureExtractor:
+    geometry = {"resize": settings.resize, "crop": settings.crop, "out": settings.resolution}
+    if settings.backend == "dinov2":
+        return Dinov2Extractor(load_dinov2(settings.dinov2_path), **geometry)
+    return FilterBankExtractor(**geometry)
+
+
+def build_core(settings: Settings) -> ServiceCore:
+    torch.set_num_threads(settings.torch_threads)
+    return InferenceCore(
+        build_extractor(settings),
+        robot=settings.robot,
+        gmm=GmmThreshold(settings.gmm_samples, settings.seed),
+        baseline_k=settings.baseline_k,
+        seed=settings.seed,
+        features_dtype=settings.features_dtype,
+    )

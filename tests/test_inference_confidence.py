@@ -1,0 +1,85 @@
+"""Confidence from reconstruction error: the per-image GMM threshold, its defined unimodal
+fallback, and the WVN running-Gaussian baseline."""
+
+import numpy as np
+import pytest
+
+from services.inference.confidence import (
+    GmmThreshold,
+    apply_threshold,
+    gaussian_threshold,
+    reconstruction_error,
+)
+
+
+def _bimodal(seed=0, n_in=2000, n_out=1136):
+    rng = np.random.default_rng(seed)
+    e = np.concatenate([np.exp(rng.normal(np.log(0.01), 0.4, n_in)), np.exp(rng.normal(np.log(0.4), 0.7, n_out))])
+    truth = np.arange(e.size) < n_in
+    order = rng.permutation(e.size)
+    return e[order].reshape(56, 56), truth[order].reshape(56, 56)
+
+
+def test_gmm_threshold_separates_a_bimodal_error_distribution():
+    errors, truth = _bimodal()
+    t = GmmThreshold()(errors, fallback=None)
+    assert t.bimodal
+    assert 0.01 < t.value < 0.4  # between the two modes
+    assert np.array_equal(t.mask, errors <= t.value)
+    assert (t.mask == truth).mean() > 0.97
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_gmm_threshold_adapts_per_image(seed):
+    # A mode shifted by a decade moves the threshold with it: no fixed value would do.
+    errors, truth = _bimodal(seed)
+    low = GmmThreshold()(errors, fallback=None)
+    high = GmmThreshold()(errors * 10, fallback=None)
+    assert high.value == pytest.approx(10 * low.value, rel=1e-6)
+    assert (high.mask == truth).mean() > 0.97
+
+
+@pytest.mark.parametrize(
+    "draw",
+    [
+        lambda rng: np.exp(rng.normal(0.0, 0.5, 3136)),  # log-normal: one Gaussian in log space
+        lambda rng: rng.chisquare(3, 3136),
+        lambda rng: rng.exponential(1.0, 3136),
+        lambda rng: np.full(3136, 0.3),  # constant: an untrained network on a flat image
+    ],
+    ids=["lognormal", "chi2", "exponential", "constant"],
+)
+def test_unimodal_errors_fall_back_as_defined(draw):
+    errors = draw(np.random.default_rng(3)).reshape(56, 56)
+    gmm = GmmThreshold()
+    without = gmm(errors, fallback=None)
+    assert not without.bimodal and without.value == 0.0 and not without.mask.any()
+    fallback = float(np.median(errors))
+    with_stats = gmm(errors, fallback=fallback)
+    assert not with_stats.bimodal and with_stats.value == fallback
+    assert np.array_equal(with_stats.mask, errors <= fallback)
+
+
+def test_gmm_is_deterministic_and_subsamples():
+    errors, _ = _bimodal(seed=4)
+    a = GmmThreshold(samples=256, seed=5)(errors, None)
+    b = GmmThreshold(samples=256, seed=5)(errors, None)
+    assert a.value == b.value
+    assert abs(a.value - GmmThreshold()(errors, None).value) / a.value < 0.2
+    with pytest.raises(ValueError):
+        GmmThreshold(samples=4)
+
+
+def test_wvn_baseline_threshold():
+    assert gaussian_threshold(0.1, 0.02, k=2.0) == pytest.approx(0.14)
+    assert gaussian_threshold(0.1, 0.0, k=2.0) is None  # no statistics yet
+    errors = np.array([[0.05, 0.13], [0.15, 0.5]])
+    t = apply_threshold(errors, gaussian_threshold(0.1, 0.02, k=2.0))
+    assert t.mask.tolist() == [[True, True], [False, False]]
+    assert not apply_threshold(errors, None).mask.any()
+
+
+def test_reconstruction_error_is_the_per_pixel_channel_mean():
+    f = np.zeros((3, 4))
+    r = np.array([[1.0, 1, 1, 1], [2, 0, 0, 0], [0, 0, 0, 0]])
+    assert reconstruction_error(f, r).tolist() == [1.0, 1.0, 0.0]

@@ -1,0 +1,130 @@
+"""Dense features: preprocessing geometry, the weight-free filter bank, and the DINOv2 loader
+(exercised with a tiny DINOv2 built here, random weights, laid out as torch.hub caches it)."""
+
+import numpy as np
+import pytest
+import torch
+
+from proto.messages import CameraModel
+from services.inference.dinov2_backbone import CHECKPOINT_NAME, CheckpointMissing, Dinov2Backbone, load_dinov2
+from services.inference.features import Dinov2Extractor, FilterBankExtractor, Geometry
+from services.inference.service import Settings, build_extractor
+from services.simulator.textures import render
+
+
+def _camera(w, h, cx=None, cy=None):
+    pose = np.eye(4)
+    pose[:3, 3] = [1.0, 2.0, 3.0]
+    return CameraModel(
+        width=w,
+        height=h,
+        fx=300.0,
+        fy=310.0,
+        cx=(w - 1) / 2 if cx is None else cx,
+        cy=(h - 1) / 2 if cy is None else cy,
+        T_world_camera=[float(v) for v in pose.ravel()],
+    )
+
+
+def _project(cam, p):
+    return cam.fx * p[0] / p[2] + cam.cx, cam.fy * p[1] / p[2] + cam.cy
+
+
+@pytest.mark.parametrize("size", [(224, 224), (240, 320), (480, 360), (100, 150)])
+def test_camera_follows_resize_crop_and_downscale(size):
+    h, w = size
+    g = Geometry.of(h, w, resize=224, crop=224, out=56)
+    cam = _camera(w, h, cx=w / 2 - 3.0, cy=h / 2 + 5.0)
+    out = g.camera(cam)
+    assert (out.width, out.height) == (56, 56) and out.T_world_camera == cam.T_world_camera
+    # A point seen at input pixel (u, v) is seen where the same pixel lands in the output grid.
+    sx, sy = g.resized_w / w, g.resized_h / h
+    for p in ([0.1, -0.05, 2.0], [-0.2, 0.1, 3.0], [0.0, 0.0, 1.0]):
+        u, v = _project(cam, p)
+        uc, vc = (u + 0.5) * sx - 0.5 - g.x0, (v + 0.5) * sy - 0.5 - g.y0
+        expected = ((uc + 0.5) * 56 / 224 - 0.5, (vc + 0.5) * 56 / 224 - 0.5)
+        assert np.allclose(_project(out, p), expected, atol=1e-9)
+    # The optical centre of a centred camera is the centre of a centred crop.
+    centred = g.camera(_camera(w, h))
+    assert abs(centred.cx - 27.5) <= 0.5 and abs(centred.cy - 27.5) <= 0.5
+
+
+def test_crop_keeps_the_centre_and_drops_the_sides():
+    img = np.zeros((240, 320, 3), np.uint8)
+    img[:, :20] = 255  # a bar inside what the centre crop drops
+    img[110:130, 150:170] = 128
+    x = Geometry.of(240, 320, 224, 224, 56).crop_image(img)
+    assert x.shape == (1, 3, 224, 224)
+    assert float(x[..., :, :5].max()) < 0.05
+    assert float(x[..., 112, 112].mean()) == pytest.approx(128 / 255, abs=0.02)
+
+
+def test_filter_bank_features_and_separation_of_simulator_textures():
+    fb = FilterBankExtractor()
+    tiles = {f: [np.tile(render(f, s), (2, 2, 1))[:224, :224] for s in range(3)] for f in ("grass", "snow", "gravel")}
+    feats = {f: [fb(t) for t in ts] for f, ts in tiles.items()}
+    one = feats["grass"][0]
+    assert one.shape == (fb.feature_dim, 56, 56) and one.dtype == np.float32 and np.isfinite(one).all()
+    assert float(np.abs(one).max()) < 10  # fixed scalings keep channels near unit range
+    means = {f: np.stack([x.mean(axis=(1, 2)) for x in fs]) for f, fs in feats.items()}
+    spread = max(float(np.linalg.norm(m - m.mean(0), axis=1).max()) for m in means.values())
+    for a in means:
+        for b in means:
+            if a < b:
+                gap = float(np.linalg.norm(means[a].mean(0) - means[b].mean(0)))
+                assert gap > 3 * spread, (a, b, gap, spread)
+    with pytest.raises(ValueError):
+        fb(np.zeros((10, 10), np.uint8))
+
+
+def _tiny_dinov2(patch=14, dim=64, depth=2, pos_grid=4):
+    torch.manual_seed(0)
+    net = Dinov2Backbone(patch_size=patch, embed_dim=dim, depth=depth, mlp_hidden=4 * dim, pos_grid=pos_grid)
+    for p in net.parameters():
+        torch.nn.init.normal_(p, std=0.02)
+    return net
+
+
+def test_dinov2_loads_from_a_torch_hub_directory(tmp_path):
+    net = _tiny_dinov2()
+    (tmp_path / "checkpoints").mkdir()
+    torch.save(net.state_dict(), tmp_path / "checkpoints" / CHECKPOINT_NAME)
+    loaded = load_dinov2(tmp_path)
+    x = torch.randn(1, 3, 56, 70)
+    assert torch.equal(net.patch_tokens(x), loaded.patch_tokens(x))  # (4 x 5 grid: pos_embed interpolated)
+
+    settings = Settings(backend="dinov2", dinov2_path=tmp_path, crop=70, resize=70, resolution=28)
+    ext = build_extractor(settings)
+    assert isinstance(ext, Dinov2Extractor) and ext.feature_dim == 64
+    feats = ext(np.random.default_rng(0).integers(0, 256, (90, 120, 3), dtype=np.uint8))
+    assert feats.shape == (64, 28, 28) and np.isfinite(feats).all()
+
+
+def test_dinov2_matches_the_reference_token_layout():
+    # At the checkpoint's own grid the position embedding is used as stored, and the output is
+    # the final LayerNorm of the patch tokens (DINOv2's x_norm_patchtokens).
+    net = _tiny_dinov2(pos_grid=3)
+    x = torch.randn(2, 3, 42, 42)
+    tokens = net.patch_tokens(x)
+    assert tokens.shape == (2, 9, 64)
+    t = net.patch_embed(x)
+    t = torch.cat((net.cls_token.expand(2, -1, -1), t), 1) + net.pos_embed
+    for blk in net.blocks:
+        t = blk(t)
+    assert torch.allclose(tokens, net.norm(t)[:, 1:])
+
+
+def test_missing_dinov2_checkpoint_says_where_and_how(tmp_path):
+    with pytest.raises(CheckpointMissing) as info:
+        build_extractor(Settings(backend="dinov2", dinov2_path=tmp_path / "hub"))
+    text = str(info.value)
+    assert str(tmp_path / "hub" / CHECKPOINT_NAME) in text
+    assert "dl.fbaipublicfiles.com" in text and "PTP_INFERENCE_DINOV2_PATH" in text
+    (tmp_path / "hf").mkdir()
+    (tmp_path / "hf" / "config.json").write_text("{}")
+    with pytest.raises(CheckpointMissing, match="transformers"):
+        load_dinov2(tmp_path / "hf")
+    bad = tmp_path / "bad.pth"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="cannot read"):
+        load_dinov2(bad)
