@@ -50,7 +50,7 @@ def _wall_ring(rng: np.random.Generator, bounds: tuple[float, float, float, floa
 
 def random_scenario(seed: int) -> Scenario:
     rng = np.random.default_rng(seed)
-    half = 10.0
+    half = 15.0
     library = [m for m in MATERIALS if m.name != "generic"]
     patches = []
     for rect in split_rectangle(rng, -half, -half, half, half, 1.0, 3.0):
