@@ -122,6 +122,8 @@ def test_resumes_from_the_last_checkpoint(tmp_path, graph_core):
     out = train(resumed, graph_core, 4)
     assert [e.message.version for e in out if e.topic == t.WEIGHTS] == [3]
     resumed.close()  # close checkpoints what it has
+    # a crash while writing leaves a partial temporary file, never a partial checkpoint
+    (tmp_path / "ckpt.pt.tmp").write_bytes(b"\x80partial")
     assert trainer(tmp_path).step_count == 12
 
 

@@ -135,10 +135,12 @@ class MissionGraph:
             return None
         chw = msg.features.to_numpy()
         features = np.ascontiguousarray(chw.reshape(chw.shape[0], -1).T)
+        footholds = list(self.footholds)
+        near = np.linalg.norm(np.array([fh.position for fh in footholds]).reshape(-1, 3) - position, axis=1)
         footprints = [
             fp
-            for fh in self.footholds
-            if np.linalg.norm(np.asarray(fh.position) - position) <= self.d_reproj
+            for fh, distance in zip(footholds, near, strict=True)
+            if distance <= self.d_reproj
             and (fp := _footprint(msg.camera, fh.position, fh.radius, fh.friction, fh.stiffness)) is not None
         ]
         evicted = self._eviction_victims(position)
