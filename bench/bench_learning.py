@@ -19,16 +19,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from proto import keys
 from proto import topics as t
 from proto.arrays import NDArray
-from proto.messages import DenseFeatures, FootholdLabel, GraphStats, Header, TrainingBatch
+from proto.messages import DenseFeatures, FootholdLabel, Header, TrainingBatch
 from services.self_supervision.foothold_projector import footprint_pixels
 from services.self_supervision.graph_store import GraphStore
 from services.self_supervision.mission_graph import MissionGraph
-from services.self_supervision.synthetic_mission import SyntheticMission
+from services.self_supervision.synthetic_mission import GraphFeeder, SyntheticMission
 from services.trainer.service import Settings, build_core
-from shared.codec import decode, encode
 from shared.service_core import Envelope
 from shared.service_runner import ServiceRunner
 from shared.service_table import spec
@@ -42,14 +40,6 @@ LOOP_STEPS = 40
 
 def _say(text: str) -> None:
     print(f"[bench_learning] {text}", file=sys.stderr, flush=True)
-
-
-def _wait_for(cond, timeout_s: float = 60.0) -> None:
-    end = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > end:
-            raise TimeoutError("self_supervision did not catch up")
-        time.sleep(0.01)
 
 
 def _mission() -> tuple[list[DenseFeatures], list[FootholdLabel]]:
@@ -79,23 +69,16 @@ def learning_loop(workdir: Path) -> list[tuple[str, str, str]]:
         env={**os.environ, "PYTHONPATH": str(ROOT), **peer_env(graph_port, [trainer_port])},
     )
     bus = peer(trainer_port, [graph_port])
-    last: list[GraphStats] = []
-    bus.subscribe(keys.pattern(t.GRAPH_STATS, ROBOT), lambda k, p: last.append(decode(p, GraphStats, k)))
+    feeder = GraphFeeder(bus, ROBOT)
     settings = Settings(robot=ROBOT, checkpoint_path=workdir / "ckpt.pt")
     core = build_core(settings)
     runner = ServiceRunner(core, spec("trainer"), bus, settings)
     runner.start()
     rows = []
     try:
-        _wait_for(lambda: keys.liveliness(ROBOT, "self_supervision") in bus.alive(keys.liveliness_pattern()))
+        feeder.handshake()
         frames, footholds = _mission()
-        for i, frame in enumerate(frames):
-            bus.put(keys.key(t.DENSE_FEATURES, ROBOT), encode(frame), t.DENSE_FEATURES.qos)
-            _wait_for(lambda n=i + 1: last and last[-1].node_count == n)
-        for foothold in footholds:
-            bus.put(keys.key(t.FOOTHOLD, ROBOT), encode(foothold), t.FOOTHOLD.qos)
-        _wait_for(lambda: last[-1].foothold_count == len(footholds))
-        g = last[-1]
+        g = feeder.feed([*frames, *footholds])
         _say(f"graph: {g.node_count} nodes, {g.supervised_node_count} supervised, {g.labelled_pixels} labelled px")
         runner.run_ticks(3)  # warm-up: first network, first allocations
         t0 = time.perf_counter()

@@ -12,10 +12,10 @@ from pathlib import Path
 
 from proto import keys
 from proto import topics as t
-from proto.messages import DenseFeatures, GraphStats, ModelWeights, TrainingStats
-from services.self_supervision.synthetic_mission import SyntheticMission
+from proto.messages import ModelWeights, TrainingStats
+from services.self_supervision.synthetic_mission import GraphFeeder, SyntheticMission
 from services.trainer.service import Settings, build_core
-from shared.codec import decode, encode
+from shared.codec import decode
 from shared.service_runner import ServiceRunner
 from shared.service_table import spec
 from tests.zenoh_peers import free_port, peer, peer_env
@@ -51,7 +51,7 @@ def test_trainer_trains_on_batches_from_the_self_supervision_process(tmp_path):
         env={**os.environ, "PYTHONPATH": str(ROOT), **peer_env(graph_port, [trainer_port])},
     )
     bus = peer(trainer_port, [graph_port])
-    received: dict[str, list] = {"graph": [], "stats": [], "weights": []}
+    received: dict[str, list] = {"stats": [], "weights": []}
     lock = threading.Lock()
 
     def collect(name, message_type):
@@ -61,28 +61,20 @@ def test_trainer_trains_on_batches_from_the_self_supervision_process(tmp_path):
 
         return on_sample
 
-    bus.subscribe(keys.pattern(t.GRAPH_STATS, ROBOT), collect("graph", GraphStats))
     bus.subscribe(keys.pattern(t.TRAINING_STATS, ROBOT), collect("stats", TrainingStats))
     bus.subscribe(keys.pattern(t.WEIGHTS, ROBOT), collect("weights", ModelWeights))
+    feeder = GraphFeeder(bus, ROBOT)
     core = build_core(Settings(robot=ROBOT, checkpoint_path=tmp_path / "ckpt.pt", publish_every=3))
     runner = ServiceRunner(core, spec("trainer"), bus, Settings(robot=ROBOT))
     runner.start()
     try:
-        assert wait_for(lambda: keys.liveliness(ROBOT, "self_supervision") in bus.alive(keys.liveliness_pattern()))
+        feeder.handshake()
         runner.run_ticks(1)
-        assert core.state() == "waiting"  # an empty graph has nothing to train on
+        assert core.state() == "waiting"  # a graph without nodes has nothing to train on
 
         messages = list(SyntheticMission(feature_dim=16, size=32).messages(6.0))
-        frames = [m for m in messages if isinstance(m, DenseFeatures)]
-        footholds = [m for m in messages if not isinstance(m, DenseFeatures)]
-        # Frames travel latest-only: send each once the previous one is a node.
-        for i, frame in enumerate(frames):
-            bus.put(keys.key(t.DENSE_FEATURES, ROBOT), encode(frame), t.DENSE_FEATURES.qos)
-            assert wait_for(lambda n=i + 1: received["graph"] and received["graph"][-1].node_count == n)
-        for foothold in footholds:
-            bus.put(keys.key(t.FOOTHOLD, ROBOT), encode(foothold), t.FOOTHOLD.qos)
-        assert wait_for(lambda: received["graph"][-1].foothold_count == len(footholds))
-        assert received["graph"][-1].supervised_node_count > 0
+        graph = feeder.feed(messages)
+        assert graph.node_count == 30 and graph.supervised_node_count > 0
 
         runner.run_ticks(6)
         assert core.state() == "running" and core.step_count == 6

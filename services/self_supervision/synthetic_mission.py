@@ -1,4 +1,5 @@
-"""A synthetic mission for tests and benchmarks of the learning loop: a robot walking along +x
+"""A synthetic mission for tests and benchmarks of the learning loop, and a feeder that sends one
+to a running self-supervision service. The mission: a robot walking along +x
 over flat ground of two materials, with a forward, downward-pitched camera whose dense features
 are the material's embedding (plus noise) on the ground and a 'sky' embedding above the horizon.
 
@@ -8,13 +9,18 @@ the material's friction and stiffness. Everything is deterministic given the see
 
 from __future__ import annotations
 
+import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
+from proto import keys
+from proto import topics as t
 from proto.arrays import NDArray
-from proto.messages import CameraModel, DenseFeatures, FootholdLabel, Header, Message, Pose
+from proto.messages import CameraModel, DenseFeatures, FootholdLabel, GraphStats, Header, Message, Pose
+from shared.codec import decode, encode
 
 FRICTION = (0.2, 0.8)
 STIFFNESS = (2.0, 8.0)
@@ -121,3 +127,55 @@ class SyntheticMission:
                     stiffness=STIFFNESS[m],
                     radius=0.03,
                 )
+
+
+class GraphFeeder:
+    """Feeds messages to a running self-supervision service over a bus, one at a time: each is
+    sent once the previous one's GraphStats (stamped with its stamp) came back, so latest-only
+    frames are never superseded and nothing is sent before the routes exist. Every message must
+    change the graph: frames need a d_main below their spacing."""
+
+    PROBE_POSITION = (1.0e4, 1.0e4, 0.0)  # farther than any d_reproj from any node
+
+    def __init__(self, bus, robot: str):
+        self.bus, self.robot = bus, robot
+        self.stats: list = []
+        self._cv = threading.Condition()
+        bus.subscribe(keys.pattern(t.GRAPH_STATS, robot), self._on_stats)
+
+    def _on_stats(self, key: str, payload: bytes) -> None:
+        with self._cv:
+            self.stats.append(decode(payload, GraphStats, key))
+            self._cv.notify_all()
+
+    def _send(self, msg: Message, timeout_s: float) -> bool:
+        """Put ``msg`` and wait for the GraphStats it causes."""
+        topic = t.DENSE_FEATURES if isinstance(msg, DenseFeatures) else t.FOOTHOLD
+        with self._cv:
+            seen = len(self.stats)
+        self.bus.put(keys.key(topic, self.robot), encode(msg), topic.qos)
+        stamp = msg.header.stamp_ns
+        with self._cv:
+            return self._cv.wait_for(lambda: any(s.header.stamp_ns == stamp for s in self.stats[seen:]), timeout_s)
+
+    def handshake(self, timeout_s: float = 20.0) -> None:
+        """Send a probe foothold (it labels nothing) until the service answers."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            probe = FootholdLabel(
+                header=Header(stamp_ns=0, seq=0, source="feeder"),
+                foot=0,
+                position_world=list(self.PROBE_POSITION),
+                friction=0.5,
+                stiffness=5.0,
+                radius=0.01,
+            )
+            if self._send(probe, 0.2):
+                return
+        raise TimeoutError("self_supervision did not answer over the bus")
+
+    def feed(self, messages, timeout_s: float = 20.0) -> GraphStats:
+        for msg in messages:
+            if not self._send(msg, timeout_s):
+                raise TimeoutError(f"no GraphStats for the message stamped {msg.header.stamp_ns}")
+        return self.stats[-1]
