@@ -85,3 +85,14 @@ def capture(client: int, intrinsics: Intrinsics, T_world_camera: np.ndarray) -> 
     d = np.asarray(depth_buffer, dtype=np.float32).reshape(h, w)
     depth = (FAR * NEAR / (FAR - (FAR - NEAR) * d)).astype(np.float32)
     return Capture(rgba[..., :3].copy(), depth, np.asarray(seg).reshape(h, w), intrinsics, T_world_camera)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """T_world_camera (OpenCV axes) of a camera at `eye` looking at `target`, world z up in the image."""
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([right, np.cross(forward, right), forward])
+    T[:3, 3] = eye
+    return T

@@ -45,7 +45,10 @@ def _wall_ring(rng: np.random.Generator, bounds: tuple[float, float, float, floa
         ((x0 - t, cy, height / 2), (t, hy, height / 2)),
         ((x1 + t, cy, height / 2), (t, hy, height / 2)),
     ]
-    return [SceneryBox(c, h, str(rng.choice(["brick", "painted_wall"])), int(rng.integers(2**31))) for c, h in walls]
+    return [
+        SceneryBox(c, h, str(rng.choice(["brick", "painted_wall"])), int(rng.integers(2**31)), tile=1.5)
+        for c, h in walls
+    ]
 
 
 def random_scenario(seed: int) -> Scenario:
@@ -119,7 +122,12 @@ def outdoor_scenario(seed: int) -> Scenario:
         size = float(rng.uniform(0.25, 0.5))
         scenery.append(
             SceneryBox(
-                (x, y, size), (size, size, size), "crate", int(rng.integers(2**31)), float(rng.uniform(0, np.pi))
+                (x, y, size),
+                (size, size, size),
+                "crate",
+                int(rng.integers(2**31)),
+                float(rng.uniform(0, np.pi)),
+                tile=2 * size,
             )
         )
     layout = TerrainLayout(patches, scenery)

@@ -21,6 +21,49 @@ from services.simulator.materials import SCENERY_ID, Material, stiffness_to_cont
 
 PATCH_THICKNESS = 0.5  # deep enough that a sinking foot never nears the bottom face
 MASS_PER_FOOT = 12.5 / 2  # kg a stance foot carries in a trot (two feet down), for damping
+PATCH_TILE = 0.6  # metres one texture image covers on a patch
+
+
+@dataclass
+class Mesh:
+    """A visual mesh of textured rectangles, each tiled with mirrored copies of one image.
+
+    PyBullet's own box maps its faces onto parts of one texture atlas; explicit UVs put the
+    whole image on each tile, and mirroring hides the seams. Texture lookups do not wrap, so
+    UVs stay inside [0, 1].
+    """
+
+    vertices: list = field(default_factory=list)
+    indices: list = field(default_factory=list)
+    uvs: list = field(default_factory=list)
+    normals: list = field(default_factory=list)
+
+    def add_face(self, center: np.ndarray, half_u: np.ndarray, half_v: np.ndarray, tile: float) -> Mesh:
+        """A rectangle `center` +- half_u +- half_v, facing along half_u x half_v."""
+        normal = np.cross(half_u, half_v)
+        normal = (normal / np.linalg.norm(normal)).tolist()
+        nu = max(1, int(np.ceil(2 * np.linalg.norm(half_u) / tile)))
+        nv = max(1, int(np.ceil(2 * np.linalg.norm(half_v) / tile)))
+        su, sv = np.linspace(-1, 1, nu + 1), np.linspace(-1, 1, nv + 1)
+        lo, hi = 0.002, 0.998
+        for i in range(nu):
+            for j in range(nv):
+                base = len(self.vertices)
+                u0, u1 = (lo, hi) if i % 2 == 0 else (hi, lo)
+                v0, v1 = (lo, hi) if j % 2 == 0 else (hi, lo)
+                corners = [(su[i], sv[j]), (su[i + 1], sv[j]), (su[i + 1], sv[j + 1]), (su[i], sv[j + 1])]
+                self.vertices += [(center + a * half_u + b * half_v).tolist() for a, b in corners]
+                self.uvs += [[u0, v0], [u1, v0], [u1, v1], [u0, v1]]
+                self.normals += [normal] * 4
+                self.indices += [base, base + 1, base + 2, base, base + 2, base + 3]
+        return self
+
+    def add_box(self, half: np.ndarray, tile: float) -> Mesh:
+        ex, ey, ez = np.diag(half)
+        for axis, u, v in ((ez, ex, ey), (ex, ey, ez), (ey, ez, ex)):
+            self.add_face(axis, u, v, tile)
+            self.add_face(-axis, v, u, tile)
+        return self
 
 
 @dataclass(frozen=True)
@@ -44,6 +87,7 @@ class SceneryBox:
     texture: str
     texture_seed: int
     yaw: float = 0.0
+    tile: float = 1.0  # metres one texture image covers
 
 
 @dataclass
@@ -125,10 +169,19 @@ class BuiltTerrain:
         matplotlib.image.imsave(path, textures.render(family, seed))
         return pb.loadTexture(path, physicsClientId=self.client)
 
-    def _box(self, center, half_extents, yaw: float, visual: bool, texture: tuple[str, int]) -> int:
+    def _box(self, center, half_extents, yaw: float, mesh: Mesh | None, texture: tuple[str, int]) -> int:
         c = self.client
         col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half_extents, physicsClientId=c)
-        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half_extents, physicsClientId=c) if visual else -1
+        vis = -1
+        if mesh is not None:
+            vis = pb.createVisualShape(
+                pb.GEOM_MESH,
+                vertices=mesh.vertices,
+                indices=mesh.indices,
+                uvs=mesh.uvs,
+                normals=mesh.normals,
+                physicsClientId=c,
+            )
         body = pb.createMultiBody(
             baseMass=0,
             baseCollisionShapeIndex=col,
@@ -141,9 +194,10 @@ class BuiltTerrain:
         pb.setCollisionFilterGroupMask(body, -1, TERRAIN_GROUP, 0xFFFF, physicsClientId=c)
         # Asleep for good: the world then skips the body's per-step bookkeeping (3x faster with
         # hundreds of patches); contacts with the awake robot are still computed.
-        pb.changeDynamics(body, -1, activationState=pb.ACTIVATION_STATE_SLEEP | pb.ACTIVATION_STATE_DISABLE_WAKEUP,
-                          physicsClientId=c)
-        if visual:
+        pb.changeDynamics(
+            body, -1, activationState=pb.ACTIVATION_STATE_SLEEP | pb.ACTIVATION_STATE_DISABLE_WAKEUP, physicsClientId=c
+        )
+        if mesh is not None:
             pb.changeVisualShape(
                 body, -1, textureUniqueId=self._texture(*texture), rgbaColor=[1, 1, 1, 1], physicsClientId=c
             )
@@ -152,7 +206,13 @@ class BuiltTerrain:
     def _add_patch(self, p: Patch, visual: bool) -> int:
         half = [(p.x1 - p.x0) / 2, (p.y1 - p.y0) / 2, PATCH_THICKNESS / 2]
         center = [(p.x0 + p.x1) / 2, (p.y0 + p.y1) / 2, -PATCH_THICKNESS / 2]
-        body = self._box(center, half, 0.0, visual, (p.material.texture, p.texture_seed))
+        # Only the top face is ever seen: neighbours and walls hide the sides.
+        mesh = (
+            Mesh().add_face(np.array([0, 0, half[2]]), np.array([half[0], 0, 0]), np.array([0, half[1], 0]), PATCH_TILE)
+            if visual
+            else None
+        )
+        body = self._box(center, half, 0.0, mesh, (p.material.texture, p.texture_seed))
         k, d = stiffness_to_contact(p.stiffness, MASS_PER_FOOT)
         pb.changeDynamics(
             body, -1, lateralFriction=p.friction, contactStiffness=k, contactDamping=d, physicsClientId=self.client
@@ -160,7 +220,8 @@ class BuiltTerrain:
         return body
 
     def _add_scenery(self, s: SceneryBox, visual: bool) -> int:
-        return self._box(list(s.center), list(s.half_extents), s.yaw, visual, (s.texture, s.texture_seed))
+        mesh = Mesh().add_box(np.asarray(s.half_extents), s.tile) if visual else None
+        return self._box(list(s.center), list(s.half_extents), s.yaw, mesh, (s.texture, s.texture_seed))
 
     def close(self) -> None:
         if self._texture_dir is not None:

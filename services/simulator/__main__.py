@@ -1,0 +1,3 @@
+from shared.service_main import main
+
+main("simulator")

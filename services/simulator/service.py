@@ -1,0 +1,31 @@
+"""Settings and wiring of the simulator service."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from services.simulator.simulation import Simulation
+from services.simulator.simulator_core import CameraSettings, SimulatorCore
+from shared.service_core import ServiceCore
+from shared.settings import ServiceSettings, service_config
+
+
+class Settings(ServiceSettings):
+    model_config = service_config("simulator")
+
+    scenario: Literal["random", "whiteboard", "foam", "outdoor"] = "outdoor"
+    seed: int = Field(default=0, ge=0)
+    camera: bool = Field(default=True, description="render the onboard camera")
+    camera_hz: float = Field(default=5.0, gt=0, le=50.0)
+    camera_width: int = Field(default=224, ge=16, le=1024)
+    camera_height: int = Field(default=224, ge=16, le=1024)
+    camera_depth: bool = Field(default=True, description="publish the depth image with each frame")
+
+
+def build_core(settings: Settings) -> ServiceCore:
+    camera = CameraSettings(
+        settings.camera, settings.camera_hz, settings.camera_width, settings.camera_height, settings.camera_depth
+    )
+    return SimulatorCore(Simulation(settings.scenario, settings.seed, visual=settings.camera), settings.robot, camera)
