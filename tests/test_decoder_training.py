@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.decoder import evaluate, train
+from services.decoder import data_curve, evaluate, train
 from services.decoder.dataset import FRICTION_EDGES, IntervalWeights, WindowSet, load_split
 from services.decoder.episode_replay import episode_messages
 from services.decoder.observation import live_fields, observation, proprio_dim
@@ -90,6 +90,22 @@ def test_training_lowers_the_loss_and_resumes(dataset, tmp_path):
 def test_evaluation_report_has_every_part(dataset, tmp_path):
     for model in ("friction", "stiffness", "baseline"):
         _train(dataset, tmp_path, model, 1)
+    data_curve.main(
+        [
+            "--data",
+            str(dataset),
+            "--models",
+            str(tmp_path / "models"),
+            "--runs",
+            str(tmp_path / "curve"),
+            "--hours",
+            "0.003",
+            "--max-minutes",
+            "0",
+            "--test-stride",
+            "3",
+        ]
+    )
     report = evaluate.evaluate(
         evaluate.parse_args(
             [
@@ -110,7 +126,9 @@ def test_evaluation_report_has_every_part(dataset, tmp_path):
         assert 0 < report["gate_proprio_weight"][name]["proprio_path"] < 1
     assert set(report["scenarios"]) == {"whiteboard", "foam"}
     assert len(report["scenarios"]["whiteboard"]["transitions"]) == 4
-    for fig in ("histboth.png", "phy_sim.png", "report.json"):
+    assert [p["source"].split(",")[0] for p in report["data_curve"]] == ["retrained", "shipped models"]
+    assert report["data_curve"][0]["train_hours"] < report["data_curve"][1]["train_hours"]
+    for fig in ("histboth.png", "phy_sim.png", "data_curve.png", "report.json"):
         assert (tmp_path / "report" / fig).stat().st_size > 0
     assert json.loads((tmp_path / "report" / "report.json").read_text())["checks"].keys() == report["checks"].keys()
     assert "Test split" in (tmp_path / "models" / "friction.md").read_text()

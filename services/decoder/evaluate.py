@@ -142,8 +142,16 @@ def evaluate(args: argparse.Namespace) -> dict:
     plot_histboth(report["intervals"], args.out / "histboth.png")
     report["scenarios"] = scenario_series(checkpoints, args, history)
     curve = args.models / "data_curve.json"
-    if curve.exists():
-        report["data_curve"] = json.loads(curve.read_text())
+    if curve.exists() and "friction" in checkpoints and "stiffness" in checkpoints:
+        shipped = {
+            "train_hours": checkpoints["friction"].card.get("data", {}).get("train_hours"),
+            "source": "shipped models",
+            "mae_friction": f["ours"],
+            "mae_stiffness": s["ours"],
+            "test_stride": args.stride,
+        }
+        points = [*json.loads(curve.read_text()), shipped]
+        report["data_curve"] = sorted(points, key=lambda q: q["train_hours"] or 0.0)
         plot_data_curve(report["data_curve"], args.out / "data_curve.png")
     (args.out / "report.json").write_text(json.dumps(report, indent=1))
     if args.update_cards:

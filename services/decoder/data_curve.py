@@ -1,0 +1,88 @@
+"""Test MAE against the amount of training data: ``python -m services.decoder.data_curve``.
+
+Retrains friction and stiffness networks on the first N sim-hours of the train split (same
+hyper-parameters, a bounded wall time each) and writes ``models/decoder/data_curve.json``;
+the evaluation report adds the shipped models as the full-data point.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.decoder import train
+from services.decoder.dataset import WindowSet, load_split
+from services.decoder.evaluate import predict
+from services.decoder.physical_decoder import Checkpoint
+
+
+def split_mae(checkpoints: dict[str, Checkpoint], test: WindowSet, ends: np.ndarray) -> dict[str, float]:
+    pred = predict(checkpoints, test, ends)
+    truth = {"friction": test.labels[ends, :4], "stiffness": test.labels[ends, 4:]}
+    return {f"mae_{n}": float(np.abs(pred[n] - truth[n]).mean()) for n in checkpoints if n in truth}
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path, default=Path("data/decoder_dataset"))
+    p.add_argument("--models", type=Path, default=Path("models/decoder"), help="where data_curve.json goes")
+    p.add_argument("--runs", type=Path, default=Path("runs/decoder/data_curve"))
+    p.add_argument("--hours", type=float, nargs="+", default=[0.25, 0.5, 1.0])
+    p.add_argument("--max-minutes", type=float, default=5.0, help="wall-time budget of each retraining")
+    p.add_argument("--stride", type=int, default=10)
+    p.add_argument("--test-stride", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    test = WindowSet(load_split(args.data, "test"), 50, "baseline")
+    ends = test.ends(args.test_stride)
+    points = []
+    for hours in args.hours:
+        checkpoints = {}
+        for model in ("friction", "stiffness"):
+            out = args.runs / f"{model}_{hours:g}h"
+            result = train.train(
+                train.parse_args(
+                    [
+                        "--model",
+                        model,
+                        "--data",
+                        str(args.data),
+                        "--out",
+                        str(out),
+                        "--no-export",
+                        "--stride",
+                        str(args.stride),
+                        "--max-train-hours",
+                        str(hours),
+                        "--fresh",
+                        "--max-minutes",
+                        str(args.max_minutes),
+                        "--threads",
+                        str(args.threads),
+                    ]
+                )
+            )
+            state = result["state"]
+            checkpoints[model] = Checkpoint(model, train.KIND[model], result["config"], state["best_state"])
+            train_hours = result["train_hours"]
+        points.append(
+            {
+                "train_hours": round(train_hours, 3),
+                "source": f"retrained, <= {args.max_minutes:g} min",
+                **split_mae(checkpoints, test, ends),
+            }
+        )
+        print(json.dumps(points[-1]), file=sys.stderr)
+    points.sort(key=lambda q: q["train_hours"])
+    (args.models / "data_curve.json").write_text(json.dumps(points, indent=1))
+    print(json.dumps(points, indent=1))
+
+
+if __name__ == "__main__":
+    main()
