@@ -5,18 +5,14 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-from proto import keys
-from proto import topics as t
-from proto.messages import DenseFeatures, GraphStats
+from proto.messages import DenseFeatures
 from services.self_supervision.graph_store import GraphStore
 from services.self_supervision.mission_graph import MissionGraph
-from services.self_supervision.synthetic_mission import SyntheticMission
-from shared.codec import decode, encode
+from services.self_supervision.synthetic_mission import GraphFeeder, SyntheticMission
 from tests.zenoh_peers import free_port, peer, peer_env
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,8 +32,10 @@ for i, msg in enumerate(SyntheticMission(**{MISSION!r}).messages(600.0)):
 """
 
 
-def replay(path: Path, count: int) -> MissionGraph:
-    g = MissionGraph(GraphStore(path), **GRAPH)
+def replay(path: Path, count: int, graph=GRAPH, probes: int = 0) -> MissionGraph:
+    g = MissionGraph(GraphStore(path), **graph)
+    for _ in range(probes):
+        g.add_foothold(GraphFeeder.probe())
     for i, msg in enumerate(SyntheticMission(**MISSION).messages(600.0)):
         if i >= count:
             break
@@ -46,7 +44,10 @@ def replay(path: Path, count: int) -> MissionGraph:
 
 
 def same_graph(a: MissionGraph, b: MissionGraph) -> bool:
-    if set(a.nodes) != set(b.nodes) or list(a.footholds) != list(b.footholds):
+    def footholds(g):  # by content: row ids depend on how many probes reached the store
+        return [(f.stamp_ns, f.foot, f.position, f.friction, f.stiffness, f.radius) for f in g.footholds]
+
+    if set(a.nodes) != set(b.nodes) or footholds(a) != footholds(b):
         return False
     return all(
         np.array_equal(a.nodes[i].features, b.nodes[i].features)
@@ -94,10 +95,12 @@ def test_kill_9_loses_no_node_or_label(tmp_path):
         survivor.close()
 
 
-def test_kill_9_of_the_service_process_keeps_every_acknowledged_write(tmp_path):
-    """The service publishes GraphStats after each committed write: whatever it announced
-    before a kill -9 is in the store when it is reopened."""
+def test_kill_9_of_the_service_process_loses_no_acknowledged_write(tmp_path):
+    """The service publishes GraphStats after each committed write. Fed one acknowledged message
+    at a time and killed -9 with one more in flight, its store equals a clean replay of what it
+    acknowledged, plus at most that one."""
     path = tmp_path / "graph.sqlite"
+    graph = {"max_nodes": 6, "d_main": 0.05}  # every frame a node: every message is acknowledged
     graph_port, feeder_port = free_port(), free_port()
     proc = subprocess.Popen(
         [
@@ -106,42 +109,41 @@ def test_kill_9_of_the_service_process_keeps_every_acknowledged_write(tmp_path):
             "services.self_supervision",
             "--robot",
             "r1",
-            "--d-main",
-            "0.05",
-            "--max-nodes",
-            "6",
-            "--store-path",
-            str(path),
             "--log-level",
             "WARNING",
+            "--d-main",
+            str(graph["d_main"]),
+            "--max-nodes",
+            str(graph["max_nodes"]),
+            "--store-path",
+            str(path),
         ],
         cwd=ROOT,
         env={**os.environ, "PYTHONPATH": str(ROOT), **peer_env(graph_port, [feeder_port])},
     )
     bus = peer(feeder_port, [graph_port])
-    announced: list[GraphStats] = []
-    bus.subscribe(keys.pattern(t.GRAPH_STATS, "r1"), lambda k, p: announced.append(decode(p, GraphStats, k)))
+    acked = 60  # past several evictions of the 6 nodes
     try:
-        deadline = time.monotonic() + 20
-        while keys.liveliness("r1", "self_supervision") not in bus.alive(keys.liveliness_pattern()):
-            assert time.monotonic() < deadline, "service did not come up"
+        feeder = GraphFeeder(bus, "r1")
+        feeder.handshake()
         messages = SyntheticMission(**MISSION).messages(600.0)
-        while len(announced) < 60:
-            msg = next(messages)
-            topic = t.DENSE_FEATURES if isinstance(msg, DenseFeatures) else t.FOOTHOLD
-            bus.put(keys.key(topic, "r1"), encode(msg), topic.qos)
-            time.sleep(0.01)  # frames are latest-only: give each a chance to be stored
+        feeder.feed(next(messages) for _ in range(acked))
+        feeder.send_without_waiting(next(messages))
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
     finally:
         if proc.poll() is None:
             proc.kill()
         bus.close()
-    last = announced[-1]
-    survivor = MissionGraph(GraphStore(path), **GRAPH)
+    survivor = MissionGraph(GraphStore(path), **graph)
     try:
-        assert len(survivor.footholds) >= last.foothold_count
-        assert len(survivor.nodes) >= last.node_count
-        assert survivor.labelled_pixel_count() >= last.labelled_pixels > 0
+        probes = sum(f.position == GraphFeeder.PROBE_POSITION for f in survivor.footholds)
+        assert probes >= 1 and len(survivor.nodes) == graph["max_nodes"] and survivor.labelled_pixel_count() > 0
+        matches = []
+        for count in (acked, acked + 1):
+            ref = replay(tmp_path / f"replay{count}.sqlite", count, graph, probes)
+            matches.append(same_graph(survivor, ref))
+            ref.close()
+        assert any(matches)
     finally:
         survivor.close()

@@ -148,29 +148,36 @@ class GraphFeeder:
             self.stats.append(decode(payload, GraphStats, key))
             self._cv.notify_all()
 
+    @classmethod
+    def probe(cls) -> FootholdLabel:
+        """A foothold that labels nothing: the handshake's message."""
+        return FootholdLabel(
+            header=Header(stamp_ns=0, seq=0, source="feeder"),
+            foot=0,
+            position_world=list(cls.PROBE_POSITION),
+            friction=0.5,
+            stiffness=5.0,
+            radius=0.01,
+        )
+
+    def send_without_waiting(self, msg: Message) -> None:
+        topic = t.DENSE_FEATURES if isinstance(msg, DenseFeatures) else t.FOOTHOLD
+        self.bus.put(keys.key(topic, self.robot), encode(msg), topic.qos)
+
     def _send(self, msg: Message, timeout_s: float) -> bool:
         """Put ``msg`` and wait for the GraphStats it causes."""
-        topic = t.DENSE_FEATURES if isinstance(msg, DenseFeatures) else t.FOOTHOLD
         with self._cv:
             seen = len(self.stats)
-        self.bus.put(keys.key(topic, self.robot), encode(msg), topic.qos)
+        self.send_without_waiting(msg)
         stamp = msg.header.stamp_ns
         with self._cv:
             return self._cv.wait_for(lambda: any(s.header.stamp_ns == stamp for s in self.stats[seen:]), timeout_s)
 
     def handshake(self, timeout_s: float = 20.0) -> None:
-        """Send a probe foothold (it labels nothing) until the service answers."""
+        """Send a probe foothold until the service answers."""
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            probe = FootholdLabel(
-                header=Header(stamp_ns=0, seq=0, source="feeder"),
-                foot=0,
-                position_world=list(self.PROBE_POSITION),
-                friction=0.5,
-                stiffness=5.0,
-                radius=0.01,
-            )
-            if self._send(probe, 0.2):
+            if self._send(self.probe(), 0.2):
                 return
         raise TimeoutError("self_supervision did not answer over the bus")
 
