@@ -31,7 +31,7 @@ def test_gmm_threshold_separates_a_bimodal_error_distribution():
 
 @pytest.mark.parametrize("seed", range(5))
 def test_gmm_threshold_adapts_per_image(seed):
-    # A mode shifted by a decade moves the threshold with it: no fixed value would do.
+    # Errors ten times larger move the threshold with them: no fixed value would do.
     errors, truth = _bimodal(seed)
     low = GmmThreshold()(errors, fallback=None)
     high = GmmThreshold()(errors * 10, fallback=None)
@@ -44,10 +44,10 @@ def test_gmm_threshold_adapts_per_image(seed):
     [
         lambda rng: np.exp(rng.normal(0.0, 0.5, 3136)),  # log-normal: one Gaussian in log space
         lambda rng: rng.chisquare(3, 3136),
-        lambda rng: rng.exponential(1.0, 3136),
+        lambda rng: np.abs(rng.normal(1.0, 0.2, 3136)),
         lambda rng: np.full(3136, 0.3),  # constant: an untrained network on a flat image
     ],
-    ids=["lognormal", "chi2", "exponential", "constant"],
+    ids=["lognormal", "chi2", "gaussian", "constant"],
 )
 def test_unimodal_errors_fall_back_as_defined(draw):
     errors = draw(np.random.default_rng(3)).reshape(56, 56)

@@ -49,7 +49,7 @@ def test_loss_uses_only_labelled_channels():
     out = net(x)
     labels = torch.full((4, 2), float("nan"))
     total, recon, pred = visual_loss(out, x, labels)
-    assert float(pred) == 0.0 and torch.isclose(total, 0.9 * recon)
+    assert float(pred.detach()) == 0.0 and torch.isclose(total, 0.9 * recon)
     labels[0, 0], labels[1, 1] = 0.5, 10.0  # one friction, one stiffness label
     _, _, pred = visual_loss(out, x, labels)
     expected = ((out[1][0, 0] - 0.5) ** 2 + (out[1][1, 1] - 1.0) ** 2) / 2
@@ -71,12 +71,12 @@ def test_network_learns_a_synthetic_feature_to_label_mapping():
     for _ in range(600):
         idx = torch.from_numpy(rng.integers(0, 3000, 100))
         total, _, _ = visual_loss(net(x[idx]), x[idx], y[idx])
-        first = float(total) if first is None else first
+        first = total.item() if first is None else first
         opt.zero_grad()
         total.backward()
         opt.step()
     _, friction, stiffness = net.predict_physical(x)
-    assert float(total) < 0.2 * first
+    assert total.item() < 0.2 * first
     assert np.abs(friction.numpy() - physics[cls, 0]).mean() < 0.05
     assert np.abs(stiffness.numpy() - physics[cls, 1]).mean() < 0.5
 

@@ -128,26 +128,33 @@ def rgb_to_lab(rgb: torch.Tensor) -> torch.Tensor:
 
 
 class FilterBankExtractor(FeatureExtractor):
-    """Weight-free colour and texture statistics, pooled at two context scales.
+    """Weight-free colour and texture statistics of each output pixel's neighbourhood.
 
-    Per pixel of the crop: Lab colour; oriented gradient energies of L in four directions at two
-    scales; band-pass (difference of Gaussians) energies of L at three scales. These are averaged
-    down to the output grid and then smoothed with two Gaussians (local and wider context), and
-    the local colour spread is added. Energies are log-compressed: textures differ by decades.
+    Per pixel of the crop: CIE Lab colour, oriented gradient energies of L in four directions at
+    two scales, and band-pass (difference of Gaussians) energies of L at three scales. They are
+    averaged down to the output grid and smoothed with a Gaussian of one output pixel. Energies
+    are log-compressed (textures differ by decades).
+
+    Texture enters at a tenth of colour's scale, a choice measured on rendered outdoor frames
+    (bench/bench_inference.py): in the simulator's renderer, magnified texels and material edges
+    make texture energy vary more within a material than between the walked materials and the
+    rest, and at full weight it dominated the reconstruction error (GMM mask IoU 0.66 instead of
+    0.89). Kept small, it still separates look-alike colours for the prediction head. For the
+    same reason there is a single, small context scale: wider context blurs across material edges.
     """
 
-    CONTEXT_SIGMAS = (1.0, 2.5)  # output pixels
+    CONTEXT_SIGMA = 1.0  # output pixels
     DOG_SIGMAS = (1.0, 2.0, 4.0)  # crop pixels: each band is G(s) - G(2s)
-    # Fixed scalings bring every channel to about unit range over natural and procedural textures.
+    # Fixed scalings bring colour to about unit range; texture then enters at TEXTURE_WEIGHT.
     LAB_SCALE = torch.tensor([1 / 50.0, 1 / 40.0, 1 / 40.0]).view(1, 3, 1, 1)
     LAB_OFFSET = torch.tensor([-1.0, 0.0, 0.0]).view(1, 3, 1, 1)
     LOG_FLOOR = 1e-3  # (L/100)^2 units: below it a surface counts as untextured
     LOG_CENTRE, LOG_SCALE = -5.0, 2.5
+    TEXTURE_WEIGHT = 0.1
 
     def __init__(self, resize: int = 224, crop: int = 224, out: int = 56):
         super().__init__(resize, crop, out)
-        self.texture_channels = 8 + len(self.DOG_SIGMAS)
-        self.feature_dim = (3 + self.texture_channels) * len(self.CONTEXT_SIGMAS) + 3
+        self.feature_dim = 3 + 8 + len(self.DOG_SIGMAS)
         # Sobel derivatives and their 45-degree combinations give four orientations.
         sobel = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]) / 8.0
         self._derivatives = torch.stack((sobel, sobel.T))[:, None]
@@ -157,6 +164,11 @@ class FilterBankExtractor(FeatureExtractor):
         gx, gy = g[:, :1], g[:, 1:]
         return torch.cat((gx * gx, gy * gy, 0.5 * (gx + gy) ** 2, 0.5 * (gx - gy) ** 2), dim=1)
 
+    def _pool(self, t: torch.Tensor) -> torch.Tensor:
+        k = self.crop // self.out
+        pooled = F.avg_pool2d(t, k) if k * self.out == self.crop else F.adaptive_avg_pool2d(t, self.out)
+        return _blur(pooled, self.CONTEXT_SIGMA)
+
     def extract(self, x: torch.Tensor) -> torch.Tensor:
         lab = rgb_to_lab(x)
         lum = lab[:, :1] / 100.0
@@ -164,26 +176,9 @@ class FilterBankExtractor(FeatureExtractor):
         coarse = F.interpolate(self._oriented_energy(F.avg_pool2d(lum, 2)), scale_factor=2.0, mode="nearest")
         blurred = [_blur(lum, s) for s in (*self.DOG_SIGMAS, 2 * self.DOG_SIGMAS[-1])]
         dog = torch.cat([(a - b) ** 2 for a, b in zip(blurred[:-1], blurred[1:], strict=True)], dim=1)
-        texture = torch.cat((fine, coarse, dog), dim=1)
-        colour = lab * self.LAB_SCALE + self.LAB_OFFSET
-
-        k = self.crop // self.out
-        pool = (
-            (lambda t: F.avg_pool2d(t, k))
-            if k * self.out == self.crop
-            else (lambda t: F.adaptive_avg_pool2d(t, self.out))
-        )
-        colour_p, colour_sq_p, texture_p = pool(colour), pool(colour * colour), pool(texture)
-        outs = []
-        for s in self.CONTEXT_SIGMAS:
-            outs.append(_blur(colour_p, s))
-            energy = _blur(texture_p, s)
-            outs.append((torch.log(energy + self.LOG_FLOOR) - self.LOG_CENTRE) / self.LOG_SCALE)
-        # Colour spread inside a small neighbourhood separates speckled (gravel) from flat colour.
-        s0 = self.CONTEXT_SIGMAS[0]
-        var = (_blur(colour_sq_p, s0) - _blur(colour_p, s0) ** 2).clamp_min(0.0)
-        outs.append(torch.sqrt(var + 1e-6) * 4.0)
-        return torch.cat(outs, dim=1)
+        energy = self._pool(torch.cat((fine, coarse, dog), dim=1))
+        texture = (torch.log(energy + self.LOG_FLOOR) - self.LOG_CENTRE) / self.LOG_SCALE
+        return torch.cat((self._pool(lab * self.LAB_SCALE + self.LAB_OFFSET), self.TEXTURE_WEIGHT * texture), dim=1)
 
 
 IMAGENET_MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
