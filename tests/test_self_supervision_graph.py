@@ -181,4 +181,32 @@ def test_batch_from_an_unsupervised_graph_is_empty(make_graph):
     g = make_graph()
     g.add_features(features_at(0.0))
     batch = g.sample_batch(np.random.default_rng(0), max_nodes=10, max_pixels=100)
-    assert batch.features.shape == (0, 0) and batch.supervised_node_count == 0 and batch.node_count == 1
+    assert batch.features.shape == (0, C) and batch.supervised_node_count == 0 and batch.node_count == 1
+
+
+def test_batch_takes_nodes_of_the_newest_feature_dimension(make_graph):
+    g = make_graph(d_main=0.5)
+    old = g.add_features(features_at(0.0, 1))
+    wide = features_at(0.0, 2).features.to_numpy()
+    new_backbone = features_at(3.0, 2).model_copy(update={"features": NDArray.from_numpy(np.concatenate([wide, wide]))})
+    new = g.add_features(new_backbone)
+    g.add_foothold(foothold_at(4.5, radius=0.3))  # seen by both
+    assert old.supervised and new.supervised
+    batch = g.sample_batch(np.random.default_rng(0), max_nodes=100, max_pixels=10_000)
+    assert batch.features.shape == (new.labelled_pixels().size, 2 * C)
+
+
+def test_float16_features_are_stored_as_sent_and_batched_as_float32(make_graph):
+    g = make_graph()
+    msg = features_at(0.0, 1)
+    half = msg.model_copy(update={"features": NDArray.from_numpy(msg.features.to_numpy().astype(np.float16))})
+    node = g.add_features(half)
+    g.add_foothold(foothold_at(1.5, radius=0.3))
+    assert node.features.dtype == np.float16
+    batch = g.sample_batch(np.random.default_rng(0), max_nodes=1, max_pixels=10_000)
+    pixels = node.labelled_pixels()
+    assert batch.features.dtype == np.float32
+    assert np.array_equal(batch.features, node.features[pixels].astype(np.float32))
+    g.close()
+    reopened = make_graph()
+    assert reopened.nodes[node.id].features.dtype == np.float16

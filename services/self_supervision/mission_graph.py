@@ -214,13 +214,15 @@ class MissionGraph:
     def sample_batch(self, rng: np.random.Generator, max_nodes: int, max_pixels: int) -> BatchArrays:
         """Supervised pixels of up to ``max_nodes`` randomly chosen supervised nodes (at most
         ``max_pixels``, drawn uniformly among them) and as many random pixels of the same nodes
-        as context (for the trainer's out-of-distribution monitoring)."""
+        as context (for the trainer's out-of-distribution monitoring). With no supervised node
+        the arrays are empty, (0, C) with C the newest node's feature dimension."""
         supervised = self.supervised_nodes()
-        chosen_idx = rng.choice(len(supervised), size=min(max_nodes, len(supervised)), replace=False)
-        chosen = [supervised[i] for i in sorted(chosen_idx.tolist())]
-        channels = chosen[0].features.shape[1] if chosen else 0
-        if chosen and any(n.features.shape[1] != channels for n in chosen):
-            raise ValueError("supervised nodes hold features of different dimensions")
+        # Only nodes with the newest node's feature dimension: after a backbone change the older
+        # nodes' features mean nothing to the network being trained.
+        channels = self.nodes[self._last_node_id].features.shape[1] if self.nodes else 0
+        candidates = [n for n in supervised if n.features.shape[1] == channels]
+        chosen_idx = rng.choice(len(candidates), size=min(max_nodes, len(candidates)), replace=False)
+        chosen = [candidates[i] for i in sorted(chosen_idx.tolist())]
         # Keep each array inside the wire's per-array bound.
         max_pixels = min(max_pixels, MAX_ARRAY_BYTES // max(4 * channels, 1))
         owners, pixels = [], []
