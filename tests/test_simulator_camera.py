@@ -1,0 +1,73 @@
+"""Onboard camera: published intrinsics/extrinsics agree with the rendered segmentation."""
+
+import numpy as np
+import pytest
+
+from services.simulator import onboard_camera
+from services.simulator.simulation import Simulation
+
+
+@pytest.fixture(scope="module")
+def foam_view():
+    # The robot stands on concrete facing +x with the foam board (x 0.5..2.5, y +-0.75) ahead.
+    sim = Simulation("foam", 0, visual=True)
+    sim.robot.set_visible(False)
+    for _ in range(20):
+        sim.step()
+    cap = sim.capture(224, 224)
+    board = next(i for i, p in enumerate(sim.scenario.layout.patches) if p.material.name == "foam")
+    yield sim, cap, board
+    sim.close()
+
+
+def test_patch_corner_projects_onto_the_segmentation_edge(foam_view):
+    sim, cap, board = foam_view
+    p = sim.scenario.layout.patches[board]
+    board_body = sim.terrain.patch_bodies[board]
+    T = cap.T_world_camera
+    for cx, cy, sx, sy in ((p.x0, p.y0, 1, 1), (p.x0, p.y1, 1, -1)):
+        ((u, v, z),) = cap.intrinsics.project(T, np.array([[cx, cy, 0.0]]))
+        assert z > 0 and 2 <= u < 222 and 2 <= v < 222, "corner must be in view"
+        # The renderer rasterises at integer vertex positions: allow 2 px.
+        iu, iv = int(round(u)), int(round(v))
+        window = cap.body_ids[iv - 2 : iv + 3, iu - 2 : iu + 3]
+        assert (window == board_body).any() and (window != board_body).any(), "corner pixel is not on the edge"
+        # Just inside the corner is the board, just outside is not.
+        inside, outside = cap.intrinsics.project(
+            T, np.array([[cx + sx * 0.08, cy + sy * 0.08, 0.0], [cx - sx * 0.08, cy - sy * 0.08, 0.0]])
+        )
+        assert cap.body_ids[int(round(inside[1])), int(round(inside[0]))] == board_body
+        assert cap.body_ids[int(round(outside[1])), int(round(outside[0]))] != board_body
+
+
+def test_ground_truth_maps_agree_with_patch_ids(foam_view):
+    sim, cap, _ = foam_view
+    friction, stiffness, material = sim.terrain.labels_of_bodies(cap.body_ids)
+    k = cap.intrinsics
+    v, u = np.mgrid[0 : k.height, 0 : k.width]
+    rays = np.stack([(u - k.cx) / k.fx, (v - k.cy) / k.fy, np.ones_like(u, dtype=float)], axis=-1)
+    points = (rays * cap.depth[..., None]) @ cap.T_world_camera[:3, :3].T + cap.T_world_camera[:3, 3]
+    terrain = material >= 0
+    assert terrain.mean() > 0.5 and (~terrain).any(), "view must hold terrain and scenery/sky"
+    # Unprojected terrain pixels lie on the ground and inside the patch the map names.
+    on_ground = np.abs(points[..., 2][terrain]) < 0.02
+    assert on_ground.mean() > 0.99
+    patch = sim.terrain.patch_at(points[..., :2][terrain])
+    agree = sim.terrain.material[patch] == material[terrain]
+    assert agree.mean() > 0.99
+    np.testing.assert_array_equal(
+        friction[terrain], sim.terrain.friction[sim.terrain.patch_of_body[cap.body_ids[terrain]]]
+    )
+    assert np.isnan(friction[~terrain]).all() and np.isnan(stiffness[~terrain]).all()
+
+
+def test_robot_body_is_hidden_from_the_onboard_camera(foam_view):
+    sim, cap, _ = foam_view
+    assert not (cap.body_ids == sim.robot.body).any()
+    sim.robot.set_visible(True)
+    try:
+        eye = sim.state.position + np.array([-1.0, -1.0, 0.8])
+        behind = onboard_camera.capture(sim.client, cap.intrinsics, onboard_camera.look_at(eye, sim.state.position))
+        assert (behind.body_ids == sim.robot.body).any(), "a visible robot must show from outside"
+    finally:
+        sim.robot.set_visible(False)

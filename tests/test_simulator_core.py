@@ -1,0 +1,97 @@
+"""The simulator core through the service runner: topics, rates, stamps, commands."""
+
+import numpy as np
+import pytest
+
+from proto import keys, topics
+from proto.messages import Header, VelocityCommand
+from services.simulator import service
+from shared.bus import InMemoryBus
+from shared.codec import decode, encode
+from shared.service_runner import ServiceRunner
+from shared.service_table import spec
+
+
+def make_runner(**overrides):
+    settings = service.Settings(**overrides)
+    bus = InMemoryBus()
+    runner = ServiceRunner(service.build_core(settings), spec("simulator"), bus, settings)
+    runner.start()
+    return bus, runner
+
+
+def outputs(bus, topic):
+    prefix = keys.key(topic, "robot0")
+    return [decode(p, topic.message, k) for k, p in bus.published if k == prefix]
+
+
+def command(vx, vy=0.0, yaw_rate=0.0):
+    return VelocityCommand(header=Header(stamp_ns=0, seq=0, source="operator"), vx=vx, vy=vy, yaw_rate=yaw_rate)
+
+
+@pytest.fixture(scope="module")
+def outdoor_run():
+    bus, runner = make_runner(scenario="outdoor", seed=1)
+    runner.run_ticks(25)
+    yield bus, runner
+    runner.close()
+    runner.core.close()
+
+
+def test_every_control_step_publishes_state_and_truth_stamped_with_sim_time(outdoor_run):
+    bus, runner = outdoor_run
+    stamps = [(k + 1) * 20_000_000 for k in range(25)]
+    for topic in (topics.PROPRIOCEPTION, topics.HEIGHT_SAMPLES, topics.POSE, topics.GT_FEET):
+        msgs = outputs(bus, topic)
+        assert [m.header.stamp_ns for m in msgs] == stamps, topic.name
+        assert [m.header.seq for m in msgs] == list(range(25))
+    heights = outputs(bus, topics.HEIGHT_SAMPLES)[-1]
+    assert heights.heights.shape == (4, 52) and heights.pattern_xy.shape == (52, 2)
+    assert runner.stats.errors == 0 and runner.stats.rejected == 0
+
+
+def test_camera_frames_at_5_hz_with_matching_ground_truth(outdoor_run):
+    bus, _ = outdoor_run
+    frames, truths = outputs(bus, topics.CAMERA), outputs(bus, topics.GT_IMAGE)
+    assert [f.header.stamp_ns for f in frames] == [20_000_000, 220_000_000, 420_000_000]
+    assert [t.frame_seq for t in truths] == [f.header.seq for f in frames]
+    f, t = frames[-1], truths[-1]
+    assert f.image.shape == (224, 224, 3) and f.depth.shape == (224, 224)
+    material = t.material_id.to_numpy()
+    friction = t.friction.to_numpy()
+    assert (material >= 0).mean() > 0.3, "the camera sees terrain"
+    assert np.isnan(friction[material < 0]).all() and not np.isnan(friction[material >= 0]).any()
+    T = np.asarray(f.camera.T_world_camera).reshape(4, 4)
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+    assert T[2, 3] > 0.2, "camera above the ground"
+
+
+def test_no_camera_topics_when_the_camera_is_off():
+    bus, runner = make_runner(scenario="whiteboard", camera=False)
+    runner.run_ticks(12)
+    assert outputs(bus, topics.CAMERA) == [] and outputs(bus, topics.GT_IMAGE) == []
+    assert len(outputs(bus, topics.PROPRIOCEPTION)) == 12
+    runner.close()
+    runner.core.close()
+
+
+def test_operator_command_overrides_and_invalid_commands_are_rejected():
+    bus, runner = make_runner(scenario="random", seed=2, camera=False)
+    key = keys.key(topics.COMMAND, "robot0")
+    bus.put(key, encode(command(0.6, 0.0, 0.2)), topics.COMMAND.qos)
+    runner.run_ticks(60)
+    tracked = outputs(bus, topics.PROPRIOCEPTION)[-1].command
+    np.testing.assert_allclose(tracked, [0.6, 0.0, 0.2], atol=1e-9)
+    bus.put(key, encode(command(2.5)), topics.COMMAND.qos)  # valid message, beyond the A1
+    runner.run_ticks(5)
+    detail = runner.core.status_detail()
+    assert detail["commands_rejected"] == 1 and detail["commands"] == 1
+    np.testing.assert_allclose(outputs(bus, topics.PROPRIOCEPTION)[-1].command, [0.6, 0.0, 0.2], atol=1e-9)
+    bus.put(key, b"not a command", topics.COMMAND.qos)
+    runner.run_ticks(1)
+    assert runner.stats.rejected == 1 and runner.stats.errors == 0
+    assert len(outputs(bus, topics.PROPRIOCEPTION)) == 66, "the simulation carries on"
+    status = runner.status()
+    assert status.detail["sim_time_s"] == pytest.approx(66 * 0.02) and status.detail["falls"] == 0
+    runner.close()
+    runner.core.close()
