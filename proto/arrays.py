@@ -23,7 +23,7 @@ class NDArray(BaseModel):
     costs one copy, not a msgpack round trip.
     """
 
-    model_config = ConfigDict(frozen=True, arbitrary_types_allowed=False)
+    model_config = ConfigDict(frozen=True, extra="forbid", ser_json_bytes="base64", val_json_bytes="base64")
 
     dtype: DType
     shape: tuple[int, ...] = Field(max_length=MAX_NDIM)

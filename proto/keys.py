@@ -50,6 +50,12 @@ def pattern(topic: Topic, robot: str | None = None) -> str:
     return "/".join((ROOT, robot_chunk, topic.service, topic.name, _version_chunk()))
 
 
+def status_pattern(robot: str | None = None) -> str:
+    """Every service's status key."""
+    robot_chunk = "*" if robot is None else _chunk(robot, "robot")
+    return "/".join((ROOT, robot_chunk, "*", "status", _version_chunk()))
+
+
 def everything() -> str:
     return f"{ROOT}/**"
 

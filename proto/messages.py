@@ -56,7 +56,8 @@ class Header(BaseModel):
 class Message(BaseModel):
     """Base of every message: unknown fields are errors, not silently dropped data."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # JSON (MCAP recordings, `ptp echo`) carries bytes as base64 so it round-trips.
+    model_config = ConfigDict(extra="forbid", frozen=True, ser_json_bytes="base64", val_json_bytes="base64")
 
     header: Header
 

@@ -1,4 +1,4 @@
-"""The transport seam: a bytes-level Bus with a real Zenoh implementation and an in-memory one.
+"""The transport seam: a Bus of frames (payload + attachment), with a real Zenoh implementation and an in-memory one.
 
 Services never see the bus directly; the ServiceRunner does the encoding, decoding and queueing,
 so the same runner and core run over Zenoh in production and over InMemoryBus in unit tests.
@@ -12,11 +12,12 @@ from collections.abc import Callable
 from typing import Protocol
 
 from proto.topics import QoS
+from shared.codec import Frame
 
-SampleCallback = Callable[[str, bytes], None]
-# A queryable handler gets the query key, its payload and a reply function (call it once,
-# with the reply bytes, or None for no reply), so the answer can come from another thread.
-QueryHandler = Callable[[str, bytes, Callable[[bytes | None], None]], None]
+SampleCallback = Callable[[str, Frame], None]
+# A queryable handler gets the query key, its frame and a reply function (call it once, with
+# the reply frame, or None for no reply).
+QueryHandler = Callable[[str, Frame, Callable[[Frame | None], None]], None]
 
 
 class Closeable(Protocol):
@@ -25,7 +26,7 @@ class Closeable(Protocol):
 
 class Bus(ABC):
     @abstractmethod
-    def put(self, key: str, payload: bytes, qos: QoS) -> None: ...
+    def put(self, key: str, frame: Frame, qos: QoS) -> None: ...
 
     @abstractmethod
     def subscribe(self, key_expr: str, callback: SampleCallback) -> Closeable: ...
@@ -34,7 +35,7 @@ class Bus(ABC):
     def serve(self, key_expr: str, handler: QueryHandler) -> Closeable: ...
 
     @abstractmethod
-    def query(self, key: str, payload: bytes, timeout_s: float) -> list[tuple[str, bytes]]: ...
+    def query(self, key: str, frame: Frame, timeout_s: float) -> list[tuple[str, Frame]]: ...
 
     @abstractmethod
     def declare_liveliness(self, key: str) -> Closeable: ...
@@ -70,7 +71,10 @@ class _Handle:
 
 
 class InMemoryBus(Bus):
-    """Synchronous in-process bus: put() delivers to every matching subscriber before it returns."""
+    """Synchronous in-process bus: put() delivers to every matching subscriber before it returns.
+
+    Frames are passed as they are: both parts are immutable bytes.
+    """
 
     def __init__(self) -> None:
         self._lock = threading.RLock()
@@ -78,7 +82,7 @@ class InMemoryBus(Bus):
         self._queryables: dict[int, tuple[str, QueryHandler]] = {}
         self._tokens: dict[int, str] = {}
         self._next = 0
-        self.published: list[tuple[str, bytes]] = []  # every put, in order, for assertions
+        self.published: list[tuple[str, Frame]] = []  # every put, in order, for assertions
 
     def _add(self, table: dict, value) -> _Handle:
         with self._lock:
@@ -87,12 +91,13 @@ class InMemoryBus(Bus):
             table[handle_id] = value
         return _Handle(lambda: table.pop(handle_id, None))
 
-    def put(self, key: str, payload: bytes, qos: QoS) -> None:
+    def put(self, key: str, frame: Frame, qos: QoS) -> None:
+        frame = Frame(*frame)
         with self._lock:
-            self.published.append((key, payload))
+            self.published.append((key, frame))
             targets = [cb for expr, cb in self._subs.values() if key_matches(expr, key)]
         for cb in targets:
-            cb(key, payload)
+            cb(key, frame)
 
     def subscribe(self, key_expr: str, callback: SampleCallback) -> Closeable:
         return self._add(self._subs, (key_expr, callback))
@@ -100,19 +105,19 @@ class InMemoryBus(Bus):
     def serve(self, key_expr: str, handler: QueryHandler) -> Closeable:
         return self._add(self._queryables, (key_expr, handler))
 
-    def query(self, key: str, payload: bytes, timeout_s: float) -> list[tuple[str, bytes]]:
+    def query(self, key: str, frame: Frame, timeout_s: float) -> list[tuple[str, Frame]]:
         with self._lock:
             targets = [(expr, h) for expr, h in self._queryables.values() if key_matches(expr, key) or key_matches(key, expr)]
-        replies: list[tuple[str, bytes]] = []
+        replies: list[tuple[str, Frame]] = []
         for _expr, handler in targets:
             done = threading.Event()
 
-            def reply(data: bytes | None, _done=done) -> None:
+            def reply(data: Frame | None, _done=done) -> None:
                 if data is not None:
-                    replies.append((key, data))
+                    replies.append((key, Frame(*data)))
                 _done.set()
 
-            handler(key, payload, reply)
+            handler(key, Frame(*frame), reply)
             done.wait(timeout_s)
         return replies
 

@@ -1,15 +1,19 @@
-"""Message <-> bytes. msgpack for the structure; array bytes framed after it, uncopied by msgpack.
+"""Message <-> wire frame: msgpack for the structure, array bytes carried beside it uncopied.
 
-Frame: ``b"PTP" + version byte | u32 body length | msgpack body | array buffers...``.
-The body holds ``[type name, tree]`` where each NDArray is ``{"__nd__": [dtype, shape, offset, size]}``
-pointing into the buffer section. Carrying big arrays outside msgpack was measured at about
-0.8x raw Zenoh throughput at 1 MB, against 0.5x for msgpack of a whole ``model_dump()``.
+A frame is two byte strings, sent as a Zenoh sample's payload and attachment:
+- payload: the bytes of the message's largest array, as they are (no copy on either side);
+  empty for a message without arrays;
+- attachment: ``b"PTP" + version byte | u32 LE body length | msgpack body | other arrays``.
+The body is ``[type name, fields]``; each array is ``{"__nd__": [dtype, shape, offset, size]}``,
+offset -1 meaning "the payload", else an offset into the attachment's array section.
+Measured here: msgpack of a whole ``model_dump()`` reached about 0.5x raw Zenoh throughput at
+1 MB; carrying the array beside the body, uncopied, is what gets close to raw.
 """
 
 from __future__ import annotations
 
 import struct
-from typing import Any, TypeVar
+from typing import Any, NamedTuple, TypeVar
 
 import msgpack
 from pydantic import BaseModel, ValidationError
@@ -20,51 +24,81 @@ from proto.messages import Message
 MAGIC = b"PTP\x01"
 _PREFIX = struct.Struct("<4sI")
 _ND = "__nd__"
+_IN_PAYLOAD = -1
 M = TypeVar("M", bound=Message)
 
 
+class Frame(NamedTuple):
+    payload: bytes
+    attachment: bytes
+
+
 class DecodeError(ValueError):
-    """The one error a bad payload raises: which key, which field, why."""
+    """The one error a bad frame raises: which key, which field, why."""
 
     def __init__(self, key: str, field: str, reason: str):
         self.key, self.field, self.reason = key, field, reason
         super().__init__(f"{key or '<no key>'}: field {field or '<payload>'}: {reason}")
 
 
-def _tree(value: Any, buffers: list[bytes], offset: list[int]) -> Any:
+def _arrays(value: Any, found: list[NDArray]) -> None:
     if isinstance(value, NDArray):
-        size = len(value.data)
-        ref = {_ND: [value.dtype, list(value.shape), offset[0], size]}
-        buffers.append(value.data)
-        offset[0] += size
-        return ref
+        found.append(value)
+    elif isinstance(value, BaseModel):
+        for name in type(value).model_fields:
+            _arrays(getattr(value, name), found)
+    elif isinstance(value, (list, tuple)):
+        for v in value:
+            _arrays(v, found)
+    elif isinstance(value, dict):
+        for v in value.values():
+            _arrays(v, found)
+
+
+def _tree(value: Any, refs: dict[int, list]) -> Any:
+    if isinstance(value, NDArray):
+        return {_ND: refs[id(value)]}
     if isinstance(value, BaseModel):
-        return {name: _tree(getattr(value, name), buffers, offset) for name in type(value).model_fields}
+        return {name: _tree(getattr(value, name), refs) for name in type(value).model_fields}
     if isinstance(value, (list, tuple)):
-        return [_tree(v, buffers, offset) for v in value]
+        return [_tree(v, refs) for v in value]
     if isinstance(value, dict):
-        return {k: _tree(v, buffers, offset) for k, v in value.items()}
+        return {k: _tree(v, refs) for k, v in value.items()}
     return value
 
 
-def encode(message: Message) -> bytes:
-    buffers: list[bytes] = []
-    tree = _tree(message, buffers, [0])
-    body = msgpack.packb([type(message).__name__, tree], use_bin_type=True)
-    return b"".join([_PREFIX.pack(MAGIC, len(body)), body, *buffers])
+def encode(message: Message) -> Frame:
+    arrays: list[NDArray] = []
+    _arrays(message, arrays)
+    largest = max(arrays, key=lambda a: len(a.data), default=None)
+    refs: dict[int, list] = {}
+    side: list[bytes] = []
+    offset = 0
+    for a in arrays:
+        if a is largest:
+            refs[id(a)] = [a.dtype, list(a.shape), _IN_PAYLOAD, len(a.data)]
+        else:
+            refs[id(a)] = [a.dtype, list(a.shape), offset, len(a.data)]
+            side.append(a.data)
+            offset += len(a.data)
+    body = msgpack.packb([type(message).__name__, _tree(message, refs)], use_bin_type=True)
+    attachment = b"".join([_PREFIX.pack(MAGIC, len(body)), body, *side])
+    return Frame(largest.data if largest is not None else b"", attachment)
 
 
-def decode(payload: bytes | bytearray | memoryview, message_type: type[M], key: str = "") -> M:
-    view = memoryview(payload)
+def decode(frame: Frame | tuple[bytes, bytes | None], message_type: type[M], key: str = "") -> M:
+    payload, attachment = frame
+    payload = bytes(payload) if not isinstance(payload, bytes) else payload
+    view = memoryview(attachment if attachment is not None else b"")
     if len(view) < _PREFIX.size:
-        raise DecodeError(key, "", f"payload of {len(view)} bytes is shorter than the frame prefix")
+        raise DecodeError(key, "", f"attachment of {len(view)} bytes is shorter than the frame prefix")
     magic, body_len = _PREFIX.unpack_from(view)
     if magic != MAGIC:
         raise DecodeError(key, "", f"bad frame magic {bytes(magic)!r}")
     start = _PREFIX.size
     if start + body_len > len(view):
-        raise DecodeError(key, "", f"body length {body_len} runs past the {len(view)}-byte payload")
-    buffers = view[start + body_len :]
+        raise DecodeError(key, "", f"body length {body_len} runs past the {len(view)}-byte attachment")
+    side = view[start + body_len :]
 
     def hook(obj: dict) -> Any:
         ref = obj.get(_ND)
@@ -73,9 +107,13 @@ def decode(payload: bytes | bytearray | memoryview, message_type: type[M], key: 
         if not (isinstance(ref, list) and len(ref) == 4 and isinstance(ref[2], int) and isinstance(ref[3], int)):
             raise DecodeError(key, _ND, "malformed array reference")
         dtype, shape, off, size = ref
-        if off < 0 or size < 0 or off + size > len(buffers):
-            raise DecodeError(key, _ND, f"array bytes [{off}, {off + size}) outside the {len(buffers)}-byte buffer")
-        return {"dtype": dtype, "shape": shape, "data": bytes(buffers[off : off + size])}
+        if off == _IN_PAYLOAD:
+            if size != len(payload):
+                raise DecodeError(key, _ND, f"array of {size} bytes, payload has {len(payload)}")
+            return {"dtype": dtype, "shape": shape, "data": payload}
+        if off < 0 or size < 0 or off + size > len(side):
+            raise DecodeError(key, _ND, f"array bytes [{off}, {off + size}) outside the {len(side)}-byte section")
+        return {"dtype": dtype, "shape": shape, "data": bytes(side[off : off + size])}
 
     try:
         unpacked = msgpack.unpackb(view[start : start + body_len], object_hook=hook, raw=False, strict_map_key=False)

@@ -18,7 +18,7 @@ from proto import keys
 from proto.messages import Message, ServiceStatus
 from proto.topics import QoS
 from shared.bus import Bus, Closeable
-from shared.codec import DecodeError, decode, encode
+from shared.codec import DecodeError, Frame, decode, encode
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 from shared.service_table import ServiceSpec
 from shared.settings import ServiceSettings
@@ -33,13 +33,13 @@ class Inbox:
 
     def __init__(self, capacity: int = 256):
         self._cv = threading.Condition()
-        self._fifo: deque[tuple[str, bytes]] = deque()
-        self._latest: OrderedDict[str, bytes] = OrderedDict()
+        self._fifo: deque[tuple[str, Frame]] = deque()
+        self._latest: OrderedDict[str, Frame] = OrderedDict()
         self._capacity = capacity
         self._closing = False
         self.superseded = 0  # latest-only samples replaced before they were processed
 
-    def push(self, key: str, payload: bytes, qos: QoS) -> bool:
+    def push(self, key: str, payload: Frame, qos: QoS) -> bool:
         with self._cv:
             if qos is QoS.LATEST:
                 if self._latest.pop(key, None) is not None:
@@ -147,11 +147,11 @@ class ServiceRunner:
         self._handles.append(self.bus.declare_liveliness(keys.liveliness(self.robot, self.spec.name)))
         self._state = "running"
 
-    def _on_sample(self, key: str, payload: bytes, qos: QoS) -> None:
+    def _on_sample(self, key: str, payload: Frame, qos: QoS) -> None:
         self.stats.received += 1
         self.inbox.push(key, payload, qos)
 
-    def _on_query(self, key: str, payload: bytes, reply: Callable[[bytes | None], None]) -> None:
+    def _on_query(self, key: str, payload: Frame, reply: Callable[[Frame | None], None]) -> None:
         # Answered in the transport's thread, under the core lock, so a querier waits for the
         # answer only, not for this service's whole inbox.
         self.stats.received += 1
@@ -186,7 +186,7 @@ class ServiceRunner:
             self.stats.window_steps += 1
             self.stats.window_seconds += dt
 
-    def _decode(self, key: str, payload: bytes, want_request: bool) -> Envelope | None:
+    def _decode(self, key: str, payload: Frame, want_request: bool) -> Envelope | None:
         try:
             robot, topic = keys.topic_of(key)
             message_type = topic.request if want_request else topic.message
@@ -199,7 +199,7 @@ class ServiceRunner:
         self.stats.last_stamp_ns = max(self.stats.last_stamp_ns, message.header.stamp_ns)
         return Envelope(topic, robot, message)
 
-    def _handle(self, item: tuple[str, bytes]) -> None:
+    def _handle(self, item: tuple[str, Frame]) -> None:
         key, payload = item
         envelope = self._decode(key, payload, want_request=False)
         if envelope is not None:

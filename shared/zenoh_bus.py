@@ -9,6 +9,7 @@ import zenoh
 
 from proto.topics import QoS
 from shared.bus import Bus, Closeable, QueryHandler, SampleCallback
+from shared.codec import Frame
 
 log = logging.getLogger(__name__)
 
@@ -20,6 +21,12 @@ _PUBLISHER_QOS = {
         reliability=zenoh.Reliability.BEST_EFFORT, congestion_control=zenoh.CongestionControl.DROP, express=True
     ),
 }
+
+
+def _frame_of(sample_or_query) -> Frame:
+    payload = sample_or_query.payload
+    attachment = sample_or_query.attachment
+    return Frame(payload.to_bytes() if payload is not None else b"", attachment.to_bytes() if attachment is not None else b"")
 
 
 class _Undeclare:
@@ -44,7 +51,7 @@ class ZenohBus(Bus):
     def session(self) -> zenoh.Session:
         return self._session
 
-    def put(self, key: str, payload: bytes, qos: QoS) -> None:
+    def put(self, key: str, frame: Frame, qos: QoS) -> None:
         pub = self._publishers.get(key)
         if pub is None:
             with self._lock:
@@ -52,7 +59,8 @@ class ZenohBus(Bus):
                 if pub is None:
                     pub = self._session.declare_publisher(key, **_PUBLISHER_QOS[qos])
                     self._publishers[key] = pub
-        pub.put(payload)
+        # The array bytes go as the payload, untouched; the msgpack body rides in the attachment.
+        pub.put(frame[0], attachment=frame[1])
 
     def _track(self, entity) -> Closeable:
         handle = _Undeclare(entity)
@@ -63,31 +71,30 @@ class ZenohBus(Bus):
     def subscribe(self, key_expr: str, callback: SampleCallback) -> Closeable:
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind == zenoh.SampleKind.PUT and not self._closed:
-                callback(str(sample.key_expr), sample.payload.to_bytes())
+                callback(str(sample.key_expr), _frame_of(sample))
 
         return self._track(self._session.declare_subscriber(key_expr, on_sample))
 
     def serve(self, key_expr: str, handler: QueryHandler) -> Closeable:
         def on_query(query: zenoh.Query) -> None:
-            payload = query.payload.to_bytes() if query.payload is not None else b""
             key = str(query.key_expr)
 
-            def reply(data: bytes | None) -> None:
+            def reply(data: Frame | None) -> None:
                 try:
                     if data is not None:
-                        query.reply(key, data)
+                        query.reply(key, data[0], attachment=data[1])
                 finally:
                     query.drop()  # sends the final reply so the querier stops waiting
 
-            handler(key, payload, reply)
+            handler(key, _frame_of(query), reply)
 
         return self._track(self._session.declare_queryable(key_expr, on_query, complete=True))
 
-    def query(self, key: str, payload: bytes, timeout_s: float) -> list[tuple[str, bytes]]:
+    def query(self, key: str, frame: Frame, timeout_s: float) -> list[tuple[str, Frame]]:
         replies = []
-        for reply in self._session.get(key, payload=payload, timeout=timeout_s):
+        for reply in self._session.get(key, payload=frame[0], attachment=frame[1], timeout=timeout_s):
             if reply.ok is not None:
-                replies.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+                replies.append((str(reply.ok.key_expr), _frame_of(reply.ok)))
             else:
                 log.warning("query %s: error reply %s", key, reply.err.payload.to_string())
         return replies

@@ -10,14 +10,14 @@ from hypothesis import strategies as st
 
 from proto import messages as m
 from proto.arrays import NDArray
-from shared.codec import DecodeError, decode, encode
+from shared.codec import DecodeError, Frame, decode, encode
 from tests.message_samples import sample
 
 ALL = m.ALL_MESSAGES
 
 
 def _equal(a, b) -> bool:
-    # NaN-safe comparison of dumps
+    # NaN-safe comparison: equal encodings
     return encode(a) == encode(b)
 
 
@@ -65,9 +65,9 @@ def test_physical_ranges_are_enforced():
 def test_error_names_key_field_and_reason():
     msg = sample(m.FootholdLabel)
     body = msgpack.packb(["FootholdLabel", {**msg.model_dump(), "friction": 7.0}], use_bin_type=True)
-    payload = b"PTP\x01" + len(body).to_bytes(4, "little") + body
+    attachment = b"PTP\x01" + len(body).to_bytes(4, "little") + body
     with pytest.raises(DecodeError) as info:
-        decode(payload, m.FootholdLabel, "ptp/r/decoder/foothold/v1")
+        decode(Frame(b"", attachment), m.FootholdLabel, "ptp/r/decoder/foothold/v1")
     assert info.value.key == "ptp/r/decoder/foothold/v1"
     assert info.value.field == "friction"
     assert "less than or equal" in info.value.reason
@@ -76,36 +76,39 @@ def test_error_names_key_field_and_reason():
 # --- fuzz: every failure is a DecodeError, nothing else escapes ---------------------------
 
 
-def _frame(type_name, tree, tail=b""):
+def _frame(type_name, tree, tail=b"", payload=b""):
     body = msgpack.packb([type_name, tree], use_bin_type=True)
-    return b"PTP\x01" + len(body).to_bytes(4, "little") + body + tail
+    return Frame(payload, b"PTP\x01" + len(body).to_bytes(4, "little") + body + tail)
 
 
 def _mutations(msg: m.Message, rng: np.random.Generator):
-    good = encode(msg)
+    payload, good = encode(msg)
     name = type(msg).__name__
     body_len = int.from_bytes(good[4:8], "little")
     tree = msgpack.unpackb(good[8 : 8 + body_len], raw=False)[1]
     tail = good[8 + body_len :]
-    yield bytes(rng.integers(0, 256, int(rng.integers(0, 64)), dtype=np.uint8))  # random bytes
-    yield good[: int(rng.integers(0, len(good)))]  # truncated
-    yield good[:8] + bytes(rng.integers(0, 256, 16, dtype=np.uint8)) + good[24:]  # corrupt body
-    yield _frame("NotAType", tree)
+    yield Frame(payload, bytes(rng.integers(0, 256, int(rng.integers(0, 64)), dtype=np.uint8)))  # random bytes
+    yield Frame(payload, good[: int(rng.integers(0, len(good)))])  # truncated attachment
+    yield Frame(payload, good[:8] + bytes(rng.integers(0, 256, 16, dtype=np.uint8)) + good[24:])  # corrupt body
+    if payload:
+        yield Frame(payload[: len(payload) // 2], good)  # truncated array payload
+        yield Frame(payload + b"\0", good)
+    yield _frame("NotAType", tree, tail, payload)
     for field in tree:
         for bad in ("a string", 2**64 - 1, -5, [1, 2], {"x": 1}, None, 3.5e300, float("nan")):
             if tree[field] == bad:
                 continue
-            yield _frame(name, {**tree, field: bad})
-    yield _frame(name, {**tree, "unexpected": 1})
+            yield _frame(name, {**tree, field: bad}, tail, payload)
+    yield _frame(name, {**tree, "unexpected": 1}, tail, payload)
     for field in list(tree):
-        yield _frame(name, {k: v for k, v in tree.items() if k != field})
+        yield _frame(name, {k: v for k, v in tree.items() if k != field}, tail, payload)
     # wrong shapes: an array reference whose shape disagrees with its bytes
     for field, value in tree.items():
         if isinstance(value, dict) and "__nd__" in value:
             dtype, shape, off, size = value["__nd__"]
-            yield _frame(name, {**tree, field: {"__nd__": [dtype, [*shape, 2], off, size]}}, tail)
-            yield _frame(name, {**tree, field: {"__nd__": [dtype, shape, off, size + 10**6]}})
-            yield _frame(name, {**tree, field: {"__nd__": "nonsense"}})
+            yield _frame(name, {**tree, field: {"__nd__": [dtype, [*shape, 2], off, size]}}, tail, payload)
+            yield _frame(name, {**tree, field: {"__nd__": [dtype, shape, off, size + 10**6]}}, tail, payload)
+            yield _frame(name, {**tree, field: {"__nd__": "nonsense"}}, tail, payload)
 
 
 @pytest.mark.parametrize("message_type", ALL, ids=lambda t: t.__name__)
@@ -128,10 +131,19 @@ def test_fuzz_decoding_rejects_with_one_error_type(message_type):
 
 @pytest.mark.parametrize("message_type", ALL, ids=lambda t: t.__name__)
 @settings(max_examples=50, deadline=None)
-@given(data=st.binary(max_size=256))
-def test_fuzz_random_bytes(message_type, data):
+@given(payload=st.binary(max_size=64), attachment=st.binary(max_size=256))
+def test_fuzz_random_bytes(message_type, payload, attachment):
     with pytest.raises(DecodeError):
-        decode(data, message_type, "ptp/fuzz")
+        decode(Frame(payload, attachment), message_type, "ptp/fuzz")
+
+
+def test_largest_array_travels_uncopied():
+    frame = sample(m.CameraFrame, 1, size=64)  # float32 depth is the largest array
+    wire = encode(frame)
+    assert wire.payload is frame.depth.data
+    back = decode(wire, m.CameraFrame)
+    assert back.depth.data is wire.payload
+    np.testing.assert_array_equal(back.image.to_numpy(), frame.image.to_numpy())
 
 
 def test_out_of_range_values_rejected_for_every_physical_field():

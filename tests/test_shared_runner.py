@@ -12,7 +12,7 @@ from proto import messages as m
 from proto import topics as t
 from proto.topics import QoS
 from shared.bus import InMemoryBus, key_matches
-from shared.codec import decode, encode
+from shared.codec import Frame, decode, encode
 from shared.service_core import Envelope
 from shared.service_runner import Inbox, ServiceRunner
 from shared.settings import ServiceSettings
@@ -55,7 +55,7 @@ def test_messages_flow_through_the_core_and_out():
 def test_bad_payloads_are_rejected_counted_and_the_service_carries_on():
     bus, core, runner = _runner()
     key = keys.key(t.FOOTHOLD, "r1")
-    bus.put(key, b"garbage", QoS.RELIABLE)
+    bus.put(key, Frame(b"", b"garbage"), QoS.RELIABLE)
     bus.put(key, encode(sample(m.GraphStats)), QoS.RELIABLE)  # right bytes, wrong type for the key
     bus.put("ptp/r1/decoder/foothold/v9", encode(_foothold(1)), QoS.RELIABLE)  # not subscribed: other schema
     bus.put(key, encode(_foothold(5)), QoS.RELIABLE)
@@ -110,7 +110,7 @@ def test_queries_are_answered_and_replies_fed_back():
     assert len(replies) == 1
     batch = decode(replies[0][1], m.TrainingBatch)
     assert batch.node_count == 1 and float(batch.features.to_numpy()[0, 0]) == request.seed
-    assert bus.query(keys.key(t.TRAINING_BATCH, "r1"), b"junk", 1.0) == []
+    assert bus.query(keys.key(t.TRAINING_BATCH, "r1"), Frame(b"", b"junk"), 1.0) == []
     assert runner.stats.rejected == 1
 
 

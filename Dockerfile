@@ -1,0 +1,21 @@
+# One image for every ptp service; docker-compose.yml picks the command per container.
+FROM python:3.11-slim
+
+ENV PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 MPLBACKEND=Agg
+# A compiler for pybullet's source build.
+RUN apt-get update && apt-get install -y --no-install-recommends build-essential \
+    && rm -rf /var/lib/apt/lists/*
+WORKDIR /app
+COPY requirements.txt .
+# CPU torch from PyTorch's CPU wheel index; the rest from PyPI, pinned.
+RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu "torch==2.13.0+cpu" \
+    && grep -v '^torch' requirements.txt > /tmp/req.txt && pip install -r /tmp/req.txt
+COPY proto proto
+COPY shared shared
+COPY services services
+COPY models models
+RUN mkdir -p var
+# Services run as an unprivileged user; var/ holds the Mission Graph store and checkpoints.
+RUN useradd --create-home ptp && chown -R ptp /app/var
+USER ptp
+CMD ["python", "-m", "shared.launcher"]

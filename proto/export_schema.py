@@ -1,0 +1,58 @@
+"""Export JSON Schema for every message and an index of every key to proto/schema/ (`make proto`).
+
+A tool outside Python decodes a ptp payload with these: the frame layout is in shared/codec.py's
+docstring, the body is msgpack of [type name, fields], arrays are {"__nd__": [dtype, shape, offset, size]}.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from proto import keys
+from proto.messages import ALL_MESSAGES, SCHEMA_VERSION
+from proto.topics import ALL_TOPICS
+
+SCHEMA_DIR = Path(__file__).resolve().parent / "schema"
+
+
+def rendered() -> dict[str, str]:
+    """File name -> content, exactly as written."""
+    files = {
+        f"{t.__name__}.schema.json": json.dumps(t.model_json_schema(), indent=2, sort_keys=True) + "\n"
+        for t in ALL_MESSAGES
+    }
+    index = {
+        "schema_version": SCHEMA_VERSION,
+        "frame": "b'PTP\\x01' | u32 LE body length | msgpack [type, fields] | array buffers",
+        "topics": [
+            {
+                "key": keys.pattern(t),
+                "message": t.message.__name__,
+                "qos": t.qos.value,
+                "ground_truth": t.ground_truth,
+                "request": t.request.__name__ if t.request else None,
+            }
+            for t in ALL_TOPICS
+        ],
+        "status": {"key": keys.status_pattern(), "message": "ServiceStatus", "qos": "reliable"},
+        "liveliness": keys.liveliness_pattern(),
+    }
+    files["index.json"] = json.dumps(index, indent=2, sort_keys=True) + "\n"
+    return files
+
+
+def main() -> None:
+    SCHEMA_DIR.mkdir(exist_ok=True)
+    files = rendered()
+    for stale in SCHEMA_DIR.glob("*.json"):
+        if stale.name not in files:
+            stale.unlink()
+    for name, content in files.items():
+        (SCHEMA_DIR / name).write_text(content)
+    print(f"wrote {len(files)} files to {SCHEMA_DIR}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

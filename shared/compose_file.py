@@ -1,0 +1,76 @@
+"""docker-compose.yml, derived from the service table (`make compose` writes it; a test checks it).
+
+A Zenoh router plus one container per service in client mode, connected to the router by an
+explicit endpoint with multicast scouting off (Docker networks do not carry multicast).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import yaml
+
+from shared.launcher import service_command
+from shared.service_table import SERVICES
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE_PATH = ROOT / "docker-compose.yml"
+ROUTER = "zenoh-router"
+ROUTER_PORT = 7447
+ZENOH_IMAGE = "eclipse/zenoh:1.10.2"
+# Services whose state must outlive the container: the Mission Graph store, checkpoints.
+PERSISTENT = ("self_supervision", "trainer")
+
+
+def compose() -> dict:
+    services: dict = {
+        ROUTER: {
+            "image": ZENOH_IMAGE,
+            "command": ["--listen", f"tcp/0.0.0.0:{ROUTER_PORT}", "--no-multicast-scouting"],
+            "ports": [f"{ROUTER_PORT}:{ROUTER_PORT}"],
+            "restart": "unless-stopped",
+        }
+    }
+    for s in SERVICES:
+        entry = {
+            "build": {"context": ".", "dockerfile": "Dockerfile"},
+            "image": "ptp:latest",
+            "command": service_command(s),
+            "environment": {
+                "PTP_ZENOH_MODE": "client",
+                "PTP_ZENOH_CONNECT": f"tcp/{ROUTER}:{ROUTER_PORT}",
+                "PTP_LOG_FORMAT": "json",
+            },
+            "depends_on": [ROUTER],
+            "restart": "unless-stopped",
+            "healthcheck": {
+                "test": ["CMD", "python", "-m", "shared.healthcheck", s.name],
+                "interval": "10s",
+                "timeout": "5s",
+                "retries": 3,
+                "start_period": "30s",
+            },
+        }
+        if s.name in PERSISTENT:
+            entry["volumes"] = [f"ptp-{s.name}:/app/var/{s.name}"]
+        services[s.name] = entry
+    return {
+        "name": "ptp",
+        "services": services,
+        "volumes": {f"ptp-{name}": {} for name in PERSISTENT},
+    }
+
+
+def render() -> str:
+    header = "# Generated from shared/service_table.py by `make compose`; a test checks it. Do not edit by hand.\n"
+    return header + yaml.safe_dump(compose(), sort_keys=False, width=120)
+
+
+def main() -> None:
+    COMPOSE_PATH.write_text(render())
+    print(f"wrote {COMPOSE_PATH}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,25 @@
+"""Container health check: exit 0 when the named service's liveliness token is visible."""
+
+from __future__ import annotations
+
+import sys
+
+from proto import keys
+from shared.zenoh_bus import ZenohBus
+from shared.zenoh_config import build_config
+
+
+def main() -> int:
+    service = sys.argv[1]
+    robot = sys.argv[2] if len(sys.argv) > 2 else "robot0"
+    bus = ZenohBus(build_config())
+    try:
+        alive = keys.liveliness(robot, service) in bus.alive(keys.liveliness_pattern(), 2.0)
+    finally:
+        bus.close()
+    print(f"{service}: {'alive' if alive else 'not alive'}")
+    return 0 if alive else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

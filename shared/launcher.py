@@ -1,0 +1,155 @@
+"""Start services from the service table as separate processes; restart crashes with back-off.
+
+`python -m shared.launcher [service ...]` (or `ptp up`) runs the whole stack or a subset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from shared import service_logging
+from shared.service_table import SERVICES, ServiceSpec, spec
+
+log = logging.getLogger("launcher")
+ROOT = Path(__file__).resolve().parents[1]
+STOP_GRACE_S = 5.0
+
+
+def service_command(s: ServiceSpec) -> list[str]:
+    """The command line that runs one service; docker-compose.yml uses exactly this too."""
+    return ["python", "-m", s.module]
+
+
+@dataclass
+class ManagedProcess:
+    spec: ServiceSpec
+    args: list[str]
+    env: dict[str, str]
+    log_dir: Path | None
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    backoff_s: float = 1.0
+    next_start: float = 0.0
+    started_at: float = 0.0
+    _log_file: object = field(default=None, repr=False)
+
+    def start(self) -> None:
+        cmd = [sys.executable if a == "python" else a for a in service_command(self.spec)] + self.args
+        out = None
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            self._log_file = open(self.log_dir / f"{self.spec.name}.log", "ab")  # noqa: SIM115 - lives with the process
+            out = self._log_file
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None)
+        self.started_at = time.monotonic()
+        log.info("started %s (pid %d): %s", self.spec.name, self.proc.pid, " ".join(cmd))
+
+    def poll(self, now: float) -> None:
+        if self.proc is None:
+            if now >= self.next_start:
+                self.start()
+            return
+        code = self.proc.poll()
+        if code is None:
+            if now - self.started_at > 30.0:
+                self.backoff_s = 1.0  # it ran a while: the next crash starts the back-off afresh
+            return
+        self.restarts += 1
+        self.next_start = now + self.backoff_s
+        log.warning("%s exited with %s; restart %d in %.0f s", self.spec.name, code, self.restarts, self.backoff_s)
+        self.backoff_s = min(self.backoff_s * 2, 30.0)
+        self.proc = None
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+
+    def wait(self, deadline: float) -> None:
+        if self.proc is None:
+            return
+        try:
+            self.proc.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop in time; killing", self.spec.name)
+            self.proc.kill()
+            self.proc.wait()
+
+
+class Launcher:
+    def __init__(
+        self,
+        names: Sequence[str] = (),
+        *,
+        service_args: dict[str, list[str]] | None = None,
+        env: dict[str, str] | None = None,
+        log_dir: Path | None = None,
+    ):
+        specs = [spec(n) for n in names] if names else list(SERVICES)
+        base_env = {**os.environ, **(env or {}), "PYTHONPATH": str(ROOT)}
+        self.processes = [
+            ManagedProcess(s, list((service_args or {}).get(s.name, [])), base_env, log_dir) for s in specs
+        ]
+        self._stop = threading.Event()
+
+    def run(self, until: threading.Event | None = None, poll_s: float = 0.2) -> None:
+        until = until or self._stop
+        try:
+            while not until.is_set():
+                now = time.monotonic()
+                for p in self.processes:
+                    p.poll(now)
+                until.wait(poll_s)
+        finally:
+            self.stop()
+
+    def start(self) -> threading.Thread:
+        th = threading.Thread(target=self.run, name="launcher", daemon=True)
+        th.start()
+        return th
+
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    def stop(self) -> None:
+        for p in self.processes:
+            p.stop()
+        deadline = time.monotonic() + STOP_GRACE_S
+        for p in self.processes:
+            p.wait(deadline)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="ptp up", description=__doc__)
+    parser.add_argument("services", nargs="*", help="subset to start (default: all)")
+    parser.add_argument("--log-dir", type=Path, default=None, help="write each service's output here")
+    parser.add_argument("--no-status", action="store_true", help="do not print the status table")
+    args = parser.parse_args(argv)
+    service_logging.configure("launcher")
+    launcher = Launcher(args.services, log_dir=args.log_dir)
+    signal.signal(signal.SIGTERM, lambda *_: launcher.request_stop())
+    signal.signal(signal.SIGINT, lambda *_: launcher.request_stop())
+    monitor = None
+    if not args.no_status:
+        from shared.status_monitor import StatusMonitor
+
+        monitor = StatusMonitor()
+        monitor.print_every(5.0, launcher._stop)
+    try:
+        launcher.run()
+    finally:
+        if monitor is not None:
+            monitor.close()
+
+
+if __name__ == "__main__":
+    main()

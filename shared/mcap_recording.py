@@ -1,0 +1,99 @@
+"""Record every ptp key to MCAP (JSON messages with JSON Schema: Foxglove shows them) and replay.
+
+Each MCAP message's log_time is the receive wall time (for 1x replay pacing) and its
+publish_time the message's header stamp (simulation time).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from proto import keys
+from proto.messages import Message
+from shared.bus import Bus
+from shared.codec import DecodeError, decode, encode
+
+
+class McapRecorder:
+    def __init__(self, bus: Bus, path: Path, key_expr: str = keys.everything()):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._writer = Writer(self._file)
+        self._writer.start(profile="", library="ptp")
+        self._schemas: dict[type, int] = {}
+        self._channels: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self.count = 0
+        self.skipped = 0
+        self._sub = bus.subscribe(key_expr, self._on_sample)
+
+    def _channel(self, key: str, message_type: type[Message]) -> int:
+        if message_type not in self._schemas:
+            schema = json.dumps(message_type.model_json_schema()).encode()
+            self._schemas[message_type] = self._writer.register_schema(
+                name=message_type.__name__, encoding="jsonschema", data=schema
+            )
+        if key not in self._channels:
+            self._channels[key] = self._writer.register_channel(
+                topic=key, message_encoding="json", schema_id=self._schemas[message_type]
+            )
+        return self._channels[key]
+
+    def _on_sample(self, key: str, payload: bytes) -> None:
+        try:
+            _robot, topic = keys.topic_of(key)
+            message = decode(payload, topic.message, key)
+        except (keys.KeyError_, DecodeError):
+            self.skipped += 1
+            return
+        with self._lock:
+            if self._file.closed:
+                return
+            self._writer.add_message(
+                channel_id=self._channel(key, topic.message),
+                log_time=time.time_ns(),
+                publish_time=message.header.stamp_ns,
+                sequence=message.header.seq % 2**32,
+                data=message.model_dump_json().encode(),
+            )
+            self.count += 1
+
+    def close(self) -> None:
+        self._sub.close()
+        with self._lock:
+            self._writer.finish()
+            self._file.close()
+
+
+def read_recording(path: Path):
+    """(log_time_ns, key, message) in log-time order."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _schema, channel, record in reader.iter_messages(log_time_order=True):
+            _robot, topic = keys.topic_of(channel.topic)
+            yield record.log_time, channel.topic, topic.message.model_validate_json(record.data)
+
+
+def replay(bus: Bus, path: Path, *, speed: float | None = 1.0) -> int:
+    """Publish a recording back in time order; speed None = as fast as possible."""
+    start_wall = time.monotonic()
+    first = None
+    n = 0
+    for log_time, key, message in read_recording(path):
+        if speed is not None:
+            first = log_time if first is None else first
+            due = start_wall + (log_time - first) / 1e9 / speed
+            delay = due - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+        _robot, topic = keys.topic_of(key)
+        bus.put(key, encode(message), topic.qos)
+        n += 1
+    return n

@@ -1,0 +1,147 @@
+"""The `ptp` command: up, status, echo, record, replay, command."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+from proto import keys
+from proto import messages as m
+from proto import topics as t
+from shared.codec import DecodeError, decode, encode
+from shared.zenoh_bus import ZenohBus
+from shared.zenoh_config import build_config
+
+
+def _summary(message: m.Message) -> dict:
+    """JSON-friendly view: arrays and blobs as shape/dtype/size, not bytes."""
+
+    def walk(value):
+        if isinstance(value, dict):
+            if set(value) == {"dtype", "shape", "data"}:
+                return {"dtype": value["dtype"], "shape": value["shape"]}
+            return {k: walk(v) for k, v in value.items()}
+        if isinstance(value, list):
+            return [walk(v) for v in value]
+        if isinstance(value, bytes):
+            return f"<{len(value)} bytes>"
+        return value
+
+    return walk(message.model_dump())
+
+
+def cmd_status(args) -> None:
+    from shared.status_monitor import StatusMonitor
+
+    monitor = StatusMonitor()
+    time.sleep(args.wait)
+    print(monitor.table())
+    monitor.close()
+
+
+def cmd_echo(args) -> None:
+    bus = ZenohBus(build_config())
+    done = threading.Event()
+    count = [0]
+
+    def on_sample(key: str, payload: bytes) -> None:
+        try:
+            _robot, topic = keys.topic_of(key)
+            print(json.dumps({"key": key, **_summary(decode(payload, topic.message, key))}), flush=True)
+        except (keys.KeyError_, DecodeError) as exc:
+            print(json.dumps({"key": key, "error": str(exc)}), file=sys.stderr, flush=True)
+        count[0] += 1
+        if args.count and count[0] >= args.count:
+            done.set()
+
+    bus.subscribe(args.key, on_sample)
+    try:
+        done.wait(args.timeout or None)
+    except KeyboardInterrupt:
+        pass
+    bus.close()
+
+
+def cmd_record(args) -> None:
+    from shared.mcap_recording import McapRecorder
+
+    bus = ZenohBus(build_config())
+    recorder = McapRecorder(bus, args.out, args.key)
+    print(f"recording {args.key} to {args.out}; Ctrl-C to stop", file=sys.stderr)
+    try:
+        end = time.monotonic() + args.duration if args.duration else None
+        while end is None or time.monotonic() < end:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+    recorder.close()
+    bus.close()
+    print(f"{recorder.count} messages written ({recorder.skipped} undecodable skipped)", file=sys.stderr)
+
+
+def cmd_replay(args) -> None:
+    from shared.mcap_recording import replay
+
+    bus = ZenohBus(build_config())
+    time.sleep(0.5)  # let subscribers connect before the first message
+    n = replay(bus, args.recording, speed=None if args.fast else args.speed)
+    bus.close()
+    print(f"{n} messages replayed", file=sys.stderr)
+
+
+def cmd_command(args) -> None:
+    bus = ZenohBus(build_config())
+    time.sleep(0.5)
+    msg = m.VelocityCommand(
+        header=m.Header(stamp_ns=0, seq=0, source="operator"), vx=args.vx, vy=args.vy, yaw_rate=args.yaw_rate
+    )
+    bus.put(keys.key(t.COMMAND, args.robot), encode(msg), t.COMMAND.qos)
+    bus.close()
+
+
+def cmd_up(args) -> None:
+    from shared import launcher
+
+    launcher.main(args.rest)
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="ptp", description="physical terrain parameters from vision")
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("up", help="start services (all, or those named)", add_help=False)
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.set_defaults(fn=cmd_up)
+    p = sub.add_parser("status", help="every service's liveliness, rate and rejected count")
+    p.add_argument("--wait", type=float, default=1.5, help="seconds to listen for status messages")
+    p.set_defaults(fn=cmd_status)
+    p = sub.add_parser("echo", help="decode and print a key expression")
+    p.add_argument("key", help="key expression, e.g. ptp/*/decoder/foothold/v1 or ptp/**")
+    p.add_argument("--count", type=int, default=0)
+    p.add_argument("--timeout", type=float, default=0)
+    p.set_defaults(fn=cmd_echo)
+    p = sub.add_parser("record", help="record keys to MCAP (Foxglove-viewable JSON)")
+    p.add_argument("out", type=Path)
+    p.add_argument("--key", default=keys.everything())
+    p.add_argument("--duration", type=float, default=0, help="seconds; 0 = until Ctrl-C")
+    p.set_defaults(fn=cmd_record)
+    p = sub.add_parser("replay", help="publish an MCAP recording back in time order")
+    p.add_argument("recording", type=Path)
+    p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument("--fast", action="store_true", help="as fast as possible")
+    p.set_defaults(fn=cmd_replay)
+    p = sub.add_parser("command", help="send a velocity command (operator override)")
+    p.add_argument("vx", type=float)
+    p.add_argument("vy", type=float)
+    p.add_argument("yaw_rate", type=float)
+    p.add_argument("--robot", default="robot0")
+    p.set_defaults(fn=cmd_command)
+    args = parser.parse_args(argv)
+    args.fn(args)
+
+
+if __name__ == "__main__":
+    main()

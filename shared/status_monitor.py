@@ -1,0 +1,66 @@
+"""Watch every service's status and liveliness from outside: `ptp status`, the launcher, the demo."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from proto import keys
+from proto import messages as m
+from shared.bus import Bus
+from shared.codec import DecodeError, decode
+from shared.service_table import SERVICES
+from shared.zenoh_bus import ZenohBus
+from shared.zenoh_config import build_config
+
+
+class StatusMonitor:
+    def __init__(self, bus: Bus | None = None):
+        self._own_bus = bus is None
+        self.bus = bus or ZenohBus(build_config())
+        self.latest: dict[str, m.ServiceStatus] = {}
+        self.received_at: dict[str, float] = {}
+        self._lock = threading.Lock()
+        self._sub = self.bus.subscribe(keys.status_pattern(), self._on_status)
+
+    def _on_status(self, key: str, payload: bytes) -> None:
+        try:
+            status = decode(payload, m.ServiceStatus, key)
+        except DecodeError:
+            return
+        with self._lock:
+            self.latest[status.service] = status
+            self.received_at[status.service] = time.monotonic()
+
+    def alive(self) -> set[str]:
+        return {keys.parse_liveliness(k)[1] for k in self.bus.alive(keys.liveliness_pattern(), 1.0)}
+
+    def table(self) -> str:
+        alive = self.alive()
+        rows = [f"{'service':<17}{'alive':<7}{'state':<9}{'rate Hz':>9}{'target':>8}{'lat ms':>8}{'recv':>8}{'pub':>8}{'rej':>6}  detail"]
+        with self._lock:
+            for s in SERVICES:
+                st = self.latest.get(s.name)
+                if st is None:
+                    rows.append(f"{s.name:<17}{'yes' if s.name in alive else 'no':<7}{'-':<9}")
+                    continue
+                detail = " ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in st.detail.items())
+                rows.append(
+                    f"{s.name:<17}{'yes' if s.name in alive else 'no':<7}{st.state:<9}{st.rate_hz:>9.1f}{s.rate_hz:>8.1f}"
+                    f"{st.latency_ms:>8.1f}{st.received:>8}{st.published:>8}{st.rejected:>6}  {detail[:90]}"
+                )
+        return "\n".join(rows)
+
+    def print_every(self, period_s: float, stop: threading.Event) -> threading.Thread:
+        def loop():
+            while not stop.wait(period_s):
+                print(self.table(), flush=True)
+
+        th = threading.Thread(target=loop, daemon=True, name="status-printer")
+        th.start()
+        return th
+
+    def close(self) -> None:
+        self._sub.close()
+        if self._own_bus:
+            self.bus.close()

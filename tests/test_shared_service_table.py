@@ -1,0 +1,96 @@
+"""The service table is the one truth: launcher, compose, modules and topics agree with it."""
+
+from __future__ import annotations
+
+import importlib
+import json
+from pathlib import Path
+
+import yaml
+
+from proto import keys
+from proto.export_schema import SCHEMA_DIR, rendered
+from proto.topics import ALL_TOPICS
+from shared import compose_file
+from shared.launcher import Launcher, service_command
+from shared.service_core import ServiceCore
+from shared.service_table import EXTERNAL_PRODUCERS, SERVICES
+from shared.settings import ServiceSettings
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_names_ports_and_modules_are_unique():
+    for attr in ("name", "module", "port"):
+        values = [getattr(s, attr) for s in SERVICES]
+        assert len(values) == len(set(values)), attr
+    assert {s.name for s in SERVICES} == {"simulator", "decoder", "inference", "self_supervision", "trainer"}
+
+
+def test_every_topic_read_or_queried_has_a_producer_and_writes_are_owned():
+    producers = {s.name for s in SERVICES} | set(EXTERNAL_PRODUCERS)
+    written = {(t.service, t.name) for s in SERVICES for t in (*s.writes, *s.serves)}
+    for s in SERVICES:
+        for topic in (*s.reads, *s.queries):
+            assert topic.service in producers, (s.name, topic.name)
+            if topic.service not in EXTERNAL_PRODUCERS:
+                assert (topic.service, topic.name) in written, (s.name, topic.name)
+        for topic in (*s.writes, *s.serves):
+            assert topic.service == s.name, f"{s.name} writes {topic.service}/{topic.name}"
+    for s in SERVICES:
+        for topic in s.serves:
+            assert topic.request is not None
+        for topic in s.queries:
+            assert topic.request is not None
+
+
+def test_every_topic_is_in_the_table_and_keys_round_trip():
+    listed = {(t.service, t.name) for s in SERVICES for t in (*s.reads, *s.writes, *s.serves)}
+    for topic in ALL_TOPICS:
+        if not topic.ground_truth:  # ground truth is read by evaluation tools only
+            assert (topic.service, topic.name) in listed, topic.name
+        robot, back = keys.topic_of(keys.key(topic, "robot7"))
+        assert (robot, back) == ("robot7", topic)
+
+
+def test_every_service_module_has_settings_core_and_main():
+    for s in SERVICES:
+        module = importlib.import_module(f"{s.module}.service")
+        assert issubclass(module.Settings, ServiceSettings)
+        assert callable(module.build_core)
+        main = (ROOT / s.module.replace(".", "/") / "__main__.py").read_text()
+        assert f'main("{s.name}")' in main
+        core_classes = [v for v in vars(importlib.import_module(f"{s.module}.service")).values()
+                        if isinstance(v, type) and issubclass(v, ServiceCore) and v is not ServiceCore]
+        assert any(c.name == s.name for c in core_classes), s.name
+
+
+def test_launcher_runs_the_table_command_for_each_service():
+    launcher = Launcher()
+    assert [p.spec.name for p in launcher.processes] == [s.name for s in SERVICES]
+    for s in SERVICES:
+        assert service_command(s) == ["python", "-m", s.module]
+
+
+def test_compose_file_is_generated_from_the_table_and_current():
+    on_disk = (ROOT / "docker-compose.yml").read_text()
+    assert on_disk == compose_file.render(), "docker-compose.yml is stale: run `make compose`"
+    doc = yaml.safe_load(on_disk)
+    services = doc["services"]
+    assert set(services) == {s.name for s in SERVICES} | {compose_file.ROUTER}
+    router = services[compose_file.ROUTER]
+    assert "--no-multicast-scouting" in router["command"]
+    for s in SERVICES:
+        entry = services[s.name]
+        assert entry["command"] == service_command(s)
+        assert entry["environment"]["PTP_ZENOH_MODE"] == "client"
+        assert entry["environment"]["PTP_ZENOH_CONNECT"] == f"tcp/{compose_file.ROUTER}:{compose_file.ROUTER_PORT}"
+        assert entry["healthcheck"]["test"][-1] == s.name
+
+
+def test_exported_json_schemas_are_current():
+    files = rendered()
+    on_disk = {p.name: p.read_text() for p in SCHEMA_DIR.glob("*.json")}
+    assert on_disk == files, "proto/schema is stale: run `make proto`"
+    index = json.loads(files["index.json"])
+    assert len(index["topics"]) == len(ALL_TOPICS)

@@ -1,0 +1,126 @@
+"""Real Zenoh peers on loopback: every message type crosses, and a dead subscriber harms no one."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from proto import keys
+from proto import messages as m
+from proto import topics as t
+from proto.topics import QoS
+from shared.codec import Frame, decode, encode
+from shared.service_runner import ServiceRunner
+from shared.settings import ServiceSettings
+from shared.zenoh_config import build_config, session_settings
+from tests.message_samples import sample
+from tests.probe_core import PROBE_SPEC, ProbeCore
+from tests.zenoh_peers import free_port, peer
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def two_peers():
+    pa, pb = free_port(), free_port()
+    a = peer(pa, [pb])
+    b = peer(pb, [pa])
+    yield a, b
+    a.close()
+    b.close()
+
+
+def _wait(cond, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def test_default_config_is_loopback_peer_without_multicast():
+    s = session_settings(7452, env={})
+    assert s["mode"] == "peer"
+    assert s["listen"] == ["tcp/127.0.0.1:7452"]
+    assert "tcp/127.0.0.1:7452" not in s["connect"] and all(e.startswith("tcp/127.0.0.1:") for e in s["connect"])
+    cfg = build_config(7452, env={})
+    assert '"enabled":false' in cfg.get_json("scouting/multicast").replace(" ", "")
+    client = session_settings(None, env={"PTP_ZENOH_MODE": "client", "PTP_ZENOH_CONNECT": "tcp/router:7447"})
+    assert client == {"mode": "client", "connect": ["tcp/router:7447"], "listen": [], "file": None}
+    with pytest.raises(ValueError):
+        session_settings(None, env={"PTP_ZENOH_MODE": "router"})
+
+
+def test_every_message_type_crosses_two_real_peers(two_peers):
+    a, b = two_peers
+    got: dict[str, Frame] = {}
+    b.subscribe("ptp/**", lambda k, p: got.__setitem__(k, p))
+    time.sleep(0.5)
+    sent = {}
+    for i, message_type in enumerate(m.ALL_MESSAGES):
+        key = f"ptp/r1/test/{message_type.__name__}/v{m.SCHEMA_VERSION}"
+        msg = sample(message_type, i, size=16)
+        sent[key] = msg
+        a.put(key, encode(msg), QoS.RELIABLE)
+    assert _wait(lambda: len(got) == len(sent)), f"got {len(got)} of {len(sent)}"
+    for key, msg in sent.items():
+        assert decode(got[key], type(msg), key) == msg
+
+
+def test_runner_over_zenoh_answers_queries_and_reports_liveliness(two_peers):
+    a, b = two_peers
+    core = ProbeCore()
+    runner = ServiceRunner(core, PROBE_SPEC, b, ServiceSettings(robot="r1"))
+    runner.start()
+    stop = threading.Event()
+    th = threading.Thread(target=runner.run, args=(stop,))
+    th.start()
+    try:
+        time.sleep(0.5)
+        assert _wait(lambda: keys.liveliness("r1", "self_supervision") in a.alive(keys.liveliness_pattern()))
+        a.put(keys.key(t.FOOTHOLD, "r1"), encode(sample(m.FootholdLabel, 1)), QoS.RELIABLE)
+        a.put(keys.key(t.FOOTHOLD, "r1"), Frame(b"", b"\x00bad"), QoS.RELIABLE)
+        assert _wait(lambda: len(core.footholds) == 1 and runner.stats.rejected == 1)
+        replies = a.query(keys.key(t.TRAINING_BATCH, "r1"), encode(sample(m.TrainingBatchRequest)), 2.0)
+        assert len(replies) == 1 and decode(replies[0][1], m.TrainingBatch).node_count == 1
+    finally:
+        stop.set()
+        th.join(2.0)
+        runner.close()
+    assert not th.is_alive()
+
+
+def test_publisher_carries_on_when_a_subscriber_process_is_killed():
+    pa, pb = free_port(), free_port()
+    publisher = peer(pa, [pb])
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tests.zenoh_subscriber_process", str(pb), str(pa)],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True,
+    )
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(0.5)
+        key = keys.key(t.FOOTHOLD, "r1")
+        for seq in range(50):
+            publisher.put(key, encode(sample(m.FootholdLabel, seq).model_copy(update={"header": m.Header(stamp_ns=seq, seq=seq, source="t")})), QoS.RELIABLE)
+            time.sleep(0.005)
+        assert proc.stdout.readline().strip().isdigit()  # it was receiving
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(5)
+        t0 = time.monotonic()
+        for seq in range(50, 250):
+            publisher.put(key, encode(sample(m.FootholdLabel, seq)), QoS.RELIABLE)
+        assert time.monotonic() - t0 < 5.0  # no blocking on the dead peer
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        publisher.close()

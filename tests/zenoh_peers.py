@@ -1,0 +1,25 @@
+"""Real Zenoh peers on loopback for tests, on ports away from the service table's."""
+
+from __future__ import annotations
+
+import socket
+
+from shared.zenoh_bus import ZenohBus
+from shared.zenoh_config import build_config
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def peer_env(listen: int, connect: list[int]) -> dict[str, str]:
+    return {
+        "PTP_ZENOH_LISTEN": f"tcp/127.0.0.1:{listen}",
+        "PTP_ZENOH_CONNECT": ",".join(f"tcp/127.0.0.1:{p}" for p in connect),
+    }
+
+
+def peer(listen: int, connect: list[int]) -> ZenohBus:
+    return ZenohBus(build_config(env=peer_env(listen, connect)))
