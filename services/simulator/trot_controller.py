@@ -22,6 +22,9 @@ class GaitParams:
     body_height: float = 0.28
     lift: float = 0.05
     raibert_gain_s: float = 0.08
+    # Nominal feet this far ahead of the hips (negative: behind). At 0 the trot drifted
+    # backwards by about 0.06 m/s at every speed; -2.5 cm removes the bias.
+    foot_x_offset: float = -0.025
     max_linear_accel: float = 1.0  # m/s^2, command rate limit
     max_yaw_accel: float = 1.0  # rad/s^2
     # Diagonal pairs in phase: FR with RL, FL with RR.
@@ -41,6 +44,7 @@ class TrotController:
         self.time = 0.0
         self.command = np.zeros(3)  # rate-limited command being tracked
         self.nominal = NOMINAL_FOOT_HIP + kin.HIP_FROM_COM
+        self.nominal[:, 0] += p.foot_x_offset
         self.nominal[:, 2] = -p.body_height
         self.feet = self.nominal.copy()  # foot targets in the base (CoM) frame
         self.liftoff = self.nominal.copy()
