@@ -1,8 +1,13 @@
 """Inference end to end at 224 x 224: decode the camera frame, features, network, GMM and baseline
 confidence, encode both outputs; for the weight-free default backbone and DINOv2 ViT-S/14 (random
 weights of the full-size model, written to a local checkpoint: the same cost as the real one).
-
 The service runs torch on one thread (the stack shares two cores), so that is what is timed.
+
+Also the measurement behind the default backbone: on frames rendered along the outdoor
+mission's loop, a network trained on the near ground of the walked materials (ground-truth
+labels, frames of the first half) is scored on the second half: confidence-mask IoU against the
+walked-material mask, and friction error on confident pixels. Exact labels make it optimistic and
+near-ground-only labels pessimistic against the closed loop (decoder labels, reprojected footholds).
 """
 
 from __future__ import annotations
@@ -107,8 +112,97 @@ def _rows(label: str, settings: Settings, frames: int, target_hz: str) -> list[t
     ]
 
 
+PROXY_FRAMES, PROXY_STEPS_BETWEEN, PROXY_TRAIN_STEPS = 60, 100, 400
+NEAR_ROWS = 40  # of 56: supervision only where footholds land, the ground close to the robot
+
+
+def _vision_proxy_rows() -> list[tuple[str, str, str]]:
+    from services.inference.confidence import GmmThreshold, gaussian_threshold
+    from services.inference.features import FilterBankExtractor
+    from services.inference.visual_network import visual_loss
+    from services.simulator.materials import BY_NAME
+    from services.simulator.scenarios import OUTDOOR_WALKED
+    from services.simulator.simulation import Simulation
+
+    print(f"inference bench: rendering {PROXY_FRAMES} outdoor frames ...", file=sys.stderr)
+    sim = Simulation("outdoor", seed=0, visual=True)
+    ext = FilterBankExtractor()
+    feats, labels, walked, materials = [], [], [], []
+    walked_ids = [BY_NAME[n].id for n in OUTDOOR_WALKED]
+    try:
+        for _ in range(PROXY_FRAMES):
+            for _ in range(PROXY_STEPS_BETWEEN):
+                sim.step()
+            cap = sim.capture(SIZE, SIZE)
+            friction, stiffness, material = (a[2::4, 2::4] for a in sim.terrain.labels_of_bodies(cap.body_ids))
+            feats.append(ext(cap.rgb).reshape(ext.feature_dim, -1).T)
+            labels.append(np.stack((friction.ravel(), stiffness.ravel()), axis=1).astype(np.float32))
+            walked.append(np.isin(material, walked_ids))
+            materials.append(material.ravel())
+    finally:
+        sim.close()
+    half = PROXY_FRAMES // 2
+    near = np.zeros((56, 56), bool)
+    near[NEAR_ROWS:] = True
+    sup = [
+        (f[(w & near).ravel()], y[(w & near).ravel()])
+        for f, y, w in zip(feats[:half], labels[:half], walked[:half], strict=True)
+    ]
+    x = torch.from_numpy(np.concatenate([a for a, _ in sup]))
+    y = torch.from_numpy(np.concatenate([b for _, b in sup]))
+    torch.manual_seed(0)
+    net = VisualNetwork(ext.feature_dim)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-3)
+    for _ in range(PROXY_TRAIN_STEPS):
+        idx = torch.randint(0, len(x), (1000,))
+        loss = visual_loss(net(x[idx]), x[idx], y[idx])[0]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        err = ((net(x)[0] - x) ** 2).mean(dim=1)
+    wvn = gaussian_threshold(float(err.mean()), float(err.std()), 2.0)
+    gmm = GmmThreshold()
+    # Patches of one material draw their friction from a range, and look alike: the best any
+    # appearance-only predictor can do is the material's mean, which bounds the friction error.
+    train_m, train_f = np.concatenate(materials[:half]), np.concatenate([y[:, 0] for y in labels[:half]])
+    material_mean = {m: float(np.nanmean(train_f[train_m == m])) for m in walked_ids if (train_m == m).any()}
+    iou_gmm, iou_wvn, fric_err, floor_err = [], [], [], []
+    for f, lab, truth, mat in zip(feats[half:], labels[half:], walked[half:], materials[half:], strict=True):
+        xt = torch.from_numpy(f)
+        recon, friction, _ = net.predict_physical(xt)
+        e = ((recon - xt) ** 2).mean(dim=1).numpy().reshape(56, 56)
+        mask = gmm(e, wvn).mask
+        iou_gmm.append((mask & truth).sum() / max(1, (mask | truth).sum()))
+        iou_wvn.append(((e <= wvn) & truth).sum() / max(1, ((e <= wvn) | truth).sum()))
+        ok = mask.ravel() & np.isfinite(lab[:, 0])
+        fric_err.extend(np.abs(friction.numpy()[ok] - lab[ok, 0]))
+        known = ok & np.isin(mat, list(material_mean))
+        floor_err.extend(np.abs(np.array([material_mean[m] for m in mat[known]]) - lab[known, 0]))
+    print(f"  GMM IoU {np.mean(iou_gmm):.3f}, WVN IoU {np.mean(iou_wvn):.3f}", file=sys.stderr)
+    return [
+        (
+            "vision proxy (filterbank, rendered outdoor): GMM mask IoU",
+            "(closed loop: >= 0.82)",
+            f"{np.mean(iou_gmm):.3f}",
+        ),
+        ("vision proxy: WVN baseline (mean + 2 std) mask IoU", "(report)", f"{np.mean(iou_wvn):.3f}"),
+        (
+            "vision proxy: friction error on GMM-confident pixels",
+            "(closed loop: <= 0.05)",
+            f"{np.mean(fric_err):.3f}",
+        ),
+        (
+            "vision proxy: same, predicting each material's mean friction",
+            "(appearance-only floor)",
+            f"{np.mean(floor_err):.3f}",
+        ),
+    ]
+
+
 def run() -> list[tuple[str, str, str]]:
-    rows = _rows("filterbank (default)", Settings(), FRAMES["filterbank"], ">= 10 Hz")
+    rows = _vision_proxy_rows()
+    rows += _rows("filterbank (default)", Settings(), FRAMES["filterbank"], ">= 10 Hz")
     with tempfile.TemporaryDirectory() as hub:
         torch.manual_seed(0)
         vits14 = Dinov2Backbone(patch_size=14, embed_dim=384, depth=12, mlp_hidden=1536, pos_grid=37)
