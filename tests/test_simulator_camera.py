@@ -23,21 +23,23 @@ def foam_view():
 def test_patch_corner_projects_onto_the_segmentation_edge(foam_view):
     sim, cap, board = foam_view
     p = sim.scenario.layout.patches[board]
-    board_body = sim.terrain.patch_bodies[board]
-    T = cap.T_world_camera
-    for cx, cy, sx, sy in ((p.x0, p.y0, 1, 1), (p.x0, p.y1, 1, -1)):
-        ((u, v, z),) = cap.intrinsics.project(T, np.array([[cx, cy, 0.0]]))
-        assert z > 0 and 2 <= u < 222 and 2 <= v < 222, "corner must be in view"
-        # The renderer rasterises at integer vertex positions: allow 2 px.
-        iu, iv = int(round(u)), int(round(v))
-        window = cap.body_ids[iv - 2 : iv + 3, iu - 2 : iu + 3]
-        assert (window == board_body).any() and (window != board_body).any(), "corner pixel is not on the edge"
-        # Just inside the corner is the board, just outside is not.
-        inside, outside = cap.intrinsics.project(
-            T, np.array([[cx + sx * 0.08, cy + sy * 0.08, 0.0], [cx - sx * 0.08, cy - sy * 0.08, 0.0]])
-        )
-        assert cap.body_ids[int(round(inside[1])), int(round(inside[0]))] == board_body
-        assert cap.body_ids[int(round(outside[1])), int(round(outside[0]))] != board_body
+    is_board = cap.body_ids == sim.terrain.patch_bodies[board]
+    corners = np.array([[p.x0, p.y0, 0.0], [p.x1, p.y0, 0.0], [p.x1, p.y1, 0.0], [p.x0, p.y1, 0.0]])
+    uvz = cap.intrinsics.project(cap.T_world_camera, corners)
+    assert (uvz[:, 2] > 0).all() and (uvz[:, :2] > 2).all() and (uvz[:, :2] < 221).all(), "board must be in view"
+    v, u = np.mgrid[0:224, 0:224]
+    for cu, cv, _ in uvz:
+        # A corner is a wedge of the board: the nearest board and non-board pixels are close by.
+        distance = np.hypot(u - cu, v - cv)
+        assert distance[is_board].min() < 3.0 and distance[~is_board].min() < 1.0
+    # The projected quadrilateral covers the pixels the segmentation shows as the board.
+    inside = np.ones_like(is_board)
+    for (u0, v0, _), (u1, v1, _) in zip(uvz, np.roll(uvz, -1, axis=0), strict=True):
+        inside &= (u1 - u0) * (v - v0) - (v1 - v0) * (u - u0) <= 0  # left of each edge (image y down)
+    if not inside.any():
+        inside = ~inside  # opposite winding
+    iou = (inside & is_board).sum() / (inside | is_board).sum()
+    assert iou > 0.95, f"projected board vs segmentation IoU {iou:.3f}"
 
 
 def test_ground_truth_maps_agree_with_patch_ids(foam_view):

@@ -7,7 +7,7 @@ from proto import keys, topics
 from proto.messages import Header, VelocityCommand
 from services.simulator import service
 from shared.bus import InMemoryBus
-from shared.codec import decode, encode
+from shared.codec import Frame, decode, encode
 from shared.service_runner import ServiceRunner
 from shared.service_table import spec
 
@@ -87,7 +87,7 @@ def test_operator_command_overrides_and_invalid_commands_are_rejected():
     detail = runner.core.status_detail()
     assert detail["commands_rejected"] == 1 and detail["commands"] == 1
     np.testing.assert_allclose(outputs(bus, topics.PROPRIOCEPTION)[-1].command, [0.6, 0.0, 0.2], atol=1e-9)
-    bus.put(key, b"not a command", topics.COMMAND.qos)
+    bus.put(key, Frame(b"", b"not a command"), topics.COMMAND.qos)
     runner.run_ticks(1)
     assert runner.stats.rejected == 1 and runner.stats.errors == 0
     assert len(outputs(bus, topics.PROPRIOCEPTION)) == 66, "the simulation carries on"

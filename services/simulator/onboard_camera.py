@@ -1,7 +1,10 @@
 """The robot's forward camera: pinhole model, pose at capture time, ER_TINY_RENDERER images.
 
 Convention of the published model (OpenCV): camera x right, y down, z forward; pixel (u, v)
-has its centre at integer coordinates, so the optical axis is at ((W - 1) / 2, (H - 1) / 2).
+has its centre at integer coordinates. ER_TINY_RENDERER samples pixel column i at window
+coordinate i and flips rows, which puts the optical axis at (W / 2, H / 2 - 1) rather than
+((W - 1) / 2, (H - 1) / 2): measured with small boxes, their pixel centroids then match the
+projection to 0.1 px on the axis.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ class Intrinsics:
     @classmethod
     def from_fov(cls, width: int, height: int, vertical_fov_deg: float = VERTICAL_FOV_DEG) -> Intrinsics:
         f = (height / 2) / np.tan(np.radians(vertical_fov_deg) / 2)
-        return cls(width, height, float(f), float(f), (width - 1) / 2, (height - 1) / 2)
+        return cls(width, height, float(f), float(f), width / 2, height / 2 - 1)
 
     def project(self, T_world_camera: np.ndarray, points_world: np.ndarray) -> np.ndarray:
         """(K, 3) world points to (K, 3) pixel u, v and depth z."""
