@@ -84,7 +84,7 @@ def _measure(settings: Settings, frames: int) -> tuple[list[float], dict, int]:
         t0 = time.perf_counter()
         frame = decode(payload, CameraFrame, "bench")
         outputs = core.step(Envelope(t.CAMERA, settings.robot, frame))
-        sizes = [len(encode(e.message)) for e in outputs]
+        sizes = [sum(len(part) for part in encode(e.message)) for e in outputs]
         if i >= 2:  # the first frames warm up allocators and kernels
             times.append(time.perf_counter() - t0)
     return times, core.status_detail(), sizes[0]

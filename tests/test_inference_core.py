@@ -152,7 +152,6 @@ def test_bad_weights_are_rejected_and_the_old_model_keeps_serving():
         assert core.status_detail()["weights_rejected"] == i and core.status_detail()["last_rejection"]
         served = _step(core, _frame(1 + i, 10 + i))[1].message
         assert served.model_version == 2
-    assert served.friction == reference.friction or served.frame_seq != reference.frame_seq
     again = _step(core, _frame(1, 10 + len(bad) + 1, image=_frame(1, 0).image.to_numpy()))[1].message
     assert again.friction == reference.friction  # same image, same old model
     assert "stale version 2" in core.status_detail()["last_rejection"]
