@@ -107,7 +107,9 @@ class InMemoryBus(Bus):
 
     def query(self, key: str, frame: Frame, timeout_s: float) -> list[tuple[str, Frame]]:
         with self._lock:
-            targets = [(expr, h) for expr, h in self._queryables.values() if key_matches(expr, key) or key_matches(key, expr)]
+            targets = [
+                (expr, h) for expr, h in self._queryables.values() if key_matches(expr, key) or key_matches(key, expr)
+            ]
         replies: list[tuple[str, Frame]] = []
         for _expr, handler in targets:
             done = threading.Event()

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from mcap.reader import make_reader
@@ -21,7 +22,7 @@ from shared.codec import DecodeError, decode, encode
 
 
 class McapRecorder:
-    def __init__(self, bus: Bus, path: Path, key_expr: str = keys.everything()):
+    def __init__(self, bus: Bus, path: Path, key_exprs: Sequence[str] = (keys.everything(),)):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
@@ -32,7 +33,8 @@ class McapRecorder:
         self._lock = threading.Lock()
         self.count = 0
         self.skipped = 0
-        self._sub = bus.subscribe(key_expr, self._on_sample)
+        self._last_log_time = 0
+        self._subs = [bus.subscribe(k, self._on_sample) for k in key_exprs]
 
     def _channel(self, key: str, message_type: type[Message]) -> int:
         if message_type not in self._schemas:
@@ -56,9 +58,11 @@ class McapRecorder:
         with self._lock:
             if self._file.closed:
                 return
+            # Strictly increasing, so log-time order is arrival order even within one clock tick.
+            self._last_log_time = max(time.time_ns(), self._last_log_time + 1)
             self._writer.add_message(
                 channel_id=self._channel(key, topic.message),
-                log_time=time.time_ns(),
+                log_time=self._last_log_time,
                 publish_time=message.header.stamp_ns,
                 sequence=message.header.seq % 2**32,
                 data=message.model_dump_json().encode(),
@@ -66,7 +70,8 @@ class McapRecorder:
             self.count += 1
 
     def close(self) -> None:
-        self._sub.close()
+        for sub in self._subs:
+            sub.close()
         with self._lock:
             self._writer.finish()
             self._file.close()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import threading
@@ -59,10 +60,8 @@ def cmd_echo(args) -> None:
             done.set()
 
     bus.subscribe(args.key, on_sample)
-    try:
+    with contextlib.suppress(KeyboardInterrupt):
         done.wait(args.timeout or None)
-    except KeyboardInterrupt:
-        pass
     bus.close()
 
 
@@ -70,7 +69,7 @@ def cmd_record(args) -> None:
     from shared.mcap_recording import McapRecorder
 
     bus = ZenohBus(build_config())
-    recorder = McapRecorder(bus, args.out, args.key)
+    recorder = McapRecorder(bus, args.out, [args.key])
     print(f"recording {args.key} to {args.out}; Ctrl-C to stop", file=sys.stderr)
     try:
         end = time.monotonic() + args.duration if args.duration else None

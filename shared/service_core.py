@@ -69,5 +69,5 @@ class ServiceCore(ABC):
     def status_detail(self) -> dict[str, float | int | str]:
         return {}
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - optional hook, most cores hold nothing
         """Flush and release what the core holds (files, stores)."""

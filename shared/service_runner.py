@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from proto import keys
-from proto.messages import Message, ServiceStatus
+from proto.messages import ServiceStatus
 from proto.topics import QoS
 from shared.bus import Bus, Closeable
 from shared.codec import DecodeError, Frame, decode, encode

@@ -14,7 +14,9 @@ class ServiceSettings(BaseSettings):
     robot: str = Field(default="robot0", pattern=r"^[A-Za-z0-9_\-]+$")
     log_level: str = "INFO"
     status_period_s: float = Field(default=1.0, gt=0)
-    tick_hz: float | None = Field(default=None, ge=0, description="override the table's tick rate; 0 = as fast as possible")
+    tick_hz: float | None = Field(
+        default=None, ge=0, description="override the table's tick rate; 0 = as fast as possible"
+    )
 
 
 def service_config(service: str) -> SettingsConfigDict:

@@ -37,7 +37,9 @@ class StatusMonitor:
 
     def table(self) -> str:
         alive = self.alive()
-        rows = [f"{'service':<17}{'alive':<7}{'state':<9}{'rate Hz':>9}{'target':>8}{'lat ms':>8}{'recv':>8}{'pub':>8}{'rej':>6}  detail"]
+        rows = [
+            f"{'service':<17}{'alive':<7}{'state':<9}{'rate Hz':>9}{'target':>8}{'lat ms':>8}{'recv':>8}{'pub':>8}{'rej':>6}  detail"
+        ]
         with self._lock:
             for s in SERVICES:
                 st = self.latest.get(s.name)

@@ -26,7 +26,9 @@ _PUBLISHER_QOS = {
 def _frame_of(sample_or_query) -> Frame:
     payload = sample_or_query.payload
     attachment = sample_or_query.attachment
-    return Frame(payload.to_bytes() if payload is not None else b"", attachment.to_bytes() if attachment is not None else b"")
+    return Frame(
+        payload.to_bytes() if payload is not None else b"", attachment.to_bytes() if attachment is not None else b""
+    )
 
 
 class _Undeclare:

@@ -1,0 +1,44 @@
+# ptp: every command sets itself up; `make demo` and `make test` work on a fresh clone.
+PY := .venv/bin/python
+STAMP := .venv/.installed-$(shell cat requirements.txt requirements-dev.txt | cksum | cut -d' ' -f1)
+export MPLBACKEND := Agg
+export PYTHONUNBUFFERED := 1
+
+.PHONY: install test e2e demo bench proto compose lint dataset train-decoder eval-decoder scenarios clean
+
+install: $(STAMP)
+
+$(STAMP): requirements.txt requirements-dev.txt pyproject.toml
+	test -x $(PY) || python3 -m venv .venv
+	$(PY) -m pip install -q -r requirements-dev.txt
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
+	rm -f .venv/.installed-*
+	touch $@
+
+test: install
+	$(PY) -m pytest -q
+
+e2e: install
+	$(PY) -m pytest -q -m "slow or e2e"
+
+demo: install
+	$(PY) -m evaluation.mission_demo
+
+bench: install
+	$(PY) -m bench.run_all
+
+proto: install
+	$(PY) -m proto.export_schema
+
+compose: install
+	$(PY) -m shared.compose_file
+
+lint: install
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check proto shared
+
+scenarios: install
+	$(PY) -m services.simulator.render_scenarios --out runs/scenarios
+
+clean:
+	rm -rf runs var .pytest_cache

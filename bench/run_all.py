@@ -1,0 +1,44 @@
+"""`make bench`: every benchmark of the project in one run, one table of metric / target / measured."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import time
+import traceback
+
+MODULES = (
+    "bench.bench_transport",
+    "bench.bench_simulator",
+    "bench.bench_decoder",
+    "bench.bench_inference",
+    "bench.bench_learning",
+)
+
+
+def main() -> int:
+    rows: list[tuple[str, str, str]] = []
+    failed = []
+    for name in sys.argv[1:] or MODULES:
+        print(f"== {name}", file=sys.stderr, flush=True)
+        t0 = time.monotonic()
+        try:
+            rows.extend(importlib.import_module(name).run())
+        except Exception:
+            traceback.print_exc()
+            failed.append(name)
+            rows.append((name, "runs", "FAILED (see traceback above)"))
+        print(f"   {name} took {time.monotonic() - t0:.0f} s", file=sys.stderr, flush=True)
+    width = [max(len(r[i]) for r in [("metric", "target", "measured"), *rows]) for i in range(3)]
+    line = "+".join("-" * (w + 2) for w in width)
+    print(line)
+    print(" | ".join(h.ljust(w) for h, w in zip(("metric", "target", "measured"), width)))
+    print(line)
+    for r in rows:
+        print(" | ".join(c.ljust(w) for c, w in zip(r, width)))
+    print(line)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Mission evaluation: run the stack, score it against simulator ground truth, report."""

@@ -1,0 +1,240 @@
+"""`make demo`: the whole stack over real Zenoh, one mission, scored against ground truth.
+
+Every service runs as its own process (the launcher, loopback peers, no router). The mission
+runs in real time; progress is printed while it runs; a report (markdown, JSON, PNGs) goes to
+the run folder at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from collections import defaultdict
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from evaluation.mission_scorer import MissionScorer
+from proto import keys
+from proto import topics as t
+from proto.topics import Topic
+from shared import service_logging
+from shared.codec import DecodeError, decode
+from shared.launcher import Launcher
+from shared.service_core import Envelope
+from shared.service_table import SERVICES
+from shared.zenoh_bus import ZenohBus
+from shared.zenoh_config import build_config
+
+ROOT = Path(__file__).resolve().parents[1]
+SCORED_TOPICS: tuple[Topic, ...] = (
+    t.PROPRIOCEPTION,
+    t.GT_FEET,
+    t.DECODER_ESTIMATE,
+    t.FOOTHOLD,
+    t.CAMERA,
+    t.GT_IMAGE,
+    t.DENSE_PREDICTION,
+    t.WEIGHTS,
+    t.TRAINING_STATS,
+    t.GRAPH_STATS,
+)
+# What each service's rate is judged by: the topic it produces at its table rate.
+RATE_TOPIC = {
+    "simulator": t.PROPRIOCEPTION,
+    "decoder": t.DECODER_ESTIMATE,
+    "inference": t.DENSE_PREDICTION,
+    "trainer": t.TRAINING_STATS,
+}
+
+
+class MissionObserver:
+    """Feeds the scorer from the bus, and measures rates and latencies by wall arrival time."""
+
+    def __init__(self, bus, scorer: MissionScorer):
+        self.scorer = scorer
+        self.lock = threading.Lock()
+        self.arrivals: dict[str, list[float]] = defaultdict(list)
+        self.sent_at: dict[tuple[str, int], float] = {}
+        self.latency_ms: dict[str, list[float]] = defaultdict(list)
+        self.sim_time_s = 0.0
+        self.rejected = 0
+        self._subs = [bus.subscribe(keys.pattern(topic), self._callback(topic)) for topic in SCORED_TOPICS]
+        self._subs.append(bus.subscribe(keys.status_pattern(), self._on_status))
+
+    def _callback(self, topic: Topic):
+        def on_sample(key, frame):
+            now = time.monotonic()
+            try:
+                robot, _ = keys.topic_of(key)
+                msg = decode(frame, topic.message, key)
+            except (keys.KeyError_, DecodeError):
+                self.rejected += 1
+                return
+            with self.lock:
+                self.arrivals[topic.name].append(now)
+                stamp = msg.header.stamp_ns
+                if topic in (t.PROPRIOCEPTION, t.CAMERA):
+                    self.sent_at[(topic.name, msg.header.seq if topic is t.CAMERA else stamp)] = now
+                    self.sim_time_s = max(self.sim_time_s, stamp / 1e9)
+                elif topic is t.DECODER_ESTIMATE:
+                    self._latency("decoder", (t.PROPRIOCEPTION.name, stamp), now)
+                elif topic is t.DENSE_PREDICTION:
+                    self._latency("inference", (t.CAMERA.name, msg.frame_seq), now)
+                if len(self.sent_at) > 4096:
+                    for k in list(self.sent_at)[:2048]:
+                        del self.sent_at[k]
+                self.scorer.observe(Envelope(topic, robot, msg))
+
+        return on_sample
+
+    def _latency(self, service: str, source_key, now: float) -> None:
+        sent = self.sent_at.pop(source_key, None)
+        if sent is not None:
+            self.latency_ms[service].append(1e3 * (now - sent))
+
+    def _on_status(self, key, frame):
+        try:
+            robot, topic = keys.topic_of(key)
+            msg = decode(frame, topic.message, key)
+        except (keys.KeyError_, DecodeError):
+            return
+        with self.lock:
+            self.scorer.observe(Envelope(topic, robot, msg))
+
+    def rate(self, topic: Topic, window_s: float = 10.0) -> float:
+        now = time.monotonic()
+        with self.lock:
+            recent = [a for a in self.arrivals[topic.name] if now - a <= window_s]
+        return len(recent) / window_s
+
+    def rates_over_mission(self, start: float, end: float) -> dict[str, float]:
+        with self.lock:
+            return {
+                service: sum(1 for a in self.arrivals[topic.name] if start <= a <= end) / max(end - start, 1e-9)
+                for service, topic in RATE_TOPIC.items()
+            }
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.close()
+
+
+def progress_line(obs: MissionObserver, wall_s: float) -> str:
+    s = obs.scorer
+    with obs.lock:
+        recent = s.trained_frames()[-10:]
+        iou = np.mean([f.iou_gmm for f in recent]) if recent else float("nan")
+        fric = np.nanmean([f.friction_error for f in recent]) if recent else float("nan")
+        step = s.training[-1].step if s.training else 0
+        mae = s.decoder_mae()
+        nodes = s.graph.node_count if s.graph else 0
+        sup = s.graph.supervised_node_count if s.graph else 0
+        states = " ".join(f"{n}:{st.state}/{st.rate_hz:.0f}Hz" for n, st in sorted(s.status.items()))
+    dec = f"{mae['friction']['overall']:.3f}/{mae['stiffness']['overall']:.2f}" if "friction" in mae else "-"
+    return (
+        f"[wall {wall_s:5.0f}s sim {obs.sim_time_s:6.1f}s] step {step:4d}  graph {sup}/{nodes} nodes  "
+        f"footholds {s.footholds}  decoder MAE f/s {dec}  IoU(last10) {iou:.2f}  fric err {fric:.3f}  | {states}"
+    )
+
+
+def run_mission(
+    out: Path,
+    *,
+    duration_s: float,
+    scenario: str = "outdoor",
+    seed: int = 0,
+    progress_every_s: float = 10.0,
+    extra_env: dict[str, str] | None = None,
+) -> tuple[MissionScorer, dict]:
+    """Run the stack until `duration_s` of simulated time; returns the scorer and run facts."""
+    out.mkdir(parents=True, exist_ok=True)
+    state = out / "var"
+    env = {
+        "PTP_SIMULATOR_SCENARIO": scenario,
+        "PTP_SIMULATOR_SEED": str(seed),
+        # A fresh Mission Graph and trainer per run: a demo must not start from an old mission.
+        "PTP_SELF_SUPERVISION_STORE_PATH": str(state / "mission_graph.sqlite"),
+        "PTP_TRAINER_CHECKPOINT_PATH": str(state / "trainer_checkpoint.pt"),
+        **(extra_env or {}),
+    }
+    scorer = MissionScorer()
+    bus = ZenohBus(build_config())
+    observer = MissionObserver(bus, scorer)
+    launcher = Launcher(env=env, log_dir=out / "logs")
+    launcher.start()
+    wall_start = time.monotonic()
+    mission_start = None
+    deadline = wall_start + 120.0 + 2.0 * duration_s  # generous: start-up, model loading
+    next_progress = wall_start + progress_every_s
+    try:
+        while observer.sim_time_s < duration_s:
+            now = time.monotonic()
+            if mission_start is None and observer.sim_time_s > 0:
+                mission_start = now
+            if now > deadline:
+                print(f"mission stopped at the wall-clock limit ({deadline - wall_start:.0f} s)", file=sys.stderr)
+                break
+            if now >= next_progress:
+                print(progress_line(observer, now - wall_start), flush=True)
+                next_progress += progress_every_s
+            time.sleep(0.2)
+    finally:
+        wall_end = time.monotonic()
+        launcher.request_stop()
+        time.sleep(0.5)
+        launcher.stop()
+        observer.close()
+        bus.close()
+    mission_start = mission_start or wall_end
+    facts = {
+        "scenario": scenario,
+        "seed": seed,
+        "sim_seconds": observer.sim_time_s,
+        "wall_seconds": wall_end - mission_start,
+        "real_time_factor": observer.sim_time_s / max(wall_end - mission_start, 1e-9),
+        "rates_hz": observer.rates_over_mission(mission_start + 5.0, wall_end),
+        "rate_targets_hz": {s.name: s.rate_hz for s in SERVICES},
+        "latency_ms": {
+            k: {"p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95))}
+            for k, v in observer.latency_ms.items()
+            if v
+        },
+        "restarts": {p.spec.name: p.restarts for p in launcher.processes},
+        "rejected_by_observer": observer.rejected,
+        "service_status": {n: st.model_dump(mode="json") for n, st in scorer.status.items()},
+    }
+    return scorer, facts
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="make demo", description=__doc__)
+    parser.add_argument("--duration", type=float, default=180.0, help="simulated seconds of the outdoor mission")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=None, help="run folder (default runs/<UTC time>)")
+    parser.add_argument("--no-scenarios", action="store_true", help="skip the whiteboard and foam decoder scenarios")
+    args = parser.parse_args(argv)
+    service_logging.configure("demo")
+    out = args.out or ROOT / "runs" / datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    print(f"ptp demo: outdoor mission for {args.duration:.0f} s of simulated time; report in {out}", flush=True)
+    scorer, facts = run_mission(out, duration_s=args.duration, seed=args.seed)
+    scenarios = None
+    if not args.no_scenarios:
+        from evaluation.decoder_scenarios import run_decoder_scenarios
+
+        print("decoder scenarios: whiteboard and foam (simulator + decoder cores, in process)", flush=True)
+        scenarios = run_decoder_scenarios(out)
+    from evaluation.mission_report import write_report
+
+    report = write_report(out, scorer, facts, scenarios)
+    print(json.dumps(report["targets"], indent=1))
+    print(f"report: {out / 'report.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,243 @@
+"""Scores a running mission against the simulator's ground truth (evaluation only).
+
+Pure logic: `observe(envelope)` takes what the stack publishes (predictions, estimates,
+weights) and what only evaluation reads (gt_feet, gt_image), matched by stamp and frame seq.
+
+- decoder: online friction and stiffness MAE per foot, estimates against gt_feet of the same stamp;
+- vision: the confidence mask's IoU against the ground-truth in-distribution mask — pixels of
+  materials the robot has stood on (stable contact) before the frame; scenery and unvisited
+  materials are out of distribution — for the GMM threshold and for the WVN Gaussian baseline,
+  and the dense friction / stiffness error on confident terrain pixels.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from proto import messages as m
+from proto.messages import FOOT_NAMES
+from shared.service_core import Envelope
+
+KEEP = 64  # frames / stamps kept while waiting for their partner message
+
+
+@dataclass
+class FrameScore:
+    stamp_ns: int
+    frame_seq: int
+    model_version: int
+    training_step: int
+    iou_gmm: float
+    iou_baseline: float
+    friction_error: float  # mean |pred - truth| on confident terrain pixels (NaN if none)
+    stiffness_error: float
+    confident_fraction: float
+    in_distribution_fraction: float
+
+
+@dataclass
+class SampleFrame:
+    frame_seq: int
+    training_step: int
+    image: np.ndarray
+    friction: np.ndarray
+    confidence: np.ndarray
+    truth_in_distribution: np.ndarray
+    iou: float
+
+
+def iou(mask: np.ndarray, truth: np.ndarray) -> float:
+    union = np.logical_or(mask, truth).sum()
+    if union == 0:
+        return 1.0
+    return float(np.logical_and(mask, truth).sum() / union)
+
+
+def _bounded_put(d: OrderedDict, key, value) -> None:
+    d[key] = value
+    while len(d) > KEEP:
+        d.popitem(last=False)
+
+
+def truth_at_prediction_pixels(camera_pred: m.CameraModel, camera_full: m.CameraModel, shape: tuple[int, int]):
+    """Row and column indices into the full-resolution image for every prediction pixel centre."""
+    h, w = camera_pred.height, camera_pred.width
+    u = (np.arange(w) - camera_pred.cx) / camera_pred.fx * camera_full.fx + camera_full.cx
+    v = (np.arange(h) - camera_pred.cy) / camera_pred.fy * camera_full.fy + camera_full.cy
+    cols = np.clip(np.rint(u).astype(int), 0, shape[1] - 1)
+    rows = np.clip(np.rint(v).astype(int), 0, shape[0] - 1)
+    return np.ix_(rows, cols)
+
+
+@dataclass
+class MissionScorer:
+    sample_every_s: float = 20.0
+    frames: list[FrameScore] = field(default_factory=list)
+    samples: list[SampleFrame] = field(default_factory=list)
+    decoder_abs_error: dict[str, list[np.ndarray]] = field(default_factory=lambda: {"friction": [], "stiffness": []})
+    decoder_series: list[tuple[int, list[float], list[float], list[float], list[float]]] = field(default_factory=list)
+    visited: dict[int, int] = field(default_factory=dict)  # material id -> first stamp stood on
+    weights_step: dict[int, int] = field(default_factory=lambda: {0: 0})
+    training: list[m.TrainingStats] = field(default_factory=list)
+    graph: m.GraphStats | None = None
+    status: dict[str, m.ServiceStatus] = field(default_factory=dict)
+    status_history: dict[str, list[tuple[float, float]]] = field(default_factory=dict)
+    footholds: int = 0
+
+    def __post_init__(self) -> None:
+        self._gt_feet: OrderedDict[int, m.GroundTruthFeet] = OrderedDict()
+        self._contacts: OrderedDict[int, list[bool]] = OrderedDict()
+        self._estimates: OrderedDict[int, m.DecoderEstimate] = OrderedDict()
+        self._gt_images: OrderedDict[int, m.GroundTruthImage] = OrderedDict()
+        self._cameras: OrderedDict[int, m.CameraFrame] = OrderedDict()
+        self._predictions: OrderedDict[int, m.DensePrediction] = OrderedDict()
+        self._last_sample_ns = -(10**18)
+
+    # --- input -----------------------------------------------------------------------------
+
+    def observe(self, envelope: Envelope) -> None:
+        msg = envelope.message
+        stamp = msg.header.stamp_ns
+        if isinstance(msg, m.Proprioception):
+            _bounded_put(self._contacts, stamp, list(msg.foot_contact))
+            self._match_feet(stamp)
+        elif isinstance(msg, m.GroundTruthFeet):
+            _bounded_put(self._gt_feet, stamp, msg)
+            self._match_feet(stamp)
+        elif isinstance(msg, m.DecoderEstimate):
+            _bounded_put(self._estimates, stamp, msg)
+            self._match_feet(stamp)
+        elif isinstance(msg, m.FootholdLabel):
+            self.footholds += 1
+        elif isinstance(msg, m.CameraFrame):
+            _bounded_put(self._cameras, msg.header.seq, msg)
+            self._match_frame(msg.header.seq)
+        elif isinstance(msg, m.GroundTruthImage):
+            _bounded_put(self._gt_images, msg.frame_seq, msg)
+            self._match_frame(msg.frame_seq)
+        elif isinstance(msg, m.DensePrediction):
+            _bounded_put(self._predictions, msg.frame_seq, msg)
+            self._match_frame(msg.frame_seq)
+        elif isinstance(msg, m.ModelWeights):
+            self.weights_step[msg.version] = msg.step
+        elif isinstance(msg, m.TrainingStats):
+            self.training.append(msg)
+            self.weights_step.setdefault(msg.model_version, msg.step)
+        elif isinstance(msg, m.GraphStats):
+            self.graph = msg
+        elif isinstance(msg, m.ServiceStatus):
+            self.status[msg.service] = msg
+            self.status_history.setdefault(msg.service, []).append((msg.header.stamp_ns / 1e9, msg.rate_hz))
+
+    # --- decoder ---------------------------------------------------------------------------
+
+    def _match_feet(self, stamp: int) -> None:
+        gt = self._gt_feet.get(stamp)
+        if gt is None:
+            return
+        contact = self._contacts.get(stamp)
+        if contact is not None:
+            for foot, touching in enumerate(contact):
+                if touching:
+                    self.visited.setdefault(gt.material_id[foot], stamp)
+        est = self._estimates.pop(stamp, None)
+        if est is None or not est.valid:
+            return
+        self.decoder_abs_error["friction"].append(np.abs(np.subtract(est.friction, gt.friction)))
+        self.decoder_abs_error["stiffness"].append(np.abs(np.subtract(est.stiffness, gt.stiffness)))
+        self.decoder_series.append(
+            (stamp, list(est.friction), list(gt.friction), list(est.stiffness), list(gt.stiffness))
+        )
+
+    def decoder_mae(self) -> dict[str, dict[str, float]]:
+        out = {}
+        for name, errors in self.decoder_abs_error.items():
+            if not errors:
+                continue
+            e = np.stack(errors)
+            out[name] = {"overall": float(e.mean()), **{f: float(e[:, i].mean()) for i, f in enumerate(FOOT_NAMES)}}
+        return out
+
+    # --- vision ----------------------------------------------------------------------------
+
+    def _match_frame(self, seq: int) -> None:
+        pred, gt, cam = self._predictions.get(seq), self._gt_images.get(seq), self._cameras.get(seq)
+        if pred is None or gt is None or cam is None:
+            return
+        del self._predictions[seq], self._gt_images[seq], self._cameras[seq]
+        stamp = pred.header.stamp_ns
+        material = gt.material_id.to_numpy()
+        idx = truth_at_prediction_pixels(pred.camera, cam.camera, material.shape)
+        material = material[idx]
+        known = [mid for mid, first in self.visited.items() if first <= stamp]
+        truth_id = np.isin(material, known) & (material >= 0)
+        confident = pred.confidence.to_numpy().astype(bool)
+        baseline = pred.confidence_baseline.to_numpy().astype(bool)
+        terrain = confident & (material >= 0)
+        errors = []
+        for pred_map, gt_map in ((pred.friction, gt.friction), (pred.stiffness, gt.stiffness)):
+            truth = gt_map.to_numpy()[idx]
+            sel = terrain & np.isfinite(truth)
+            errors.append(float(np.abs(pred_map.to_numpy()[sel] - truth[sel]).mean()) if sel.any() else float("nan"))
+        step = self.weights_step.get(pred.model_version, 0)
+        score = FrameScore(
+            stamp_ns=stamp,
+            frame_seq=seq,
+            model_version=pred.model_version,
+            training_step=step,
+            iou_gmm=iou(confident, truth_id),
+            iou_baseline=iou(baseline, truth_id),
+            friction_error=errors[0],
+            stiffness_error=errors[1],
+            confident_fraction=float(confident.mean()),
+            in_distribution_fraction=float(truth_id.mean()),
+        )
+        self.frames.append(score)
+        if stamp - self._last_sample_ns >= self.sample_every_s * 1e9 and pred.model_version > 0:
+            self._last_sample_ns = stamp
+            self.samples.append(
+                SampleFrame(
+                    seq,
+                    step,
+                    cam.image.to_numpy().copy(),
+                    pred.friction.to_numpy().copy(),
+                    confident,
+                    truth_id,
+                    score.iou_gmm,
+                )
+            )
+
+    def trained_frames(self) -> list[FrameScore]:
+        return [f for f in self.frames if f.model_version > 0]
+
+    def vision_summary(self) -> dict[str, float | int | None]:
+        trained = self.trained_frames()
+        late = trained[len(trained) // 2 :]
+
+        def mean(values):
+            values = [v for v in values if np.isfinite(v)]
+            return float(np.mean(values)) if values else None
+
+        first_step = None
+        by_step: dict[int, list[float]] = {}
+        for f in trained:
+            by_step.setdefault(f.training_step, []).append(f.iou_gmm)
+        for step in sorted(by_step):
+            if np.mean(by_step[step]) >= 0.8:
+                first_step = step
+                break
+        return {
+            "frames_scored": len(self.frames),
+            "frames_with_trained_model": len(trained),
+            "iou_gmm_mean": mean(f.iou_gmm for f in trained),
+            "iou_baseline_mean": mean(f.iou_baseline for f in trained),
+            "iou_gmm_second_half": mean(f.iou_gmm for f in late),
+            "iou_baseline_second_half": mean(f.iou_baseline for f in late),
+            "friction_error_confident": mean(f.friction_error for f in trained),
+            "stiffness_error_confident": mean(f.stiffness_error for f in trained),
+            "first_step_iou_ge_0_8": first_step,
+            "materials_visited": len(self.visited),
+        }

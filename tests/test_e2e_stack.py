@@ -1,0 +1,27 @@
+"""The full stack over real Zenoh, ~60 s of simulated time: the closed loop learns."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evaluation.mission_demo import run_mission
+
+pytestmark = pytest.mark.e2e
+
+
+def test_closed_loop_labels_graph_weights_and_iou(tmp_path):
+    scorer, facts = run_mission(tmp_path, duration_s=60.0, progress_every_s=15.0)
+    assert facts["sim_seconds"] >= 55.0
+    assert scorer.footholds > 50, "foothold labels flowed"
+    assert scorer.graph is not None and scorer.graph.node_count >= 3, "the graph grew"
+    assert scorer.graph.supervised_node_count >= 1
+    assert max(scorer.weights_step) >= 1, "weights were published"
+    trained = scorer.trained_frames()
+    assert trained, "inference hot-swapped to trained weights"
+    untrained = [f.iou_gmm for f in scorer.frames if f.model_version == 0]
+    late = [f.iou_gmm for f in trained[len(trained) // 2 :]]
+    assert np.mean(late) > 0.5, f"IoU rose above the floor: {np.mean(late):.2f}"
+    if untrained:
+        assert np.mean(late) > np.mean(untrained)
+    assert all(n == 0 for n in facts["restarts"].values()), facts["restarts"]
