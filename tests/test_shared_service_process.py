@@ -1,0 +1,83 @@
+"""Services as real processes: clean shutdown on signals, restart with back-off, settings sources."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from proto import keys
+from shared.launcher import Launcher
+from tests.zenoh_peers import free_port, peer, peer_env
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _service_env(tmp_path: Path, port: int, connect: list[int]) -> dict[str, str]:
+    return {
+        **os.environ,
+        "PYTHONPATH": str(ROOT),
+        **peer_env(port, connect),
+        "PTP_SELF_SUPERVISION_STORE_PATH": str(tmp_path / "graph.sqlite"),
+        "PTP_TRAINER_CHECKPOINT_PATH": str(tmp_path / "trainer.pt"),
+    }
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_service_stops_cleanly_within_2_s(tmp_path, signum):
+    port, watcher_port = free_port(), free_port()
+    watcher = peer(watcher_port, [port])
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.self_supervision"], cwd=ROOT, env=_service_env(tmp_path, port, [watcher_port])
+    )
+    try:
+        token = keys.liveliness("robot0", "self_supervision")
+        end = time.monotonic() + 60
+        while token not in watcher.alive(keys.liveliness_pattern(), 0.5):
+            assert time.monotonic() < end and proc.poll() is None, "service did not come up"
+            time.sleep(0.2)
+        t0 = time.monotonic()
+        proc.send_signal(signum)
+        assert proc.wait(5) == 0
+        assert time.monotonic() - t0 < 2.0
+        end = time.monotonic() + 5
+        while token in watcher.alive(keys.liveliness_pattern(), 0.5):  # its token is withdrawn
+            assert time.monotonic() < end
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        watcher.close()
+
+
+def test_launcher_restarts_a_crashing_service_with_back_off(tmp_path):
+    env = {"PTP_DECODER_FRICTION_CHECKPOINT": str(tmp_path / "missing.pt"), **peer_env(free_port(), [])}
+    launcher = Launcher(["decoder"], env=env, log_dir=tmp_path)
+    th = launcher.start()
+    try:
+        end = time.monotonic() + 60
+        while launcher.processes[0].restarts < 2:
+            assert time.monotonic() < end, "no restart seen"
+            time.sleep(0.2)
+        p = launcher.processes[0]
+        assert p.backoff_s >= 4.0  # doubled after each crash
+        assert "missing.pt" in (tmp_path / "decoder.log").read_text()
+    finally:
+        launcher.request_stop()
+        th.join(10)
+    assert not th.is_alive()
+
+
+def test_settings_come_from_defaults_env_and_cli(monkeypatch):
+    from services.decoder.service import Settings
+
+    assert Settings().contact_min == 3
+    monkeypatch.setenv("PTP_DECODER_CONTACT_MIN", "4")
+    assert Settings().contact_min == 4
+    assert Settings(_cli_parse_args=["--contact-min", "2"]).contact_min == 2
+    with pytest.raises(ValueError):
+        Settings(_cli_parse_args=["--contact-min", "-1"])
