@@ -23,9 +23,8 @@ from proto import keys
 from proto import topics as t
 from proto.topics import Topic
 from shared import service_logging
-from shared.codec import DecodeError, decode
+from shared.codec import DecodeError, decode_envelope
 from shared.launcher import Launcher
-from shared.service_core import Envelope
 from shared.service_table import SERVICES
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
@@ -70,11 +69,11 @@ class MissionObserver:
         def on_sample(key, frame):
             now = time.monotonic()
             try:
-                robot, _ = keys.topic_of(key)
-                msg = decode(frame, topic.message, key)
-            except (keys.KeyError_, DecodeError):
+                envelope = decode_envelope(key, frame)
+            except DecodeError:
                 self.rejected += 1
                 return
+            msg = envelope.message
             with self.lock:
                 self.arrivals[topic.name].append(now)
                 stamp = msg.header.stamp_ns
@@ -88,7 +87,7 @@ class MissionObserver:
                 if len(self.sent_at) > 4096:
                     for k in list(self.sent_at)[:2048]:
                         del self.sent_at[k]
-                self.scorer.observe(Envelope(topic, robot, msg))
+                self.scorer.observe(envelope)
 
         return on_sample
 
@@ -99,12 +98,11 @@ class MissionObserver:
 
     def _on_status(self, key, frame):
         try:
-            robot, topic = keys.topic_of(key)
-            msg = decode(frame, topic.message, key)
-        except (keys.KeyError_, DecodeError):
+            envelope = decode_envelope(key, frame)
+        except DecodeError:
             return
         with self.lock:
-            self.scorer.observe(Envelope(topic, robot, msg))
+            self.scorer.observe(envelope)
 
     def rate(self, topic: Topic, window_s: float = 10.0) -> float:
         now = time.monotonic()

@@ -18,8 +18,10 @@ from typing import Any, NamedTuple, TypeVar
 import msgpack
 from pydantic import BaseModel, ValidationError
 
+from proto import keys
 from proto.arrays import NDArray
 from proto.messages import Message
+from shared.service_core import Envelope
 
 MAGIC = b"PTP\x01"
 _PREFIX = struct.Struct("<4sI")
@@ -134,3 +136,19 @@ def decode(frame: Frame | tuple[bytes, bytes | None], message_type: type[M], key
         raise DecodeError(key, field, f"{first['msg']} ({exc.error_count()} error(s))") from None
     except (TypeError, ValueError) as exc:
         raise DecodeError(key, "", f"{type(exc).__name__}: {exc}") from None
+
+
+def decode_envelope(key: str, frame: Frame | tuple[bytes, bytes | None], *, request: bool = False) -> Envelope:
+    """Decode a sample by its key: the key names robot, topic and so the message type.
+
+    With ``request`` the frame is a query on a queryable topic, of the topic's request type.
+    Any failure, an unknown key included, is a DecodeError.
+    """
+    try:
+        robot, topic = keys.topic_of(key)
+    except keys.KeyError_ as exc:
+        raise DecodeError(key, "", str(exc)) from None
+    message_type = topic.request if request else topic.message
+    if message_type is None:
+        raise DecodeError(key, "", f"topic {topic.name} takes no queries")
+    return Envelope(topic, robot, decode(frame, message_type, key))

@@ -18,7 +18,7 @@ from mcap.writer import Writer
 from proto import keys
 from proto.messages import Message
 from shared.bus import Bus
-from shared.codec import DecodeError, decode, encode
+from shared.codec import DecodeError, decode_envelope, encode
 
 
 class McapRecorder:
@@ -50,11 +50,11 @@ class McapRecorder:
 
     def _on_sample(self, key: str, payload: bytes) -> None:
         try:
-            _robot, topic = keys.topic_of(key)
-            message = decode(payload, topic.message, key)
-        except (keys.KeyError_, DecodeError):
+            envelope = decode_envelope(key, payload)
+        except DecodeError:
             self.skipped += 1
             return
+        topic, message = envelope.topic, envelope.message
         with self._lock:
             if self._file.closed:
                 return

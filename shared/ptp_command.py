@@ -13,7 +13,7 @@ from pathlib import Path
 from proto import keys
 from proto import messages as m
 from proto import topics as t
-from shared.codec import DecodeError, decode, encode
+from shared.codec import DecodeError, decode_envelope, encode
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
 
@@ -51,9 +51,8 @@ def cmd_echo(args) -> None:
 
     def on_sample(key: str, payload: bytes) -> None:
         try:
-            _robot, topic = keys.topic_of(key)
-            print(json.dumps({"key": key, **_summary(decode(payload, topic.message, key))}), flush=True)
-        except (keys.KeyError_, DecodeError) as exc:
+            print(json.dumps({"key": key, **_summary(decode_envelope(key, payload).message)}), flush=True)
+        except DecodeError as exc:
             print(json.dumps({"key": key, "error": str(exc)}), file=sys.stderr, flush=True)
         count[0] += 1
         if args.count and count[0] >= args.count:

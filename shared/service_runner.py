@@ -18,7 +18,7 @@ from proto import keys
 from proto.messages import ServiceStatus
 from proto.topics import QoS
 from shared.bus import Bus, Closeable
-from shared.codec import DecodeError, Frame, decode, encode
+from shared.codec import DecodeError, Frame, decode_envelope, encode
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 from shared.service_table import ServiceSpec
 from shared.settings import ServiceSettings
@@ -188,16 +188,12 @@ class ServiceRunner:
 
     def _decode(self, key: str, payload: Frame, want_request: bool) -> Envelope | None:
         try:
-            robot, topic = keys.topic_of(key)
-            message_type = topic.request if want_request else topic.message
-            if message_type is None:
-                raise DecodeError(key, "", f"topic {topic.name} takes no queries")
-            message = decode(payload, message_type, key)
-        except (keys.KeyError_, DecodeError) as exc:
+            envelope = decode_envelope(key, payload, request=want_request)
+        except DecodeError as exc:
             self._reject(key, str(exc))
             return None
-        self.stats.last_stamp_ns = max(self.stats.last_stamp_ns, message.header.stamp_ns)
-        return Envelope(topic, robot, message)
+        self.stats.last_stamp_ns = max(self.stats.last_stamp_ns, envelope.message.header.stamp_ns)
+        return envelope
 
     def _handle(self, item: tuple[str, Frame]) -> None:
         key, payload = item

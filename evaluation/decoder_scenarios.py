@@ -1,0 +1,123 @@
+"""The decoder's whiteboard and foam scenarios, as the paper's `tab:pred_error_real` and `realstiff`.
+
+Each scenario is simulated afresh (the simulator's episode recorder), and the shipped decoder
+(ours) and the Miki-2022-style baseline estimate every step of it. Friction is scored with the
+paper's range-based error for the left-hind foot (A1: RL): zero while the estimate lies in the
+scene's valid range — whiteboard (0.0, 0.2), ground (0.3, 1.0), from the paper's digital-twin
+experiment — else the distance to the nearest bound. Stiffness has no such range in the paper;
+it is scored by its absolute error per scene.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from proto.messages import FOOT_NAMES  # noqa: E402
+from services.decoder.dataset import WindowSet, load_episode  # noqa: E402
+from services.decoder.evaluate import load_models, predict  # noqa: E402
+from services.decoder.service import SHIPPED_MODELS  # noqa: E402
+from services.simulator.dataset_recorder import Episode, write_episode  # noqa: E402
+
+LH = FOOT_NAMES.index("RL")  # the paper's left-hind foot
+LF = FOOT_NAMES.index("FL")
+FRICTION_RANGES = {"WB": (0.0, 0.2), "GROUND": (0.3, 1.0)}
+SCENARIOS = {
+    "whiteboard": ("friction", "walks backwards from high-friction ground onto a wet whiteboard"),
+    "foam": ("stiffness", "walks over a soft foam board on rigid ground"),
+}
+
+
+def range_error(pred: np.ndarray, low: float, high: float) -> np.ndarray:
+    return np.where(pred < low, low - pred, np.where(pred > high, pred - high, 0.0))
+
+
+def _friction_table(truth: np.ndarray, ours: np.ndarray, base: np.ndarray) -> dict:
+    rows = {}
+    for scene, (low, high) in FRICTION_RANGES.items():
+        on = truth < 0.2 if scene == "WB" else truth >= 0.3  # which scene the foot is on
+        if not on.any():
+            continue
+        eo, eb = range_error(ours[on], low, high), range_error(base[on], low, high)
+        rows[scene] = {
+            "steps": int(on.sum()),
+            "ours_mean": float(eo.mean()),
+            "ours_std": float(eo.std()),
+            "baseline_mean": float(eb.mean()),
+            "baseline_std": float(eb.std()),
+        }
+    return rows
+
+
+def _stiffness_table(truth: np.ndarray, ours: np.ndarray, base: np.ndarray) -> dict:
+    rows = {}
+    for scene, on in (("FOAM", truth < 5.0), ("GROUND", truth >= 5.0)):
+        if not on.any():
+            continue
+        eo, eb = np.abs(ours[on] - truth[on]), np.abs(base[on] - truth[on])
+        rows[scene] = {
+            "steps": int(on.sum()),
+            "ours_mean": float(eo.mean()),
+            "ours_std": float(eo.std()),
+            "baseline_mean": float(eb.mean()),
+            "baseline_std": float(eb.std()),
+        }
+    return rows
+
+
+def _plot(name: str, parameter: str, truth, ours, base, path: Path) -> None:
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    steps = np.arange(truth.shape[0])
+    for ax, foot, label in ((axes[0], LF, "LF (A1 FL)"), (axes[1], LH, "LH (A1 RL)")):
+        ax.plot(steps, truth[:, foot], "k", lw=1.5, label="truth")
+        ax.plot(steps, ours[:, foot], lw=1.0, label="ours")
+        ax.plot(steps, base[:, foot], lw=1.0, alpha=0.8, label="baseline")
+        if parameter == "friction":
+            for low, high in FRICTION_RANGES.values():
+                ax.axhspan(low, high, alpha=0.06)
+        ax.set(ylabel=f"{parameter} {label}")
+        ax.legend(loc="upper right", fontsize=8)
+    axes[1].set(xlabel="step (20 ms)")
+    fig.suptitle(f"{name}: decoder estimates per foot")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_decoder_scenarios(out: Path, seconds: float = 60.0, seed: int = 3_000_000) -> dict:
+    checkpoints = load_models(SHIPPED_MODELS)
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, (parameter, description) in SCENARIOS.items():
+            episode = Episode("scenarios", name, seed, seconds)
+            write_episode(tmp, episode)
+            ep = load_episode(Path(tmp) / episode.relative_path)
+            windows = WindowSet([ep], checkpoints[parameter].config.history, "baseline")
+            pred = predict(checkpoints, windows, windows.ends(1))
+            truth = ep.friction if parameter == "friction" else ep.stiffness
+            ours, base = pred[parameter], pred[f"baseline_{parameter}"]
+            table = _friction_table if parameter == "friction" else _stiffness_table
+            plot = f"scenario_{name}.png"
+            _plot(name, parameter, truth, ours, base, out / plot)
+            results[name] = {
+                "description": f"The robot {description} ({seconds:.0f} s, seed {seed}); "
+                + (
+                    "range-based friction error of the LH foot."
+                    if parameter == "friction"
+                    else "absolute stiffness error of the LH foot per scene."
+                ),
+                "parameter": parameter,
+                "range_error": table(truth[:, LH], ours[:, LH], base[:, LH]),
+                "mae_all_feet": {
+                    "ours": float(np.abs(ours - truth).mean()),
+                    "baseline": float(np.abs(base - truth).mean()),
+                },
+                "plot": plot,
+            }
+    return results
