@@ -69,7 +69,7 @@ def test_outdoor_loop_walks_several_materials_never_the_unvisited_one():
     sim.close()
     assert sim.falls == 0
     assert {BY_NAME[n].id for n in OUTDOOR_WALKED} <= stepped
-    assert BY_NAME[OUTDOOR_UNVISITED].id not in stepped
+    assert not stepped & {BY_NAME[n].id for n in OUTDOOR_UNVISITED}
 
 
 @pytest.mark.slow

@@ -3,8 +3,8 @@
 - random: decoder training terrain, patches of library materials and generic random ones.
 - whiteboard: walk backwards from high-friction ground onto a wet whiteboard (mu 0.05-0.1).
 - foam: walk across a soft foam board on rigid ground and back.
-- outdoor: a loop over patches of a few materials, a material never walked on inside the
-  loop, walls and crates as scenery; what the vision pipeline is scored on.
+- outdoor: a loop over patches of a few materials, materials never walked on off the loop,
+  walls and crates as scenery; what the vision pipeline is scored on.
 """
 
 from __future__ import annotations
@@ -97,22 +97,41 @@ def foam_scenario(seed: int) -> Scenario:
 
 
 OUTDOOR_WALKED = ("grass", "asphalt", "gravel", "dry_sand")
-OUTDOOR_UNVISITED = "snow"
+OUTDOOR_UNVISITED = ("snow", "mud")
 
 
 def outdoor_scenario(seed: int) -> Scenario:
     rng = np.random.default_rng(seed)
-    hx, hy = 9.0, 7.0
-    loop = np.array([[-5.5, -3.5], [5.5, -3.5], [5.5, 3.5], [-5.5, 3.5]])
-    inner = (-3.5, -1.5, 3.5, 1.5)  # inside the loop, well clear of the path: never walked
+    hx, hy = 9.0, 7.0  # walls
+    lx, ly = 5.5, 3.5  # loop corners
+    w = 0.75  # half-width of the band the robot walks (its feet stay within 0.4 m of the loop)
+    follower = PathFollower(np.array([[-lx, -ly], [lx, -ly], [lx, ly], [-lx, ly]]), speed=0.6)
+    band = [
+        (-lx - w, -ly - w, lx + w, -ly + w),
+        (-lx - w, ly - w, lx + w, ly + w),
+        (-lx - w, -ly + w, -lx + w, ly - w),
+        (lx - w, -ly + w, lx + w, ly - w),
+    ]
+    beside = [
+        (-lx + w, -ly + w, lx - w, ly - w),  # inside the loop
+        (-hx, -hy, hx, -ly - w),
+        (-hx, ly + w, hx, hy),
+        (-hx, -ly - w, -lx - w, ly + w),
+        (lx + w, -ly - w, hx, ly + w),
+    ]
+    walked = [BY_NAME[n] for n in OUTDOOR_WALKED]
+    unvisited = [BY_NAME[n] for n in OUTDOOR_UNVISITED]
     patches: list[Patch] = []
-    for rect in split_rectangle(rng, -hx, -hy, hx, hy, 1.5, 3.0):
-        cx, cy = (rect[0] + rect[2]) / 2, (rect[1] + rect[3]) / 2
-        if inner[0] <= cx <= inner[2] and inner[1] <= cy <= inner[3]:
-            material = BY_NAME[OUTDOOR_UNVISITED]
-        else:
-            material = BY_NAME[OUTDOOR_WALKED[int(rng.integers(len(OUTDOOR_WALKED)))]]
-        patches.append(make_patch(rng, rect, material))
+    # Along the band, the walked materials in turn, so each is stepped on every lap.
+    order = rng.permutation(len(walked))
+    for strip in band:
+        for rect in split_rectangle(rng, *strip, 1.5, 3.0):
+            patches.append(make_patch(rng, rect, walked[order[len(patches) % len(walked)]]))
+    # Beside the band, mostly materials the robot never steps on, in view beside those it walks.
+    for region in beside:
+        for rect in split_rectangle(rng, *region, 1.5, 3.0):
+            pool = walked if rng.random() < 0.25 else unvisited
+            patches.append(make_patch(rng, rect, pool[int(rng.integers(len(pool)))]))
     scenery = _wall_ring(rng, (-hx, -hy, hx, hy), 2.0)
     # Crates outside the loop, off the path, as obstacles the camera sees but the robot never touches.
     for _ in range(6):
@@ -131,7 +150,7 @@ def outdoor_scenario(seed: int) -> Scenario:
             )
         )
     layout = TerrainLayout(patches, scenery)
-    return Scenario("outdoor", seed, layout, (-3.0, -3.5), 0.0, PathFollower(loop, speed=0.6))
+    return Scenario("outdoor", seed, layout, (-3.0, -3.5), 0.0, follower)
 
 
 SCENARIOS: dict[str, Callable[[int], Scenario]] = {

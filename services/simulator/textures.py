@@ -164,7 +164,7 @@ def crate(rng: np.random.Generator) -> np.ndarray:
 
 
 def painted_wall(rng: np.random.Generator) -> np.ndarray:
-    color = _jitter(rng, (0.85, 0.82, 0.7), 0.1)
+    color = _jitter(rng, (0.55, 0.62, 0.75), 0.06)
     return _shade(color, _noise(rng, 4), 0.1)
 
 
