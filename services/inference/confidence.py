@@ -4,10 +4,9 @@
   fitted to the pixels' errors; pixels of the low-error component are confident. The threshold is
   where the two weighted component densities cross between the component means, so no parameter
   is tuned. The errors are standardised first (an affine change of units the mixture follows
-  exactly) so the covariance regulariser means the same at every error scale. Fitting raw errors,
-  as the paper does, beat fitting log errors on rendered outdoor frames (mask IoU 0.89 vs 0.76):
-  the far ground's moderate errors belong with the near ground, and in log units they get a
-  component of their own.
+  exactly) so the covariance regulariser means the same at every error scale. Raw errors, as in
+  the paper: log errors did no better in an in-process closed loop on the outdoor mission (mask
+  IoU 0.88 vs 0.90 after 80 learning steps).
 - ``gaussian_threshold``: the WVN baseline (Frey et al. 2023), mean + k * std of the errors on
   supervised pixels, statistics the trainer keeps and ships in ModelWeights.
 

@@ -136,11 +136,11 @@ class FilterBankExtractor(FeatureExtractor):
     are log-compressed (textures differ by decades).
 
     Texture enters at a tenth of colour's scale, a choice measured on rendered outdoor frames
-    (bench/bench_inference.py): in the simulator's renderer, magnified texels and material edges
-    make texture energy vary more within a material than between the walked materials and the
-    rest, and at full weight it dominated the reconstruction error (GMM mask IoU 0.66 instead of
-    0.89). Kept small, it still separates look-alike colours for the prediction head. For the
-    same reason there is a single, small context scale: wider context blurs across material edges.
+    (the proxy of bench/bench_inference.py): in the simulator's renderer, magnified texels and
+    material edges make texture energy vary more within a material than between the walked
+    materials and the rest, and at full weight it dominated the reconstruction error (GMM mask
+    IoU 0.70 instead of 0.79, best-threshold IoU 0.87 instead of 0.91). Kept small, it still
+    separates look-alike colours for the prediction head. A wider context (sigma 2.5) did no better.
     """
 
     CONTEXT_SIGMA = 1.0  # output pixels
