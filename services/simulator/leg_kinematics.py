@@ -18,6 +18,7 @@ HIP_URDF = np.array([[0.183, -0.047, 0.0], [0.183, 0.047, 0.0], [-0.183, -0.047,
 BASE_COM_URDF = np.array([0.012731, 0.002186, 0.000515])
 HIP_FROM_COM = HIP_URDF - BASE_COM_URDF
 KNEE_MIN, KNEE_MAX = -2.69653369433, -0.916297857297
+_COS_KNEE_MIN, _COS_KNEE_MAX = np.cos(-KNEE_MIN), np.cos(-KNEE_MAX)
 
 
 def inverse(foot_hip: np.ndarray) -> np.ndarray:
@@ -28,12 +29,12 @@ def inverse(foot_hip: np.ndarray) -> np.ndarray:
     x, y, z = foot_hip[:, 0], foot_hip[:, 1], foot_hip[:, 2]
     l_hip = HIP_OFFSET * SIDE
     cos_knee = (x * x + y * y + z * z - l_hip**2 - THIGH**2 - CALF**2) / (2 * THIGH * CALF)
-    knee = -np.arccos(np.clip(cos_knee, np.cos(-KNEE_MIN), np.cos(-KNEE_MAX)))
+    knee = -np.arccos(np.minimum(np.maximum(cos_knee, _COS_KNEE_MIN), _COS_KNEE_MAX))
     leg = np.sqrt(THIGH**2 + CALF**2 + 2 * THIGH * CALF * np.cos(knee))
-    hip = np.arcsin(np.clip(-x / leg, -1.0, 1.0)) - knee / 2
+    hip = np.arcsin(np.minimum(np.maximum(-x / leg, -1.0), 1.0)) - knee / 2
     c = leg * np.cos(hip + knee / 2)
     abduction = np.arctan2(c * y + l_hip * z, l_hip * y - c * z)
-    return np.stack([abduction, hip, knee], axis=1)
+    return np.column_stack([abduction, hip, knee])
 
 
 def forward(q: np.ndarray) -> np.ndarray:

@@ -47,7 +47,7 @@ class TrotController:
         self.nominal[:, 0] += p.foot_x_offset
         self.nominal[:, 2] = -p.body_height
         self.feet = self.nominal.copy()  # foot targets in the base (CoM) frame
-        self.liftoff = self.nominal.copy()
+        self.liftoff = self.nominal[:, :2].copy()
         self.was_stance = self._stance(self.phase())
 
     def phase(self) -> np.ndarray:
@@ -67,6 +67,7 @@ class TrotController:
         """Advance the gait by `dt`; return joint targets (12,) in FR, FL, RR, RL order.
 
         `measured_velocity`: base-frame (vx, vy, yaw rate), for the Raibert correction.
+        Computed for all legs and selected by stance (cheaper than masked updates at 250 Hz).
         """
         p = self.params
         self.time += dt
@@ -74,23 +75,28 @@ class TrotController:
         stance = self._stance(phase)
         v = self.command[:2]
         yaw_rate = self.command[2]
+        xy = self.feet[:, :2]
 
         # Stance: the foot moves against the body's motion at its own position.
-        rel_velocity = v[None, :] + yaw_rate * self.feet[:, 1::-1] * np.array([-1.0, 1.0])
-        self.feet[stance, :2] -= rel_velocity[stance] * dt
-        self.feet[stance, 2] = -p.body_height
-
-        lifted = ~stance & self.was_stance
-        self.liftoff[lifted] = self.feet[lifted]
-        swing = ~stance
-        if swing.any():
-            stance_time = p.duty * p.period_s
-            ahead = (v[None, :] + yaw_rate * self.nominal[:, 1::-1] * np.array([-1.0, 1.0])) * stance_time / 2
-            error = np.asarray(measured_velocity[:2]) - v
-            touchdown = self.nominal[:, :2] + ahead + p.raibert_gain_s * error[None, :]
-            s = (phase[swing] - p.duty) / (1.0 - p.duty)
-            blend = ((1.0 - np.cos(np.pi * s)) / 2)[:, None]
-            self.feet[swing, :2] = self.liftoff[swing, :2] + (touchdown[swing] - self.liftoff[swing, :2]) * blend
-            self.feet[swing, 2] = -p.body_height + p.lift * np.sin(np.pi * s)
+        swept = xy - (v + yaw_rate * xy[:, ::-1] * _YAW_SIGN) * dt
+        lifted = (~stance & self.was_stance)[:, None]
+        self.liftoff = np.where(lifted, xy, self.liftoff)
+        # Swing: cosine blend from lift-off to half a stance ahead plus the Raibert term, and a lift.
+        nominal = self.nominal[:, :2]
+        stance_time = p.duty * p.period_s
+        ahead = (v + yaw_rate * nominal[:, ::-1] * _YAW_SIGN) * (stance_time / 2)
+        touchdown = nominal + ahead + p.raibert_gain_s * (np.asarray(measured_velocity[:2]) - v)
+        s = np.maximum((phase - p.duty) / (1.0 - p.duty), 0.0)
+        blend = ((1.0 - np.cos(np.pi * s)) / 2)[:, None]
+        swing = self.liftoff + (touchdown - self.liftoff) * blend
+        self.feet = np.column_stack(
+            [
+                np.where(stance[:, None], swept, swing),
+                np.where(stance, 0.0, p.lift * np.sin(np.pi * s)) - p.body_height,
+            ]
+        )
         self.was_stance = stance
         return kin.inverse(self.feet - kin.HIP_FROM_COM).reshape(12)
+
+
+_YAW_SIGN = np.array([-1.0, 1.0])  # yaw_rate x (x, y) = yaw_rate * (-y, x)
