@@ -98,6 +98,18 @@ def transition_delays(truth: np.ndarray, pred: np.ndarray, settle: int = 10) -> 
     return rows
 
 
+def lag_between_pairs(transitions: list[dict]) -> dict:
+    """Mean hind-feet step minus mean front-feet step, for truth and for the estimate (the paper's
+    ~60-step lag: the estimate tracks each foot, not an average over the feet)."""
+
+    def lag(key: str) -> float | None:
+        front = [t[key] for t in transitions[:2] if t[key] is not None]
+        hind = [t[key] for t in transitions[2:] if t[key] is not None]
+        return float(np.mean(hind) - np.mean(front)) if front and hind else None
+
+    return {"truth_steps": lag("truth_step"), "estimate_steps": lag("pred_step")}
+
+
 def evaluate(args: argparse.Namespace) -> dict:
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -181,11 +193,16 @@ def scenario_series(checkpoints: dict[str, Checkpoint], args: argparse.Namespace
         windows = WindowSet([ep], history, "baseline")
         pred = predict(checkpoints, windows, windows.ends(1))
         truth = ep.friction if parameter == "friction" else ep.stiffness
+        transitions = transition_delays(truth, pred[parameter])
+        # The figure shows the first patch entry, as the paper's; the summary covers the episode.
+        first = min((t["truth_step"] for t in transitions if t["truth_step"] is not None), default=0)
+        view = slice(max(0, first - args.view_before), max(0, first - args.view_before) + args.view_steps)
         series[ep.scenario] = {
             "parameter": parameter,
-            "truth": truth,
-            "ours": pred[parameter],
-            "baseline": pred.get(f"baseline_{parameter}"),
+            "start": view.start,
+            "truth": truth[view],
+            "ours": pred[parameter][view],
+            "baseline": None if f"baseline_{parameter}" not in pred else pred[f"baseline_{parameter}"][view],
         }
         summary[ep.scenario] = {
             "episode": ep.name,
@@ -195,7 +212,8 @@ def scenario_series(checkpoints: dict[str, Checkpoint], args: argparse.Namespace
             "mae_baseline": None
             if f"baseline_{parameter}" not in pred
             else float(np.abs(pred[f"baseline_{parameter}"] - truth).mean()),
-            "transitions": transition_delays(truth, pred[parameter]),
+            "transitions": transitions,
+            "hind_minus_front": lag_between_pairs(transitions),
         }
     if series:
         plot_phy_sim(series, args.out / "phy_sim.png")
@@ -209,6 +227,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=Path("models/decoder/report"))
     p.add_argument("--stride", type=int, default=2, help="evaluate every stride-th test window")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--view-before", type=int, default=200, help="phy_sim: steps shown before the first patch entry")
+    p.add_argument("--view-steps", type=int, default=800, help="phy_sim: steps shown")
     p.add_argument("--no-update-cards", dest="update_cards", action="store_false")
     return p.parse_args(argv)
 

@@ -54,12 +54,13 @@ def plot_phy_sim(series: dict, path: Path) -> None:
     fig, axes = plt.subplots(4, len(names), figsize=(6 * len(names), 8), sharex="col", squeeze=False)
     for c, name in enumerate(names):
         s = series[name]
+        steps = s["start"] + np.arange(len(s["truth"]))
         for foot in range(4):
             ax = axes[foot, c]
-            ax.plot(s["truth"][:, foot], "k-", lw=1.2, label="truth")
-            ax.plot(s["ours"][:, foot], "C0-", lw=1.0, label="ours")
+            ax.plot(steps, s["truth"][:, foot], "k-", lw=1.2, label="truth")
+            ax.plot(steps, s["ours"][:, foot], "C0-", lw=1.0, label="ours")
             if s.get("baseline") is not None:
-                ax.plot(s["baseline"][:, foot], "C1--", lw=0.8, label="baseline")
+                ax.plot(steps, s["baseline"][:, foot], "C1--", lw=0.8, label="baseline")
             ax.set_ylabel(f"{FOOT_NAMES[foot]} {s['parameter']}")
             if foot == 0:
                 ax.set_title(f"{name} ({s['parameter']})")
