@@ -63,3 +63,18 @@ def test_commands_are_rate_limited():
     sim.close()
     step = np.abs(np.diff(commands, axis=0, prepend=0)).max(axis=0)
     assert step[0] <= 1.0 * 0.02 + 1e-9 and step[2] <= 1.0 * 0.02 + 1e-9
+
+
+def test_a_fall_is_detected_counted_and_the_robot_reset_in_a_new_segment():
+    sim = Simulation(_flat_ground((0.5, 0.0, 0.0)))
+    for _ in range(50):
+        assert not sim.step().segment_start or sim.steps == 1
+    pb.resetBasePositionAndOrientation(
+        sim.robot.body, [3.0, 0.0, 0.3], pb.getQuaternionFromEuler([3.0, 0, 0]), physicsClientId=sim.client
+    )
+    sim.step()
+    assert sim.falls == 1
+    r = sim.step()
+    assert r.segment_start and r.state.rotation[2, 2] > 0.95
+    np.testing.assert_allclose(r.state.position[:2], [0.0, 0.0], atol=0.05)
+    sim.close()

@@ -15,12 +15,14 @@ from shared.settings import ServiceSettings, service_config
 class Settings(ServiceSettings):
     model_config = service_config("simulator")
 
-    scenario: Literal["random", "whiteboard", "foam", "outdoor"] = "outdoor"
-    seed: int = Field(default=0, ge=0)
+    scenario: Literal["random", "whiteboard", "foam", "outdoor"] = Field(
+        default="outdoor", description="terrain and command schedule (see services.simulator.scenarios)"
+    )
+    seed: int = Field(default=0, ge=0, description="terrain layout, materials and random commands")
     camera: bool = Field(default=True, description="render the onboard camera")
-    camera_hz: float = Field(default=5.0, gt=0, le=50.0)
-    camera_width: int = Field(default=224, ge=16, le=1024)
-    camera_height: int = Field(default=224, ge=16, le=1024)
+    camera_hz: float = Field(default=5.0, gt=0, le=50.0, description="frames per simulated second")
+    camera_width: int = Field(default=224, ge=16, le=1024, description="px")
+    camera_height: int = Field(default=224, ge=16, le=1024, description="px")
     camera_depth: bool = Field(default=True, description="publish the depth image with each frame")
 
 
