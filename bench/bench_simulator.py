@@ -57,16 +57,19 @@ def run() -> list[tuple[str, str, str]]:
     ]
 
     seconds = 300.0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     data = record_episode(Episode("bench", "random", 12345, seconds))
-    wall = time.perf_counter() - t0
-    rate = seconds / wall
-    _log(f"random episode {seconds:.0f} s in {wall:.1f} s wall: {rate:.1f} sim-h/wall-h, {data['falls']} falls")
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    rate, cpu_rate = seconds / wall, seconds / cpu
+    _log(
+        f"random episode {seconds:.0f} s in {wall:.1f} s wall ({cpu:.1f} s CPU): {rate:.1f} sim-h/wall-h, "
+        f"{cpu_rate:.1f} sim-h per CPU-hour, {data['falls']} falls"
+    )
     rows += [
         (
-            "dataset rate, 1 core (random scenario, no camera)",
+            "dataset rate, 1 worker (random scenario, no camera)",
             ">= 7.8 sim-h/wall-h (23.3 h in 1.5 h on 2 cores)",
-            f"{rate:.1f} sim-h/wall-h",
+            f"{rate:.1f} sim-h/wall-h ({cpu_rate:.1f} per CPU-hour)",
         ),
         ("falls per 5 min, random commands (|vx|<=1, |vy|<=0.5, |yaw|<=0.3)", "<= 3", f"{data['falls']}"),
     ]
