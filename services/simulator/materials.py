@@ -46,7 +46,6 @@ _SPECS = (
 
 MATERIALS: tuple[Material, ...] = tuple(Material(i, *spec) for i, spec in enumerate(_SPECS))
 BY_NAME: dict[str, Material] = {m.name: m for m in MATERIALS}
-SCENERY_TEXTURES = ("brick", "crate", "painted_wall")
 SCENERY_ID = -1
 
 
