@@ -134,7 +134,10 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
             for _ in range(PROXY_STEPS_BETWEEN):
                 sim.step()
             cap = sim.capture(SIZE, SIZE)
-            friction, stiffness, material = (a[2::4, 2::4] for a in sim.terrain.labels_of_bodies(cap.body_ids))
+            geometry = ext.geometry(SIZE, SIZE)
+            friction, stiffness, material = (
+                geometry.sample_nearest(a) for a in sim.terrain.labels_of_bodies(cap.body_ids)
+            )
             feats.append(ext(cap.rgb).reshape(ext.feature_dim, -1).T)
             labels.append(np.stack((friction.ravel(), stiffness.ravel()), axis=1).astype(np.float32))
             walked.append(np.isin(material, walked_ids))
@@ -201,6 +204,7 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
 
 
 def run() -> list[tuple[str, str, str]]:
+    torch.set_num_threads(1)  # as the service runs; also makes the proxy's training reproducible
     rows = _vision_proxy_rows()
     rows += _rows("filterbank (default)", Settings(), FRAMES["filterbank"], ">= 10 Hz")
     with tempfile.TemporaryDirectory() as hub:
