@@ -221,7 +221,7 @@ def run() -> list[tuple[str, str, str]]:
             FRAMES["dinov2"],
             "(report)",
         )
-    torch.set_num_threads(1)
+    torch.set_num_threads(1)  # the two-thread run changed it for the rest of `make bench`
     return rows
 
 
