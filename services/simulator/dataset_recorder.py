@@ -23,6 +23,7 @@ import h5py
 import numpy as np
 import pybullet
 
+from services.simulator.scenarios import SCENARIOS
 from services.simulator.simulation import CONTROL_DT, Simulation
 
 PTP_VERSION = "0.1.0"
@@ -191,7 +192,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--val-hours", type=float, default=1.0)
     p.add_argument("--test-hours", type=float, default=5.0)
     p.add_argument("--episode-seconds", type=float, default=600.0)
-    p.add_argument("--scenario", default="random", help="scenario of the train/val/test episodes")
+    p.add_argument(
+        "--scenario", default="random", choices=list(SCENARIOS), help="scenario of the train/val/test episodes"
+    )
     p.add_argument("--scenario-seconds", type=float, default=120.0, help="length of the whiteboard and foam episodes")
     p.add_argument("--workers", type=int, default=2)
     args = p.parse_args(argv)
