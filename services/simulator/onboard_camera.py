@@ -53,7 +53,7 @@ class Intrinsics:
 @dataclass(frozen=True)
 class Capture:
     rgb: np.ndarray  # (H, W, 3) uint8
-    depth: np.ndarray  # (H, W) float32, metres along the optical axis
+    depth: np.ndarray  # (H, W) float32, metres along the optical axis; the far plane (40 m) on sky
     body_ids: np.ndarray  # (H, W) int, -1 = background (sky)
     intrinsics: Intrinsics
     T_world_camera: np.ndarray  # (4, 4)
