@@ -1,0 +1,61 @@
+"""MCAP recording and replay: every message type round-trips, in order, at the right pace."""
+
+from __future__ import annotations
+
+import time
+
+from mcap.reader import make_reader
+
+from proto import keys
+from proto import messages as m
+from proto.topics import ALL_TOPICS
+from shared.bus import InMemoryBus
+from shared.codec import decode_envelope, encode
+from shared.mcap_recording import McapRecorder, read_recording, replay
+from tests.message_samples import sample
+
+
+def _record(path, n_rounds=2):
+    bus = InMemoryBus()
+    recorder = McapRecorder(bus, path)
+    sent = []
+    for i in range(n_rounds):
+        for topic in ALL_TOPICS:
+            msg = sample(topic.message, i * 100 + len(sent), size=6)
+            key = keys.key(topic, "robot0")
+            bus.put(key, encode(msg), topic.qos)
+            sent.append((key, msg))
+    bus.put("ptp/robot0/decoder/foothold/v1", encode(sample(m.GraphStats)), ALL_TOPICS[0].qos)  # wrong type
+    recorder.close()
+    return sent, recorder
+
+
+def test_record_and_read_back_every_topic_in_order(tmp_path):
+    path = tmp_path / "mission.mcap"
+    sent, recorder = _record(path)
+    assert recorder.count == len(sent) and recorder.skipped == 1
+    back = [(k, msg) for _t, k, msg in read_recording(path)]
+    assert back == sent
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    schemas = {s.name: s.encoding for s in summary.schemas.values()}
+    assert schemas["CameraFrame"] == "jsonschema"  # Foxglove decodes JSON with a JSON Schema
+    assert {c.message_encoding for c in summary.channels.values()} == {"json"}
+
+
+def test_replay_publishes_in_time_order_at_speed_or_as_fast_as_possible(tmp_path):
+    path = tmp_path / "mission.mcap"
+    sent, _ = _record(path, n_rounds=1)
+    bus = InMemoryBus()
+    got = []
+    bus.subscribe(keys.everything(), lambda k, f: got.append((k, decode_envelope(k, f).message)))
+    t0 = time.monotonic()
+    assert replay(bus, path, speed=None) == len(sent)
+    fast = time.monotonic() - t0
+    assert got == sent
+    got.clear()
+    t0 = time.monotonic()
+    replay(bus, path, speed=1.0)
+    recorded_span = (list(read_recording(path))[-1][0] - list(read_recording(path))[0][0]) / 1e9
+    assert time.monotonic() - t0 >= recorded_span * 0.9
+    assert fast < 5.0
