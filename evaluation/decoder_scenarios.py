@@ -2,10 +2,8 @@
 
 Each scenario is simulated afresh (the simulator's episode recorder), and the shipped decoder
 (ours) and the Miki-2022-style baseline estimate every step of it. Friction is scored with the
-paper's range-based error for the left-hind foot (A1: RL): zero while the estimate lies in the
-scene's valid range — whiteboard (0.0, 0.2), ground (0.3, 1.0), from the paper's digital-twin
-experiment — else the distance to the nearest bound. Stiffness has no such range in the paper;
-it is scored by its absolute error per scene.
+paper's range-based error (evaluation/range_error.py) for the left-hind foot (A1: RL).
+Stiffness has no such range in the paper; it is scored by its absolute error per scene.
 """
 
 from __future__ import annotations
@@ -19,6 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from evaluation.range_error import FRICTION_RANGES, friction_scene, range_error  # noqa: E402
 from proto.messages import FOOT_NAMES  # noqa: E402
 from services.decoder.dataset import WindowSet, load_episode  # noqa: E402
 from services.decoder.evaluate import load_models, predict  # noqa: E402
@@ -27,21 +26,16 @@ from services.simulator.dataset_recorder import Episode, write_episode  # noqa: 
 
 LH = FOOT_NAMES.index("RL")  # the paper's left-hind foot
 LF = FOOT_NAMES.index("FL")
-FRICTION_RANGES = {"WB": (0.0, 0.2), "GROUND": (0.3, 1.0)}
 SCENARIOS = {
     "whiteboard": ("friction", "walks backwards from high-friction ground onto a wet whiteboard"),
     "foam": ("stiffness", "walks over a soft foam board on rigid ground"),
 }
 
 
-def range_error(pred: np.ndarray, low: float, high: float) -> np.ndarray:
-    return np.where(pred < low, low - pred, np.where(pred > high, pred - high, 0.0))
-
-
 def _friction_table(truth: np.ndarray, ours: np.ndarray, base: np.ndarray) -> dict:
     rows = {}
     for scene, (low, high) in FRICTION_RANGES.items():
-        on = truth < 0.2 if scene == "WB" else truth >= 0.3  # which scene the foot is on
+        on = friction_scene(truth) == (scene == "WB")  # which scene the foot is on
         if not on.any():
             continue
         eo, eb = range_error(ours[on], low, high), range_error(base[on], low, high)

@@ -16,6 +16,7 @@ from proto.messages import FOOT_NAMES  # noqa: E402
 
 TARGETS = {
     "iou_gmm": (">=", 0.82),
+    "friction_range_error_confident": ("<=", 0.05),
     "friction_error_confident": ("<=", 0.05),
     "first_step_iou_ge_0_8": ("<=", 20),
 }
@@ -41,7 +42,9 @@ def _plot_iou(scorer: MissionScorer, path: Path) -> None:
         ax[0].set(xlabel="learning step", ylabel="confidence-mask IoU", ylim=(0, 1.02), title="IoU vs learning step")
         ax[0].legend()
         t = np.array([f.stamp_ns / 1e9 for f in frames])
-        ax[1].plot(t, [f.friction_error for f in frames], ".", ms=3, label="friction |err| (confident px)")
+        ax[1].plot(t, [f.friction_error for f in frames], ".", ms=3, label="friction |err| vs truth")
+        ax[1].plot(t, [f.friction_range_error for f in frames], ".", ms=3, label="friction range-based err (paper)")
+        ax[1].plot(t, [f.friction_error_vs_labels for f in frames], ".", ms=3, label="friction |err| vs decoder labels")
         ax[1].plot(t, [f.stiffness_error / 9.0 for f in frames], ".", ms=3, label="stiffness |err| / 9")
         ax[1].axhline(0.05, color="gray", ls="--", lw=0.8)
         ax[1].set(xlabel="sim time [s]", ylabel="dense error", title="dense prediction error on confident pixels")
@@ -117,6 +120,7 @@ def write_report(out: Path, scorer: MissionScorer, facts: dict, scenarios: dict 
     vision = scorer.vision_summary()
     measured = {
         "iou_gmm": vision["iou_gmm_mean"],
+        "friction_range_error_confident": vision["friction_range_error_confident"],
         "friction_error_confident": vision["friction_error_confident"],
         "first_step_iou_ge_0_8": vision["first_step_iou_ge_0_8"],
     }
@@ -178,7 +182,19 @@ def _markdown(report: dict, scorer: MissionScorer) -> str:
     for name, t in report["targets"].items():
         met = {True: "yes", False: "**no**", None: "-"}[t["met"]]
         lines.append(f"| {name} | {t['target']} | {_fmt(t['measured'])} | {met} |")
-    lines += ["", "## Vision (confidence mask and dense prediction)", "", "| metric | value |", "|---|---|"]
+    lines += [
+        "",
+        "## Vision (confidence mask and dense prediction)",
+        "",
+        "IoU: the confidence mask against the pixels of materials the robot had stood on before the frame. "
+        "Dense friction error on confident terrain pixels, three ways: the paper's range-based error "
+        "(WB (0, 0.2), GROUND (0.3, 1.0)), the absolute error against the truth (bounded below by the "
+        "decoder's error, since vision learns the decoder's labels), and against the mean decoder label "
+        "of the pixel's material (what the visual network adds).",
+        "",
+        "| metric | value |",
+        "|---|---|",
+    ]
     lines += [f"| {k} | {_fmt(v)} |" for k, v in report["vision"].items()]
     lines += ["", "![IoU vs learning step](iou_vs_step.png)", "", "![sample frames](sample_frames.png)", ""]
     lines += [

@@ -6,8 +6,11 @@ weights) and what only evaluation reads (gt_feet, gt_image), matched by stamp an
 - decoder: online friction and stiffness MAE per foot, estimates against gt_feet of the same stamp;
 - vision: the confidence mask's IoU against the ground-truth in-distribution mask — pixels of
   materials the robot has stood on (stable contact) before the frame; scenery and unvisited
-  materials are out of distribution — for the GMM threshold and for the WVN Gaussian baseline,
-  and the dense friction / stiffness error on confident terrain pixels.
+  materials are out of distribution — for the GMM threshold and for the WVN Gaussian baseline;
+  and the dense friction error on confident terrain pixels three ways: the paper's range-based
+  error (its `tab:dense_pred_err` metric), the absolute error against the truth (bounded below
+  by the decoder's own error, since vision learns the decoder's labels), and the absolute error
+  against the mean decoder label of the pixel's material (what vision itself adds).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from evaluation.range_error import friction_range_error
 from proto import messages as m
 from proto.messages import FOOT_NAMES
 from shared.service_core import Envelope
@@ -33,6 +37,8 @@ class FrameScore:
     iou_gmm: float
     iou_baseline: float
     friction_error: float  # mean |pred - truth| on confident terrain pixels (NaN if none)
+    friction_range_error: float  # the paper's range-based error on the same pixels
+    friction_error_vs_labels: float  # |pred - mean decoder label of the pixel's material|
     stiffness_error: float
     confident_fraction: float
     in_distribution_fraction: float
@@ -86,6 +92,7 @@ class MissionScorer:
     status: dict[str, m.ServiceStatus] = field(default_factory=dict)
     status_history: dict[str, list[tuple[float, float]]] = field(default_factory=dict)
     footholds: int = 0
+    label_sums: dict[int, list[float]] = field(default_factory=dict)  # material -> [friction sum, count]
 
     def __post_init__(self) -> None:
         self._gt_feet: OrderedDict[int, m.GroundTruthFeet] = OrderedDict()
@@ -94,6 +101,7 @@ class MissionScorer:
         self._gt_images: OrderedDict[int, m.GroundTruthImage] = OrderedDict()
         self._cameras: OrderedDict[int, m.CameraFrame] = OrderedDict()
         self._predictions: OrderedDict[int, m.DensePrediction] = OrderedDict()
+        self._labels: OrderedDict[int, list[m.FootholdLabel]] = OrderedDict()
         self._last_sample_ns = -(10**18)
 
     # --- input -----------------------------------------------------------------------------
@@ -112,6 +120,10 @@ class MissionScorer:
             self._match_feet(stamp)
         elif isinstance(msg, m.FootholdLabel):
             self.footholds += 1
+            self._labels.setdefault(stamp, []).append(msg)
+            while len(self._labels) > KEEP:
+                self._labels.popitem(last=False)
+            self._match_feet(stamp)
         elif isinstance(msg, m.CameraFrame):
             _bounded_put(self._cameras, msg.header.seq, msg)
             self._match_frame(msg.header.seq)
@@ -138,6 +150,10 @@ class MissionScorer:
         gt = self._gt_feet.get(stamp)
         if gt is None:
             return
+        for label in self._labels.pop(stamp, []):
+            sums = self.label_sums.setdefault(gt.material_id[label.foot], [0.0, 0])
+            sums[0] += label.friction
+            sums[1] += 1
         contact = self._contacts.get(stamp)
         if contact is not None:
             for foot, touching in enumerate(contact):
@@ -182,6 +198,14 @@ class MissionScorer:
             truth = gt_map.to_numpy()[idx]
             sel = terrain & np.isfinite(truth)
             errors.append(float(np.abs(pred_map.to_numpy()[sel] - truth[sel]).mean()) if sel.any() else float("nan"))
+        friction = pred.friction.to_numpy()
+        truth = gt.friction.to_numpy()[idx]
+        sel = terrain & np.isfinite(truth)
+        range_err = float(friction_range_error(friction[sel], truth[sel]).mean()) if sel.any() else float("nan")
+        label_mean = {mid: total / n for mid, (total, n) in self.label_sums.items()}
+        target = np.vectorize(lambda mid: label_mean.get(int(mid), np.nan), otypes=[float])(material)
+        sel = confident & np.isfinite(target)
+        label_err = float(np.abs(friction[sel] - target[sel]).mean()) if sel.any() else float("nan")
         step = self.weights_step.get(pred.model_version, 0)
         score = FrameScore(
             stamp_ns=stamp,
@@ -191,6 +215,8 @@ class MissionScorer:
             iou_gmm=iou(confident, truth_id),
             iou_baseline=iou(baseline, truth_id),
             friction_error=errors[0],
+            friction_range_error=range_err,
+            friction_error_vs_labels=label_err,
             stiffness_error=errors[1],
             confident_fraction=float(confident.mean()),
             in_distribution_fraction=float(truth_id.mean()),
@@ -236,7 +262,9 @@ class MissionScorer:
             "iou_baseline_mean": mean(f.iou_baseline for f in trained),
             "iou_gmm_second_half": mean(f.iou_gmm for f in late),
             "iou_baseline_second_half": mean(f.iou_baseline for f in late),
+            "friction_range_error_confident": mean(f.friction_range_error for f in trained),
             "friction_error_confident": mean(f.friction_error for f in trained),
+            "friction_error_vs_labels": mean(f.friction_error_vs_labels for f in trained),
             "stiffness_error_confident": mean(f.stiffness_error for f in trained),
             "first_step_iou_ge_0_8": first_step,
             "materials_visited": len(self.visited),

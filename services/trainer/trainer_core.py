@@ -1,6 +1,6 @@
 """The learning task (Sec. III-D): each tick asks the Mission Graph for a batch of supervised
-pixels from randomly selected supervised nodes, and each batch is one Adam step on the visual
-network (0.9 * reconstruction + 0.1 * prediction; both on supervised pixels, as the paper trains
+pixels from randomly selected supervised nodes, and each batch is one learning step on the visual
+network (a few shuffled minibatch Adam updates) (0.9 * reconstruction + 0.1 * prediction; both on supervised pixels, as the paper trains
 the reconstruction of features *with* physical labels so that other pixels reconstruct badly).
 
 The batch's context pixels (random pixels of the same nodes) are not trained on: they measure
@@ -39,7 +39,10 @@ class TrainerConfig:
     weight_decay: float = 1e-3
     batch_nodes: int = 100
     batch_pixels: int = 2048
-    publish_every: int = 5
+    # One learning step consumes its batch in this many shuffled minibatch updates: measured
+    # in the closed loop, one update per step left the mask IoU below 0.8 until step ~45.
+    updates_per_step: int = 4
+    publish_every: int = 2
     checkpoint_every: int = 10
     error_momentum: float = 0.1
     seed: int = 0
@@ -172,10 +175,13 @@ class TrainerCore(ServiceCore):
         net = self._ensure_network(features.shape[1])
 
         net.train()
-        total, recon, pred = visual_loss(net(features), features, labels)
-        self.optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        self.optimizer.step()
+        generator = torch.Generator().manual_seed(self.config.seed + self.step_count)
+        order = torch.randperm(features.shape[0], generator=generator)
+        for chunk in order.chunk(min(self.config.updates_per_step, features.shape[0])):
+            total, recon, pred = visual_loss(net(features[chunk]), features[chunk], labels[chunk])
+            self.optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            self.optimizer.step()
         self.step_count += 1
         self._last_losses = (total.item(), recon.item(), pred.item())
         self._measure_errors(features, context)
