@@ -37,6 +37,19 @@ lint: install
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check proto shared
 
+# The decoder's data, training and report (paper scale: 18.3 h train, 5 h test; see models/decoder/*.md).
+DATASET_HOURS ?= --train-hours 18.3 --val-hours 1 --test-hours 5
+dataset: install
+	$(PY) -m services.simulator.dataset_recorder --out data/decoder_dataset $(DATASET_HOURS) --workers 2
+
+train-decoder: install
+	$(PY) -m services.decoder.train --model friction
+	$(PY) -m services.decoder.train --model stiffness
+	$(PY) -m services.decoder.train --model baseline
+
+eval-decoder: install
+	$(PY) -m services.decoder.evaluate
+
 scenarios: install
 	$(PY) -m services.simulator.render_scenarios --out runs/scenarios
 
