@@ -31,9 +31,13 @@ PINGS = {"200 B": 300, "100 KB": 200, "1 MB": 100, "3 MB": 50}
 def _frame(nbytes: int) -> m.CameraFrame:
     side = max(1, int(math.sqrt(max(nbytes - 600, 3) / 3)))
     img = np.random.default_rng(0).integers(0, 256, (side, side, 3), dtype=np.uint8)
-    cam = m.CameraModel(width=side, height=side, fx=100, fy=100, cx=side / 2, cy=side / 2, T_world_camera=list(np.eye(4).ravel()))
+    cam = m.CameraModel(
+        width=side, height=side, fx=100, fy=100, cx=side / 2, cy=side / 2, T_world_camera=list(np.eye(4).ravel())
+    )
     pose = m.Pose(position=[0, 0, 0], orientation_xyzw=[0, 0, 0, 1])
-    return m.CameraFrame(header=m.Header(stamp_ns=0, seq=0, source="bench"), image=NDArray.from_numpy(img), camera=cam, pose=pose)
+    return m.CameraFrame(
+        header=m.Header(stamp_ns=0, seq=0, source="bench"), image=NDArray.from_numpy(img), camera=cam, pose=pose
+    )
 
 
 class _Side:
@@ -47,9 +51,12 @@ class _Side:
         qos = dict(reliability=zenoh.Reliability.RELIABLE, congestion_control=zenoh.CongestionControl.BLOCK)
         self.raw_pubs = {k: s.declare_publisher(f"bench/raw/{k}", **qos) for k in ("ping", "burst")}
         self.subs = [
-            s.declare_subscriber(f"bench/{mode}/pong", lambda x: self.replies.put(
-                Frame(x.payload.to_bytes(), x.attachment.to_bytes() if x.attachment is not None else b"")
-            )),
+            s.declare_subscriber(
+                f"bench/{mode}/pong",
+                lambda x: self.replies.put(
+                    Frame(x.payload.to_bytes(), x.attachment.to_bytes() if x.attachment is not None else b"")
+                ),
+            ),
             s.declare_subscriber(f"bench/{mode}/done", lambda x: self.done.put(int(x.payload.to_bytes()))),
         ]
 
@@ -99,10 +106,16 @@ def _measure(side: _Side, label: str) -> tuple[float, float]:
 
 def run() -> list[tuple[str, str, str]]:
     pa, pb = free_port(), free_port()
-    bus = ZenohBus(build_config(env={"PTP_ZENOH_LISTEN": f"tcp/127.0.0.1:{pa}", "PTP_ZENOH_CONNECT": f"tcp/127.0.0.1:{pb}"}))
+    bus = ZenohBus(
+        build_config(env={"PTP_ZENOH_LISTEN": f"tcp/127.0.0.1:{pa}", "PTP_ZENOH_CONNECT": f"tcp/127.0.0.1:{pb}"})
+    )
     peer = subprocess.Popen(
         [sys.executable, "-m", "bench.transport_peer", str(pb), str(pa)],
-        cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
     )
     rows = []
     try:
@@ -112,18 +125,32 @@ def run() -> list[tuple[str, str, str]]:
         print(f"{'payload':>8} {'mode':>4} {'msg/s':>9} {'MB/s':>8} {'p50 RTT ms':>11}", file=sys.stderr)
         for label, nbytes in SIZES.items():
             best = {}
-            for _ in range(2):  # interleaved, best of two: the machine is noisy
+            for _ in range(3):  # interleaved, best of three: the machine is noisy
                 for mode in ("raw", "ptp"):
                     rate, rtt = _measure(sides[mode], label)
                     prev = best.get(mode)
                     best[mode] = (max(rate, prev[0]), min(rtt, prev[1])) if prev else (rate, rtt)
             for mode in ("raw", "ptp"):
                 rate, rtt = best[mode]
-                print(f"{label:>8} {mode:>4} {rate:>9.0f} {rate * nbytes / 1e6:>8.1f} {rtt * 1e3:>11.3f}", file=sys.stderr)
+                print(
+                    f"{label:>8} {mode:>4} {rate:>9.0f} {rate * nbytes / 1e6:>8.1f} {rtt * 1e3:>11.3f}", file=sys.stderr
+                )
             ratio = best["ptp"][0] / best["raw"][0]
             target = ">= 0.8x raw" if nbytes >= 1_000_000 else "(report)"
-            rows.append((f"transport {label}: ptp/raw throughput", target, f"{ratio:.2f}x ({best['ptp'][0]:.0f} vs {best['raw'][0]:.0f} msg/s)"))
-            rows.append((f"transport {label}: p50 RTT ptp / raw", "(report)", f"{best['ptp'][1] * 1e3:.3f} / {best['raw'][1] * 1e3:.3f} ms"))
+            rows.append(
+                (
+                    f"transport {label}: ptp/raw throughput",
+                    target,
+                    f"{ratio:.2f}x ({best['ptp'][0]:.0f} vs {best['raw'][0]:.0f} msg/s)",
+                )
+            )
+            rows.append(
+                (
+                    f"transport {label}: p50 RTT ptp / raw",
+                    "(report)",
+                    f"{best['ptp'][1] * 1e3:.3f} / {best['raw'][1] * 1e3:.3f} ms",
+                )
+            )
     finally:
         peer.stdin.close()
         peer.wait(10)
