@@ -36,9 +36,7 @@ class NDArray(BaseModel):
                 raise ValueError(f"dimension {d} outside [0, {MAX_DIM}]")
         expected = math.prod(self.shape) * np.dtype(self.dtype).itemsize
         if expected != len(self.data):
-            raise ValueError(
-                f"data has {len(self.data)} bytes but shape {self.shape} x {self.dtype} needs {expected}"
-            )
+            raise ValueError(f"data has {len(self.data)} bytes but shape {self.shape} x {self.dtype} needs {expected}")
         return self
 
     @classmethod

@@ -249,7 +249,9 @@ class DensePrediction(Message):
 class ModelWeights(Message):
     version: int = Field(ge=0)
     step: int = Field(ge=0, description="training step that produced these weights")
-    supervised_error_mean: Finite = Field(description="running mean of reconstruction error on supervised pixels (WVN baseline)")
+    supervised_error_mean: Finite = Field(
+        description="running mean of reconstruction error on supervised pixels (WVN baseline)"
+    )
     supervised_error_std: Annotated[float, Field(ge=0)] = Field(description="running std of the same")
     architecture: dict[str, int] = Field(description="feature_dim and hidden sizes")
     state: bytes = Field(description="torch state_dict serialised with torch.save", max_length=64 * 1024 * 1024)

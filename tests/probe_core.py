@@ -43,7 +43,10 @@ class ProbeCore(ServiceCore):
         self.footholds.append(msg)
         stats = m.GraphStats(
             header=self._headers.make(t.GRAPH_STATS, msg.header.stamp_ns),
-            node_count=0, supervised_node_count=0, foothold_count=len(self.footholds), labelled_pixels=0,
+            node_count=0,
+            supervised_node_count=0,
+            foothold_count=len(self.footholds),
+            labelled_pixels=0,
         )
         return [Envelope(t.GRAPH_STATS, envelope.robot, stats)]
 
@@ -57,6 +60,9 @@ class ProbeCore(ServiceCore):
         feats = np.full((n, 3), float(req.seed), np.float32)
         return m.TrainingBatch(
             header=self._headers.make(t.TRAINING_BATCH, req.header.stamp_ns),
-            features=NDArray.from_numpy(feats), labels=NDArray.from_numpy(np.zeros((n, 2), np.float32)),
-            context_features=NDArray.from_numpy(feats), node_count=n, supervised_node_count=n,
+            features=NDArray.from_numpy(feats),
+            labels=NDArray.from_numpy(np.zeros((n, 2), np.float32)),
+            context_features=NDArray.from_numpy(feats),
+            node_count=n,
+            supervised_node_count=n,
         )

@@ -30,7 +30,9 @@ def _runner(core=None):
 
 def _foothold(seq, foot=0):
     msg = sample(m.FootholdLabel, seq)
-    return msg.model_copy(update={"foot": foot, "header": msg.header.model_copy(update={"seq": seq, "stamp_ns": 1000 + seq})})
+    return msg.model_copy(
+        update={"foot": foot, "header": msg.header.model_copy(update={"seq": seq, "stamp_ns": 1000 + seq})}
+    )
 
 
 def test_key_matching():
@@ -82,7 +84,9 @@ def test_latest_only_topics_never_process_a_stale_frame():
     key = keys.key(t.CAMERA, "r1")
     for seq in range(5):
         frame = sample(m.CameraFrame, seq)
-        bus.put(key, encode(frame.model_copy(update={"header": frame.header.model_copy(update={"seq": seq})})), QoS.LATEST)
+        bus.put(
+            key, encode(frame.model_copy(update={"header": frame.header.model_copy(update={"seq": seq})})), QoS.LATEST
+        )
     runner.process_pending()
     assert core.frames == [4]
     assert runner.inbox.superseded == 4

@@ -60,8 +60,11 @@ def test_every_service_module_has_settings_core_and_main():
         assert callable(module.build_core)
         main = (ROOT / s.module.replace(".", "/") / "__main__.py").read_text()
         assert f'main("{s.name}")' in main
-        core_classes = [v for v in vars(importlib.import_module(f"{s.module}.service")).values()
-                        if isinstance(v, type) and issubclass(v, ServiceCore) and v is not ServiceCore]
+        core_classes = [
+            v
+            for v in vars(importlib.import_module(f"{s.module}.service")).values()
+            if isinstance(v, type) and issubclass(v, ServiceCore) and v is not ServiceCore
+        ]
         assert any(c.name == s.name for c in core_classes), s.name
 
 

@@ -104,14 +104,25 @@ def test_publisher_carries_on_when_a_subscriber_process_is_killed():
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
         [sys.executable, "-m", "tests.zenoh_subscriber_process", str(pb), str(pa)],
-        cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True,
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        text=True,
     )
     try:
         assert proc.stdout.readline().strip() == "ready"
         time.sleep(0.5)
         key = keys.key(t.FOOTHOLD, "r1")
         for seq in range(50):
-            publisher.put(key, encode(sample(m.FootholdLabel, seq).model_copy(update={"header": m.Header(stamp_ns=seq, seq=seq, source="t")})), QoS.RELIABLE)
+            publisher.put(
+                key,
+                encode(
+                    sample(m.FootholdLabel, seq).model_copy(
+                        update={"header": m.Header(stamp_ns=seq, seq=seq, source="t")}
+                    )
+                ),
+                QoS.RELIABLE,
+            )
             time.sleep(0.005)
         assert proc.stdout.readline().strip().isdigit()  # it was receiving
         os.kill(proc.pid, signal.SIGKILL)
