@@ -4,7 +4,7 @@ STAMP := .venv/.installed-$(shell cat requirements.txt requirements-dev.txt | ck
 export MPLBACKEND := Agg
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install test e2e demo bench proto compose lint dataset train-decoder eval-decoder scenarios clean
+.PHONY: install test e2e demo bench proto compose lint dataset train-decoder decoder-data-curve eval-decoder scenarios clean
 
 install: $(STAMP)
 
@@ -37,15 +37,19 @@ lint: install
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check proto shared
 
-# The decoder's data, training and report (paper scale: 18.3 h train, 5 h test; see models/decoder/*.md).
-DATASET_HOURS ?= --train-hours 18.3 --val-hours 1 --test-hours 5
+# The decoder's data, training and report. The defaults reproduce the shipped checkpoints
+# (models/decoder/*.md); paper scale is DATASET_HOURS="--train-hours 18.3 --val-hours 1 --test-hours 5"
+# (about 2 wall-hours here) and TRAIN_FLAGS= (up to 100 epochs or until validation is flat).
+DATASET_HOURS ?= --train-hours 3.5 --val-hours 0.5 --test-hours 1
+TRAIN_FLAGS ?= --stride 10 --val-stride 10 --patience 6 --max-minutes 38
 dataset: install
 	$(PY) -m services.simulator.dataset_recorder --out data/decoder_dataset $(DATASET_HOURS) --workers 2
 
 train-decoder: install
-	$(PY) -m services.decoder.train --model friction
-	$(PY) -m services.decoder.train --model stiffness
-	$(PY) -m services.decoder.train --model baseline
+	for m in friction stiffness baseline; do $(PY) -m services.decoder.train --model $$m $(TRAIN_FLAGS) || exit 1; done
+
+decoder-data-curve: install
+	$(PY) -m services.decoder.data_curve --hours 0.33 1.0 --max-minutes 6 --stride 5
 
 eval-decoder: install
 	$(PY) -m services.decoder.evaluate
