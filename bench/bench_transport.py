@@ -24,7 +24,8 @@ from tests.zenoh_peers import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZES = {"200 B": 200, "100 KB": 100_000, "1 MB": 1_000_000, "3 MB": 3_000_000}
-BURST = {"200 B": 4000, "100 KB": 1000, "1 MB": 300, "3 MB": 100}
+BURST = {"200 B": 4000, "100 KB": 2000, "1 MB": 600, "3 MB": 250}
+ROUNDS = 7
 PINGS = {"200 B": 300, "100 KB": 200, "1 MB": 100, "3 MB": 50}
 
 
@@ -124,24 +125,27 @@ def run() -> list[tuple[str, str, str]]:
         sides = {mode: _Side(bus, mode) for mode in ("raw", "ptp")}
         print(f"{'payload':>8} {'mode':>4} {'msg/s':>9} {'MB/s':>8} {'p50 RTT ms':>11}", file=sys.stderr)
         for label, nbytes in SIZES.items():
-            best = {}
-            for _ in range(3):  # interleaved, best of three: the machine is noisy
+            # Rounds interleave raw and ptp, so each round's ratio compares neighbours in time;
+            # timings here swing 2x from run to run, so the median ratio is what is reported.
+            rounds = {"raw": [], "ptp": []}
+            for _ in range(ROUNDS):
                 for mode in ("raw", "ptp"):
-                    rate, rtt = _measure(sides[mode], label)
-                    prev = best.get(mode)
-                    best[mode] = (max(rate, prev[0]), min(rtt, prev[1])) if prev else (rate, rtt)
+                    rounds[mode].append(_measure(sides[mode], label))
+            ratios = sorted(p[0] / r[0] for p, r in zip(rounds["ptp"], rounds["raw"], strict=True))
+            best = {mode: (max(x[0] for x in v), min(x[1] for x in v)) for mode, v in rounds.items()}
             for mode in ("raw", "ptp"):
                 rate, rtt = best[mode]
                 print(
                     f"{label:>8} {mode:>4} {rate:>9.0f} {rate * nbytes / 1e6:>8.1f} {rtt * 1e3:>11.3f}", file=sys.stderr
                 )
-            ratio = best["ptp"][0] / best["raw"][0]
             target = ">= 0.8x raw" if nbytes >= 1_000_000 else "(report)"
             rows.append(
                 (
-                    f"transport {label}: ptp/raw throughput",
+                    f"transport {label}: ptp/raw throughput (median of {ROUNDS} paired rounds)",
                     target,
-                    f"{ratio:.2f}x ({best['ptp'][0]:.0f} vs {best['raw'][0]:.0f} msg/s)",
+                    f"{statistics.median(ratios):.2f}x (rounds {ratios[0]:.2f}-{ratios[-1]:.2f}; best "
+                    f"{best['ptp'][0]:.0f} vs {best['raw'][0]:.0f} msg/s, {best['ptp'][0] * nbytes / 1e6:.0f} vs "
+                    f"{best['raw'][0] * nbytes / 1e6:.0f} MB/s)",
                 )
             )
             rows.append(

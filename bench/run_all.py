@@ -32,10 +32,10 @@ def main() -> int:
     width = [max(len(r[i]) for r in [("metric", "target", "measured"), *rows]) for i in range(3)]
     line = "+".join("-" * (w + 2) for w in width)
     print(line)
-    print(" | ".join(h.ljust(w) for h, w in zip(("metric", "target", "measured"), width)))
+    print(" | ".join(h.ljust(w) for h, w in zip(("metric", "target", "measured"), width, strict=True)))
     print(line)
     for r in rows:
-        print(" | ".join(c.ljust(w) for c, w in zip(r, width)))
+        print(" | ".join(c.ljust(w) for c, w in zip(r, width, strict=True)))
     print(line)
     return 1 if failed else 0
 

@@ -43,49 +43,42 @@ class DecodeError(ValueError):
         super().__init__(f"{key or '<no key>'}: field {field or '<payload>'}: {reason}")
 
 
-def _arrays(value: Any, found: list[NDArray]) -> None:
-    if isinstance(value, NDArray):
-        found.append(value)
-    elif isinstance(value, BaseModel):
-        for name in type(value).model_fields:
-            _arrays(getattr(value, name), found)
-    elif isinstance(value, (list, tuple)):
-        for v in value:
-            _arrays(v, found)
-    elif isinstance(value, dict):
-        for v in value.values():
-            _arrays(v, found)
+_SCALARS = (int, float, str, bool, bytes, type(None))
 
 
-def _tree(value: Any, refs: dict[int, list]) -> Any:
+def _tree(value: Any, arrays: list[tuple[list, NDArray]]) -> Any:
+    """The msgpack-able tree of a message; each array becomes a reference filled in by encode()."""
+    if isinstance(value, _SCALARS):
+        return value
     if isinstance(value, NDArray):
-        return {_ND: refs[id(value)]}
+        ref: list = [value.dtype, list(value.shape), 0, len(value.data)]
+        arrays.append((ref, value))
+        return {_ND: ref}
     if isinstance(value, BaseModel):
-        return {name: _tree(getattr(value, name), refs) for name in type(value).model_fields}
+        return {k: _tree(v, arrays) for k, v in value.__dict__.items()}
     if isinstance(value, (list, tuple)):
-        return [_tree(v, refs) for v in value]
+        return [_tree(v, arrays) for v in value]
     if isinstance(value, dict):
-        return {k: _tree(v, refs) for k, v in value.items()}
+        return {k: _tree(v, arrays) for k, v in value.items()}
     return value
 
 
 def encode(message: Message) -> Frame:
-    arrays: list[NDArray] = []
-    _arrays(message, arrays)
-    largest = max(arrays, key=lambda a: len(a.data), default=None)
-    refs: dict[int, list] = {}
+    arrays: list[tuple[list, NDArray]] = []
+    tree = _tree(message, arrays)
+    largest = max(arrays, key=lambda ra: len(ra[1].data), default=None)
     side: list[bytes] = []
     offset = 0
-    for a in arrays:
-        if a is largest:
-            refs[id(a)] = [a.dtype, list(a.shape), _IN_PAYLOAD, len(a.data)]
+    for ref, array in arrays:
+        if largest is not None and array is largest[1]:
+            ref[2] = _IN_PAYLOAD
         else:
-            refs[id(a)] = [a.dtype, list(a.shape), offset, len(a.data)]
-            side.append(a.data)
-            offset += len(a.data)
-    body = msgpack.packb([type(message).__name__, _tree(message, refs)], use_bin_type=True)
+            ref[2] = offset
+            side.append(array.data)
+            offset += len(array.data)
+    body = msgpack.packb([type(message).__name__, tree], use_bin_type=True)
     attachment = b"".join([_PREFIX.pack(MAGIC, len(body)), body, *side])
-    return Frame(largest.data if largest is not None else b"", attachment)
+    return Frame(largest[1].data if largest is not None else b"", attachment)
 
 
 def decode(frame: Frame | tuple[bytes, bytes | None], message_type: type[M], key: str = "") -> M:
