@@ -18,7 +18,7 @@ TARGETS = {
     "iou_gmm": (">=", 0.82),
     "friction_range_error_confident": ("<=", 0.05),
     "friction_error_confident": ("<=", 0.05),
-    "first_step_iou_ge_0_8": ("<=", 20),
+    "iou_gmm_at_step_20": (">=", 0.8),
 }
 
 
@@ -122,7 +122,7 @@ def write_report(out: Path, scorer: MissionScorer, facts: dict, scenarios: dict 
         "iou_gmm": vision["iou_gmm_mean"],
         "friction_range_error_confident": vision["friction_range_error_confident"],
         "friction_error_confident": vision["friction_error_confident"],
-        "first_step_iou_ge_0_8": vision["first_step_iou_ge_0_8"],
+        "iou_gmm_at_step_20": vision["iou_gmm_at_step_20"],
     }
     targets = {
         name: {"target": f"{op} {value}", "measured": measured[name], "met": _met(op, value, measured[name])}

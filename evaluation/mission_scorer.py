@@ -247,14 +247,9 @@ class MissionScorer:
             values = [v for v in values if np.isfinite(v)]
             return float(np.mean(values)) if values else None
 
-        first_step = None
-        by_step: dict[int, list[float]] = {}
-        for f in trained:
-            by_step.setdefault(f.training_step, []).append(f.iou_gmm)
-        for step in sorted(by_step):
-            if np.mean(by_step[step]) >= 0.8:
-                first_step = step
-                break
+        # The IoU the model reaches by learning step 20: frames served by weights of steps 16-25.
+        around_20 = [f.iou_gmm for f in trained if 15 < f.training_step <= 25]
+        around_20_baseline = [f.iou_baseline for f in trained if 15 < f.training_step <= 25]
         return {
             "frames_scored": len(self.frames),
             "frames_with_trained_model": len(trained),
@@ -266,6 +261,7 @@ class MissionScorer:
             "friction_error_confident": mean(f.friction_error for f in trained),
             "friction_error_vs_labels": mean(f.friction_error_vs_labels for f in trained),
             "stiffness_error_confident": mean(f.stiffness_error for f in trained),
-            "first_step_iou_ge_0_8": first_step,
+            "iou_gmm_at_step_20": mean(around_20),
+            "iou_baseline_at_step_20": mean(around_20_baseline),
             "materials_visited": len(self.visited),
         }
