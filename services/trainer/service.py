@@ -19,6 +19,9 @@ class Settings(ServiceSettings):
     weight_decay: float = Field(default=1e-3, ge=0)
     batch_nodes: int = Field(default=100, gt=0, le=1000, description="supervised nodes sampled per step (paper: 100)")
     batch_pixels: int = Field(default=2048, gt=0, le=1_000_000, description="supervised pixels per step, at most")
+    hidden: tuple[int, int, int] = Field(
+        default=(128, 32, 128), description="visual network hidden layers (paper: 128, 32, 128 for 384-d DINOv2)"
+    )
     updates_per_step: int = Field(default=4, ge=1, le=64, description="minibatch Adam updates per learning step")
     publish_every: int = Field(default=2, ge=1, description="publish weights every N steps")
     checkpoint_every: int = Field(default=10, ge=1, description="checkpoint every N steps (and on close)")
@@ -37,6 +40,7 @@ def build_core(settings: Settings) -> ServiceCore:
         batch_nodes=settings.batch_nodes,
         batch_pixels=settings.batch_pixels,
         updates_per_step=settings.updates_per_step,
+        hidden=settings.hidden,
         publish_every=settings.publish_every,
         checkpoint_every=settings.checkpoint_every,
         error_momentum=settings.error_momentum,

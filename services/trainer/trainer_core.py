@@ -42,6 +42,7 @@ class TrainerConfig:
     # One learning step consumes its batch in this many shuffled minibatch updates: measured
     # in the closed loop, one update per step left the mask IoU below 0.8 until step ~45.
     updates_per_step: int = 4
+    hidden: tuple[int, int, int] = (128, 32, 128)  # the visual network's hidden layers (paper)
     publish_every: int = 2
     checkpoint_every: int = 10
     error_momentum: float = 0.1
@@ -139,7 +140,7 @@ class TrainerCore(ServiceCore):
             )
         with torch.random.fork_rng():
             torch.manual_seed(self.config.seed)
-            self._build(VisualNetwork(feature_dim))
+            self._build(VisualNetwork(feature_dim, self.config.hidden))
         self.errors = RunningError(self.config.error_momentum)
         return self.net
 
