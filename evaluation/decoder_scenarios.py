@@ -32,37 +32,33 @@ SCENARIOS = {
 }
 
 
-def _friction_table(truth: np.ndarray, ours: np.ndarray, base: np.ndarray) -> dict:
+def _scene_table(scenes: dict[str, np.ndarray], error_ours: np.ndarray, error_base: np.ndarray) -> dict:
+    """Mean and std of each estimator's per-step error, per scene the foot is on."""
     rows = {}
-    for scene, (low, high) in FRICTION_RANGES.items():
-        on = friction_scene(truth) == (scene == "WB")  # which scene the foot is on
-        if not on.any():
-            continue
-        eo, eb = range_error(ours[on], low, high), range_error(base[on], low, high)
-        rows[scene] = {
-            "steps": int(on.sum()),
-            "ours_mean": float(eo.mean()),
-            "ours_std": float(eo.std()),
-            "baseline_mean": float(eb.mean()),
-            "baseline_std": float(eb.std()),
-        }
+    for scene, on in scenes.items():
+        if on.any():
+            rows[scene] = {
+                "steps": int(on.sum()),
+                "ours_mean": float(error_ours[on].mean()),
+                "ours_std": float(error_ours[on].std()),
+                "baseline_mean": float(error_base[on].mean()),
+                "baseline_std": float(error_base[on].std()),
+            }
     return rows
+
+
+def _friction_table(truth: np.ndarray, ours: np.ndarray, base: np.ndarray) -> dict:
+    low = friction_scene(truth)
+    ranges = np.where(low[:, None], FRICTION_RANGES["WB"], FRICTION_RANGES["GROUND"])
+    return _scene_table(
+        {"WB": low, "GROUND": ~low},
+        range_error(ours, ranges[:, 0], ranges[:, 1]),
+        range_error(base, ranges[:, 0], ranges[:, 1]),
+    )
 
 
 def _stiffness_table(truth: np.ndarray, ours: np.ndarray, base: np.ndarray) -> dict:
-    rows = {}
-    for scene, on in (("FOAM", truth < 5.0), ("GROUND", truth >= 5.0)):
-        if not on.any():
-            continue
-        eo, eb = np.abs(ours[on] - truth[on]), np.abs(base[on] - truth[on])
-        rows[scene] = {
-            "steps": int(on.sum()),
-            "ours_mean": float(eo.mean()),
-            "ours_std": float(eo.std()),
-            "baseline_mean": float(eb.mean()),
-            "baseline_std": float(eb.std()),
-        }
-    return rows
+    return _scene_table({"FOAM": truth < 5.0, "GROUND": truth >= 5.0}, np.abs(ours - truth), np.abs(base - truth))
 
 
 def _plot(name: str, parameter: str, truth, ours, base, path: Path) -> None:

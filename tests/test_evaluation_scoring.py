@@ -1,0 +1,75 @@
+"""The mission scorer and the paper's range-based error, on hand-made messages."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evaluation.mission_scorer import MissionScorer, iou
+from evaluation.range_error import friction_range_error
+from proto import messages as m
+from proto import topics as t
+from proto.arrays import NDArray
+from shared.service_core import Envelope
+from tests.message_samples import sample
+
+
+def _h(stamp, seq=0):
+    return m.Header(stamp_ns=stamp, seq=seq, source="test")
+
+
+def test_range_error_follows_the_paper():
+    truth = np.array([0.05, 0.05, 0.9, 0.9, 0.9])
+    pred = np.array([0.1, 0.5, 0.6, 0.2, 1.0])
+    np.testing.assert_allclose(friction_range_error(pred, truth), [0.0, 0.3, 0.0, 0.1, 0.0])
+
+
+def test_iou():
+    a = np.array([[1, 1, 0, 0]], bool)
+    b = np.array([[0, 1, 1, 0]], bool)
+    assert iou(a, b) == 1 / 3 and iou(a, a) == 1.0
+
+
+def _env(topic, msg):
+    return Envelope(topic, "robot0", msg)
+
+
+def test_scorer_matches_by_stamp_and_seq_and_scores_against_visited_materials():
+    s = MissionScorer(sample_every_s=0.0)
+    base = sample(m.Proprioception)
+    proprio = base.model_copy(update={"header": _h(20), "foot_contact": [True, False, False, False]})
+    gt = m.GroundTruthFeet(header=_h(20), friction=[0.8, 0.8, 0.8, 0.8], stiffness=[5, 5, 5, 5], material_id=[1, 2, 2, 2])
+    est = m.DecoderEstimate(header=_h(20), friction=[0.7, 0.8, 0.8, 0.8], stiffness=[5, 5, 5, 7], valid=True,
+                            gate_friction=[0.5] * 4, gate_stiffness=[0.5] * 4)
+    for topic, msg in ((t.DECODER_ESTIMATE, est), (t.PROPRIOCEPTION, proprio), (t.GT_FEET, gt)):
+        s.observe(_env(topic, msg))
+    mae = s.decoder_mae()
+    assert abs(mae["friction"]["FR"] - 0.1) < 1e-6 and mae["friction"]["FL"] < 1e-6
+    assert abs(mae["stiffness"]["overall"] - 0.5) < 1e-6
+    assert s.visited == {1: 20}  # only the foot in contact marks its material visited
+
+    # A 4x4 camera frame: left half material 1 (visited), right half material 2, top row scenery.
+    material = np.array([[-1, -1, -1, -1], [1, 1, 2, 2], [1, 1, 2, 2], [1, 1, 2, 2]], np.int32)
+    friction = np.where(material >= 0, 0.8, np.nan).astype(np.float32)
+    cam = m.CameraModel(width=4, height=4, fx=4, fy=4, cx=1.5, cy=1.5, T_world_camera=list(np.eye(4).ravel()))
+    frame = sample(m.CameraFrame, size=4).model_copy(update={"header": _h(40, seq=7), "camera": cam})
+    gt_img = m.GroundTruthImage(header=_h(40), frame_seq=7, friction=NDArray.from_numpy(friction),
+                                stiffness=NDArray.from_numpy(np.full((4, 4), 5, np.float32)),
+                                material_id=NDArray.from_numpy(material))
+    confident = np.zeros((4, 4), np.uint8)
+    confident[1:, :2] = 1
+    confident[1, 2] = 1  # one false positive
+    pred = m.DensePrediction(
+        header=_h(40), frame_seq=7, friction=NDArray.from_numpy(np.full((4, 4), 0.7, np.float32)),
+        stiffness=NDArray.from_numpy(np.full((4, 4), 5, np.float32)), confidence=NDArray.from_numpy(confident),
+        confidence_baseline=NDArray.from_numpy(np.zeros((4, 4), np.uint8)),
+        reconstruction_error=NDArray.from_numpy(np.zeros((4, 4), np.float32)), camera=cam, model_version=1, threshold=0.1,
+    )
+    s.observe(_env(t.WEIGHTS, sample(m.ModelWeights).model_copy(update={"version": 1, "step": 2})))
+    for topic, msg in ((t.DENSE_PREDICTION, pred), (t.GT_IMAGE, gt_img), (t.CAMERA, frame)):
+        s.observe(_env(topic, msg))
+    assert len(s.frames) == 1
+    f = s.frames[0]
+    assert abs(f.iou_gmm - 6 / 7) < 1e-6 and f.iou_baseline == 0.0
+    assert f.training_step == 2
+    assert abs(f.friction_error - 0.1) < 1e-6 and f.friction_range_error == 0.0
+    assert len(s.samples) == 1
