@@ -21,8 +21,9 @@ test: install
 e2e: install
 	$(PY) -m pytest -q -m "slow or e2e"
 
+DEMO_ARGS ?=
 demo: install
-	$(PY) -m evaluation.mission_demo
+	$(PY) -m evaluation.mission_demo $(DEMO_ARGS)
 
 bench: install
 	$(PY) -m bench.run_all
