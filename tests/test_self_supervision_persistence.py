@@ -26,10 +26,23 @@ from services.self_supervision.graph_store import GraphStore
 from services.self_supervision.mission_graph import MissionGraph
 from services.self_supervision.synthetic_mission import SyntheticMission
 g = MissionGraph(GraphStore(sys.argv[1]), **{GRAPH!r})
+limit = int(sys.argv[2]) if len(sys.argv) > 2 else None  # a clean reference run of `limit` writes
 for i, msg in enumerate(SyntheticMission(**{MISSION!r}).messages(600.0)):
+    if i == limit:
+        break
     (g.add_features if isinstance(msg, DenseFeatures) else g.add_foothold)(msg)
     print(i, flush=True)
 """
+
+
+def _writer(path: Path, *limit: int, **popen) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-c", WRITER, str(path), *map(str, limit)],
+        cwd=ROOT,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        **popen,
+    )
 
 
 def replay(path: Path, count: int, graph=GRAPH, probes: int = 0) -> MissionGraph:
@@ -59,13 +72,7 @@ def same_graph(a: MissionGraph, b: MissionGraph) -> bool:
 
 def test_kill_9_loses_no_node_or_label(tmp_path):
     path = tmp_path / "graph.sqlite"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", WRITER, str(path)],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-    )
+    proc = _writer(path, stdout=subprocess.PIPE)
     acked = -1
     try:
         while acked < 160:  # past several evictions (6 nodes) and many footholds
@@ -83,14 +90,17 @@ def test_kill_9_loses_no_node_or_label(tmp_path):
     survivor = MissionGraph(GraphStore(path), **GRAPH)
     try:
         assert len(survivor.nodes) == GRAPH["max_nodes"] and survivor.labelled_pixel_count() > 0
-        # The write in flight at the kill either committed whole or not at all.
-        matches = []
+        # The write in flight at the kill either committed whole or not at all. References are
+        # written by the same program in fresh processes, so nothing of this test process's
+        # state can make them differ from the writer's.
+        matches = {}
         for count in (acked + 1, acked + 2):
             ref_path = tmp_path / f"replay{count}.sqlite"
-            ref = replay(ref_path, count)
-            matches.append(same_graph(survivor, ref))
+            assert _writer(ref_path, count, stdout=subprocess.DEVNULL).wait(60) == 0
+            ref = MissionGraph(GraphStore(ref_path), **GRAPH)
+            matches[count] = same_graph(survivor, ref)
             ref.close()
-        assert any(matches)
+        assert any(matches.values()), f"acked {acked}: survivor equals no reference {matches}"
     finally:
         survivor.close()
 
