@@ -7,10 +7,8 @@ Mission Graph at its reference size of 40 nodes.
 
 from __future__ import annotations
 
-import os
 import signal
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -30,7 +28,7 @@ from services.trainer.service import Settings, build_core
 from shared.service_core import Envelope
 from shared.service_runner import ServiceRunner
 from shared.service_table import spec
-from tests.zenoh_peers import free_port, peer, peer_env
+from tests.zenoh_peers import free_port, peer, service_process
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT = "bench"
@@ -51,23 +49,17 @@ def _mission() -> tuple[list[DenseFeatures], list[FootholdLabel]]:
 
 def learning_loop(workdir: Path) -> list[tuple[str, str, str]]:
     graph_port, trainer_port = free_port(), free_port()
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "services.self_supervision",
-            "--robot",
-            ROBOT,
-            "--d-main",
-            "0.05",
-            "--store-path",
-            str(workdir / "graph.sqlite"),
-            "--log-level",
-            "WARNING",
-        ],
-        cwd=ROOT,
-        env={**os.environ, "PYTHONPATH": str(ROOT), **peer_env(graph_port, [trainer_port])},
-    )
+    args = [
+        "--robot",
+        ROBOT,
+        "--d-main",
+        "0.05",
+        "--store-path",
+        str(workdir / "graph.sqlite"),
+        "--log-level",
+        "WARNING",
+    ]
+    proc = service_process("services.self_supervision", args, graph_port, [trainer_port])
     bus = peer(trainer_port, [graph_port])
     feeder = GraphFeeder(bus, ROBOT)
     settings = Settings(robot=ROBOT, checkpoint_path=workdir / "ckpt.pt")

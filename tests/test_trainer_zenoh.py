@@ -2,10 +2,7 @@
 self-supervision service runs as its own process (`python -m services.self_supervision`), fed
 over Zenoh, and the trainer's runner queries it for batches and trains on them."""
 
-import os
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -18,7 +15,7 @@ from services.trainer.service import Settings, build_core
 from shared.codec import decode
 from shared.service_runner import ServiceRunner
 from shared.service_table import spec
-from tests.zenoh_peers import free_port, peer, peer_env
+from tests.zenoh_peers import free_port, peer, service_process
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT = "r1"
@@ -35,21 +32,8 @@ def wait_for(cond, timeout_s: float = 20.0) -> bool:
 
 def test_trainer_trains_on_batches_from_the_self_supervision_process(tmp_path):
     graph_port, trainer_port = free_port(), free_port()
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "services.self_supervision",
-            "--robot",
-            ROBOT,
-            "--d-main",
-            "0.05",
-            "--store-path",
-            str(tmp_path / "graph.sqlite"),
-        ],
-        cwd=ROOT,
-        env={**os.environ, "PYTHONPATH": str(ROOT), **peer_env(graph_port, [trainer_port])},
-    )
+    args = ["--robot", ROBOT, "--d-main", "0.05", "--store-path", str(tmp_path / "graph.sqlite")]
+    proc = service_process("services.self_supervision", args, graph_port, [trainer_port])
     bus = peer(trainer_port, [graph_port])
     received: dict[str, list] = {"stats": [], "weights": []}
     lock = threading.Lock()

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
 import socket
+import subprocess
+import sys
+from pathlib import Path
 
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
@@ -23,3 +27,14 @@ def peer_env(listen: int, connect: list[int]) -> dict[str, str]:
 
 def peer(listen: int, connect: list[int]) -> ZenohBus:
     return ZenohBus(build_config(env=peer_env(listen, connect)))
+
+
+def service_process(module: str, args: list[str], listen: int, connect: list[int], **popen) -> subprocess.Popen:
+    """`python -m <module> <args>` as a loopback peer on `listen`, connected to `connect`."""
+    root = Path(__file__).resolve().parents[1]
+    return subprocess.Popen(
+        [sys.executable, "-m", module, *args],
+        cwd=root,
+        env={**os.environ, "PYTHONPATH": str(root), **peer_env(listen, connect)},
+        **popen,
+    )
