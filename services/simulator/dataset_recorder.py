@@ -23,23 +23,15 @@ import h5py
 import numpy as np
 import pybullet
 
+from proto.messages import Proprioception
 from services.simulator.scenarios import SCENARIOS
 from services.simulator.simulation import CONTROL_DT, Simulation
 
 PTP_VERSION = "0.1.0"
 # Seed ranges per split: disjoint, so no test terrain or command sequence is seen in training.
 SPLIT_SEED_BASE = {"train": 0, "val": 1_000_000, "test": 2_000_000, "scenarios": 3_000_000}
-FLOAT_FIELDS = (
-    "command",
-    "base_linear_velocity",
-    "base_angular_velocity",
-    "projected_gravity",
-    "joint_position",
-    "joint_velocity",
-    "joint_target",
-    "leg_phase",
-    "foot_position_world",
-)
+# Every proprioceptive field is stored as float32 but the contact flags (uint8).
+FLOAT_FIELDS = tuple(n for n in Proprioception.model_fields if n not in ("header", "foot_contact"))
 
 
 @dataclass(frozen=True)

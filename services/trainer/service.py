@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import fields
 from pathlib import Path
 
 import torch
@@ -33,17 +34,6 @@ class Settings(ServiceSettings):
 
 def build_core(settings: Settings) -> ServiceCore:
     torch.set_num_threads(settings.torch_threads)
-    config = TrainerConfig(
-        checkpoint_path=settings.checkpoint_path,
-        learning_rate=settings.learning_rate,
-        weight_decay=settings.weight_decay,
-        batch_nodes=settings.batch_nodes,
-        batch_pixels=settings.batch_pixels,
-        updates_per_step=settings.updates_per_step,
-        hidden=settings.hidden,
-        publish_every=settings.publish_every,
-        checkpoint_every=settings.checkpoint_every,
-        error_momentum=settings.error_momentum,
-        seed=settings.seed,
-    )
+    # Every TrainerConfig field is a setting of the same name.
+    config = TrainerConfig(**{f.name: getattr(settings, f.name) for f in fields(TrainerConfig)})
     return TrainerCore(config, robot=settings.robot)
