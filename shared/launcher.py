@@ -64,11 +64,13 @@ class ManagedProcess:
             if now - self.started_at > 30.0:
                 self.backoff_s = 1.0  # it ran a while: the next crash starts the back-off afresh
             return
-        self.restarts += 1
-        self.next_start = now + self.backoff_s
-        log.warning("%s exited with %s; restart %d in %.0f s", self.spec.name, code, self.restarts, self.backoff_s)
-        self.backoff_s = min(self.backoff_s * 2, 30.0)
+        delay = self.backoff_s
+        self.next_start = now + delay
+        self.backoff_s = min(delay * 2, 30.0)
         self.proc = None
+        # Counted last: whoever sees the new count (status, tests) sees the back-off that goes with it.
+        self.restarts += 1
+        log.warning("%s exited with %s; restart %d in %.0f s", self.spec.name, code, self.restarts, delay)
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
