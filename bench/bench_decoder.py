@@ -1,7 +1,9 @@
-"""Decoder latency: ms per robot per 50 Hz step (target <= 1 ms), single stream and 64 robots batched."""
+"""Decoder latency: ms per robot per 50 Hz step (target <= 1 ms), one robot through the service core with the
+compiled and the torch runtime side by side, and the torch twin on 64 robots batched."""
 
 from __future__ import annotations
 
+import math
 import sys
 import tempfile
 import time
@@ -15,6 +17,7 @@ from services.decoder.decoder_core import DecoderCore
 from services.decoder.episode_replay import episode_messages
 from services.decoder.physical_decoder import DecoderConfig, PhysicalDecoder
 from services.decoder.service import Settings
+from services.decoder.streaming_twin import StreamingTwin
 from services.decoder.synthetic_dataset import write_dataset
 from services.decoder.twin_estimator import TwinEstimator
 from shared.service_core import Envelope
@@ -22,6 +25,7 @@ from shared.service_core import Envelope
 SAMPLES_PER_FOOT = 52  # the simulator's Miki-2022 ring pattern
 TARGET_MS = 1.0
 ROBOTS = 64
+ROUNDS = 3
 
 
 def _estimator(extero_dim: int) -> tuple[TwinEstimator, str]:
@@ -39,49 +43,68 @@ def _timed(fn, repeats: int) -> float:
     return (time.perf_counter() - t0) / repeats * 1e3
 
 
+def _core_ms(estimator: StreamingTwin | TwinEstimator, envelopes: list[Envelope]) -> float:
+    """ms per step of a fresh service core once its window is full (the first 60 steps fill it)."""
+    core = DecoderCore(estimator)
+    for e in envelopes[:120]:
+        core.step(e)
+    rest = iter(envelopes[120:])
+    return _timed(lambda: (core.step(next(rest)), core.step(next(rest))), (len(envelopes) - 120) // 2)
+
+
 def run() -> list[tuple[str, str, str]]:
     torch.set_num_threads(1)
     estimator, which = _estimator(4 * SAMPLES_PER_FOOT)
+    runtimes = {"compiled": StreamingTwin(estimator.friction, estimator.stiffness), "torch": estimator}
+    default = Settings().runtime
     samples = estimator.extero_dim // 4
     with tempfile.TemporaryDirectory() as tmp:
         write_dataset(Path(tmp), steps=300, seeds={"train": [1]}, samples_per_foot=samples)
         pairs = list(episode_messages(next((Path(tmp) / "train").glob("*.h5"))))
     print(f"bench_decoder: {which}, {samples} height samples per foot, 1 torch thread", file=sys.stderr)
 
-    core = DecoderCore(estimator)
     envelopes = [
         e for p, h in pairs for e in (Envelope(topics.PROPRIOCEPTION, "r", p), Envelope(topics.HEIGHT_SAMPLES, "r", h))
     ]
-    for e in envelopes[:120]:  # fill the window and warm up
-        core.step(e)
-    rest = iter(envelopes[120:])
-    steps = (len(envelopes) - 120) // 2
-    core_ms = _timed(lambda: (core.step(next(rest)), core.step(next(rest))), steps)
-    print(f"  service core, one robot: {core_ms:.2f} ms/step over {steps} steps", file=sys.stderr)
+    # Rounds alternate between the runtimes so that load from elsewhere on the machine hits both
+    # alike; the best round of each counts.
+    core_ms = dict.fromkeys(runtimes, math.inf)
+    for _ in range(ROUNDS):
+        for name, twin in runtimes.items():
+            core_ms[name] = min(core_ms[name], _core_ms(twin, envelopes))
+    ratio = core_ms["torch"] / core_ms["compiled"]
+    print(
+        f"  service core, one robot: compiled {core_ms['compiled']:.2f} ms/step, torch {core_ms['torch']:.2f} ms/step"
+        f" ({ratio:.1f}x), best of {ROUNDS} rounds of {(len(envelopes) - 120) // 2} steps",
+        file=sys.stderr,
+    )
 
     rng = np.random.default_rng(0)
     T = estimator.history
-
-    def windows(b):
-        return (
-            rng.normal(size=(b, T, estimator.proprio_dim)).astype(np.float32),
-            rng.normal(0, 0.01, size=(b, T, estimator.extero_dim)).astype(np.float32),
-            np.ones((b, T), bool),
-        )
-
-    one, many = windows(1), windows(ROBOTS)
-    estimator.estimate(*one)
-    single_ms = _timed(lambda: estimator.estimate(*one), 50)
+    many = (
+        rng.normal(size=(ROBOTS, T, estimator.proprio_dim)).astype(np.float32),
+        rng.normal(0, 0.01, size=(ROBOTS, T, estimator.extero_dim)).astype(np.float32),
+        np.ones((ROBOTS, T), bool),
+    )
     estimator.estimate(*many)
     batch_ms = _timed(lambda: estimator.estimate(*many), 10)
     per_robot = batch_ms / ROBOTS
-    print(f"  networks only: {single_ms:.2f} ms for 1 robot, {batch_ms:.1f} ms for {ROBOTS}", file=sys.stderr)
+    print(f"  torch, {ROBOTS} robots batched: {batch_ms:.1f} ms", file=sys.stderr)
+    other = next(name for name in runtimes if name != default)
     return [
-        ("decoder ms/robot/step, 1 robot (service core, both nets)", f"<= {TARGET_MS} ms", f"{core_ms:.2f} ms"),
-        ("decoder ms/robot/step, 1 robot (nets only)", f"<= {TARGET_MS} ms", f"{single_ms:.2f} ms"),
-        (f"decoder ms/robot/step, {ROBOTS} robots batched", f"<= {TARGET_MS} ms", f"{per_robot:.2f} ms"),
         (
-            f"decoder throughput, {ROBOTS} robots batched",
+            f"decoder ms/robot/step, 1 robot (service core, both nets, {default} runtime)",
+            f"<= {TARGET_MS} ms",
+            f"{core_ms[default]:.2f} ms",
+        ),
+        (
+            f"decoder ms/robot/step, 1 robot (service core, both nets, {other} runtime)",
+            f"(same run; {default} is the default)",
+            f"{core_ms[other]:.2f} ms (torch / compiled: {ratio:.1f}x)",
+        ),
+        (f"decoder ms/robot/step, {ROBOTS} robots batched (torch)", f"<= {TARGET_MS} ms", f"{per_robot:.2f} ms"),
+        (
+            f"decoder throughput, {ROBOTS} robots batched (torch)",
             f">= {ROBOTS * 50} robot-steps/s (all at 50 Hz)",
             f"{1e3 * ROBOTS / batch_ms:.0f} robot-steps/s",
         ),

@@ -4,6 +4,10 @@ foothold labels out, every 50 Hz control step.
 Proprioception and height samples of one control step carry the same stamp and are paired by
 it; each robot has its own rolling window. Estimates are published every step (``valid`` only
 once the window is full enough) and foothold labels for feet in stable contact.
+
+The twin runs either compiled (:class:`StreamingTwin`: each robot's window kept as the networks'
+input projections, the default) or as the torch batch model on the padded window (the reference);
+both give the batch model's output on the same window.
 """
 
 from __future__ import annotations
@@ -18,7 +22,8 @@ from proto.messages import DecoderEstimate, FootholdLabel, HeightSamples, Propri
 from services.decoder.history_window import Admit, HistoryWindow, Step
 from services.decoder.observation import live_fields, observation
 from services.decoder.stable_contact import StableContactFilter
-from services.decoder.twin_estimator import TwinEstimator
+from services.decoder.streaming_twin import StreamingTwin, TwinStream
+from services.decoder.twin_estimator import TwinEstimate, TwinEstimator
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
 log = logging.getLogger(__name__)
@@ -40,6 +45,7 @@ class CoreParams:
 class _Robot:
     window: HistoryWindow
     contacts: StableContactFilter
+    stream: TwinStream | None  # the compiled twin's copy of the window; None with the torch twin
     proprio: dict[int, Proprioception] = field(default_factory=dict)
     heights: dict[int, HeightSamples] = field(default_factory=dict)
 
@@ -47,7 +53,7 @@ class _Robot:
 class DecoderCore(ServiceCore):
     name = "decoder"
 
-    def __init__(self, estimator: TwinEstimator, params: CoreParams = CoreParams()):
+    def __init__(self, estimator: StreamingTwin | TwinEstimator, params: CoreParams = CoreParams()):
         self.estimator = estimator
         self.params = params
         self.headers = HeaderFactory(self.name)
@@ -60,6 +66,7 @@ class DecoderCore(ServiceCore):
             self.robots[robot] = _Robot(
                 HistoryWindow(self.estimator.history, p.period_ns, p.gap_factor),
                 StableContactFilter(p.contact_window, p.contact_min, p.label_period_steps),
+                self.estimator.stream() if isinstance(self.estimator, StreamingTwin) else None,
             )
         return self.robots[robot]
 
@@ -124,8 +131,7 @@ class DecoderCore(ServiceCore):
             r.contacts.reset()
             log.warning("%s: gap in the input stream before %d ns: history window reset", robot, stamp)
         self.counts["steps"] += 1
-        window_p, window_g, valid_mask = r.window.arrays()
-        est = self.estimator.estimate(window_p[None], window_g[None], valid_mask[None])
+        est = self._estimate(r, admitted, o_p, o_g)
         valid = len(r.window) >= min(self.params.min_valid_steps, r.window.history)
         out = [
             Envelope(
@@ -161,6 +167,16 @@ class DecoderCore(ServiceCore):
             )
             self.counts["labels"] += 1
         return out
+
+    def _estimate(self, r: _Robot, admitted: Admit, o_p: np.ndarray, o_g: np.ndarray) -> TwinEstimate:
+        """The twin on the window that now ends with (o_p, o_g)."""
+        if r.stream is None:
+            window_p, window_g, valid_mask = r.window.arrays()
+            return self.estimator.estimate(window_p[None], window_g[None], valid_mask[None])
+        if admitted is Admit.RESET:
+            r.stream.reset()
+        r.stream.push(o_p, o_g)
+        return r.stream.estimate()
 
     def state(self) -> str:
         return "running" if self.counts["steps"] else "waiting"

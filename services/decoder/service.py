@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
+from typing import Literal
 
 import torch
 from pydantic import Field
 
 from services.decoder.decoder_core import CoreParams, DecoderCore
+from services.decoder.streaming_twin import StreamingTwin
 from services.decoder.twin_estimator import TwinEstimator
 from shared.settings import ServiceSettings, service_config
+
+log = logging.getLogger(__name__)
 
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models" / "decoder"
 
@@ -29,6 +34,10 @@ class Settings(ServiceSettings):
     )
     foot_radius_m: float = Field(default=0.02, gt=0, le=0.5, description="A1 toe radius")
     torch_threads: int = Field(default=1, ge=1)
+    runtime: Literal["compiled", "torch"] = Field(
+        default="compiled",
+        description="compiled: the numba streaming twin; torch: the batch model on every window (the reference)",
+    )
 
 
 def build_core(settings: Settings) -> DecoderCore:
@@ -42,4 +51,11 @@ def build_core(settings: Settings) -> DecoderCore:
         label_period_steps=settings.label_period_steps,
         foot_radius_m=settings.foot_radius_m,
     )
-    return DecoderCore(TwinEstimator.load(settings.friction_checkpoint, settings.stiffness_checkpoint), params)
+    twin = TwinEstimator.load(settings.friction_checkpoint, settings.stiffness_checkpoint)
+    estimator: StreamingTwin | TwinEstimator = twin
+    if settings.runtime == "compiled":
+        try:
+            estimator = StreamingTwin(twin.friction, twin.stiffness)
+        except ValueError as e:
+            log.warning("the compiled twin does not support these networks (%s): running them in torch", e)
+    return DecoderCore(estimator, params)
