@@ -1,7 +1,8 @@
 # One image for every ptp service; docker-compose.yml picks the command per container.
 FROM python:3.11-slim
 
-ENV PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 MPLBACKEND=Agg
+# NUMBA_CACHE_DIR: the decoder's compiled kernels are cached under var/ (writable by the ptp user).
+ENV PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 MPLBACKEND=Agg NUMBA_CACHE_DIR=/app/var/numba
 # A compiler for pybullet's source build.
 RUN apt-get update && apt-get install -y --no-install-recommends build-essential \
     && rm -rf /var/lib/apt/lists/*

@@ -45,6 +45,7 @@ def _plot_iou(scorer: MissionScorer, path: Path) -> None:
         ax[1].plot(t, [f.friction_error for f in frames], ".", ms=3, label="friction |err| vs truth")
         ax[1].plot(t, [f.friction_range_error for f in frames], ".", ms=3, label="friction range-based err (paper)")
         ax[1].plot(t, [f.friction_error_vs_labels for f in frames], ".", ms=3, label="friction |err| vs decoder labels")
+        ax[1].plot(t, [f.friction_appearance_floor for f in frames], ".", ms=3, label="friction appearance floor")
         ax[1].plot(t, [f.stiffness_error / 9.0 for f in frames], ".", ms=3, label="stiffness |err| / 9")
         ax[1].axhline(0.05, color="gray", ls="--", lw=0.8)
         ax[1].set(xlabel="sim time [s]", ylabel="dense error", title="dense prediction error on confident pixels")

@@ -5,17 +5,20 @@ weights) and what only evaluation reads (gt_feet, gt_image), matched by stamp an
 
 - decoder: online friction and stiffness MAE per foot, estimates against gt_feet of the same stamp;
 - vision: the confidence mask's IoU against the ground-truth in-distribution mask — pixels of
-  materials the robot has stood on (stable contact) before the frame; scenery and unvisited
-  materials are out of distribution — for the GMM threshold and for the WVN Gaussian baseline;
-  and the dense friction error on confident terrain pixels three ways: the paper's range-based
-  error (its `tab:dense_pred_err` metric), the absolute error against the truth (bounded below
-  by the decoder's own error, since vision learns the decoder's labels), and the absolute error
-  against the mean decoder label of the pixel's material (what vision itself adds).
+  materials the robot has stood on (stable contact, the decoder's foothold rule) before the
+  frame; scenery and unvisited materials are out of distribution — for the GMM threshold and
+  for the WVN Gaussian baseline; and the dense friction error on confident terrain pixels: the
+  paper's range-based error (its `tab:dense_pred_err` metric), the absolute error against the
+  truth (bounded below by the decoder's own error, since vision learns the decoder's labels),
+  the absolute error against the mean decoder label of the pixel's material (what vision itself
+  adds), and the appearance floor: the error of the best prediction one material's look allows,
+  its patches' mean friction in view, since patches of one material look alike but each has its
+  own friction.
 """
 
 from __future__ import annotations
 
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -26,6 +29,9 @@ from proto.messages import FOOT_NAMES
 from shared.service_core import Envelope
 
 KEEP = 64  # frames / stamps kept while waiting for their partner message
+# Stood on = stable contact, the decoder's rule for a foothold: in contact now and in at least
+# 3 of the last 5 control steps (a foot brushing a patch edge does not make it visited).
+STABLE_WINDOW, STABLE_MIN = 5, 3
 
 
 @dataclass
@@ -39,6 +45,7 @@ class FrameScore:
     friction_error: float  # mean |pred - truth| on confident terrain pixels (NaN if none)
     friction_range_error: float  # the paper's range-based error on the same pixels
     friction_error_vs_labels: float  # |pred - mean decoder label of the pixel's material|
+    friction_appearance_floor: float  # |truth - mean truth of the pixel's material| on the same pixels
     stiffness_error: float
     confident_fraction: float
     in_distribution_fraction: float
@@ -78,6 +85,14 @@ def truth_at_prediction_pixels(camera_pred: m.CameraModel, camera_full: m.Camera
     return np.ix_(rows, cols)
 
 
+def _appearance_floor(material: np.ndarray, truth: np.ndarray) -> float:
+    """Mean |truth - mean truth of the pixel's material| over the given pixels."""
+    _, which = np.unique(material, return_inverse=True)
+    which = which.ravel()
+    means = np.bincount(which, weights=truth) / np.bincount(which)
+    return float(np.abs(truth - means[which]).mean())
+
+
 @dataclass
 class MissionScorer:
     sample_every_s: float = 20.0
@@ -103,6 +118,7 @@ class MissionScorer:
         self._predictions: OrderedDict[int, m.DensePrediction] = OrderedDict()
         self._labels: OrderedDict[int, list[m.FootholdLabel]] = OrderedDict()
         self._last_sample_ns = -(10**18)
+        self._recent_contacts: deque[tuple[int, np.ndarray]] = deque(maxlen=STABLE_WINDOW)
 
     # --- input -----------------------------------------------------------------------------
 
@@ -155,10 +171,13 @@ class MissionScorer:
             sums[0] += label.friction
             sums[1] += 1
         contact = self._contacts.get(stamp)
-        if contact is not None:
-            for foot, touching in enumerate(contact):
-                if touching:
-                    self.visited.setdefault(gt.material_id[foot], stamp)
+        # Each stamp is matched once: its ground truth and its contacts both arrived.
+        if contact is not None and (not self._recent_contacts or stamp > self._recent_contacts[-1][0]):
+            self._recent_contacts.append((stamp, np.asarray(contact, dtype=bool)))
+            recent = np.stack([c for _, c in self._recent_contacts])
+            stable = recent[-1] & (recent.sum(axis=0) >= STABLE_MIN)
+            for foot in np.flatnonzero(stable):
+                self.visited.setdefault(gt.material_id[foot], stamp)
         est = self._estimates.pop(stamp, None)
         if est is None or not est.valid:
             return
@@ -202,6 +221,7 @@ class MissionScorer:
         truth = gt.friction.to_numpy()[idx]
         sel = terrain & np.isfinite(truth)
         range_err = float(friction_range_error(friction[sel], truth[sel]).mean()) if sel.any() else float("nan")
+        floor = _appearance_floor(material[sel], truth[sel]) if sel.any() else float("nan")
         label_mean = {mid: total / n for mid, (total, n) in self.label_sums.items()}
         target = np.vectorize(lambda mid: label_mean.get(int(mid), np.nan), otypes=[float])(material)
         sel = confident & np.isfinite(target)
@@ -217,6 +237,7 @@ class MissionScorer:
             friction_error=errors[0],
             friction_range_error=range_err,
             friction_error_vs_labels=label_err,
+            friction_appearance_floor=floor,
             stiffness_error=errors[1],
             confident_fraction=float(confident.mean()),
             in_distribution_fraction=float(truth_id.mean()),
@@ -260,6 +281,7 @@ class MissionScorer:
             "friction_range_error_confident": mean(f.friction_range_error for f in trained),
             "friction_error_confident": mean(f.friction_error for f in trained),
             "friction_error_vs_labels": mean(f.friction_error_vs_labels for f in trained),
+            "friction_appearance_floor": mean(f.friction_appearance_floor for f in trained),
             "stiffness_error_confident": mean(f.stiffness_error for f in trained),
             "iou_gmm_at_step_20": mean(around_20),
             "iou_baseline_at_step_20": mean(around_20_baseline),

@@ -37,32 +37,55 @@ def test_scorer_matches_by_stamp_and_seq_and_scores_against_visited_materials():
     s = MissionScorer(sample_every_s=0.0)
     base = sample(m.Proprioception)
     proprio = base.model_copy(update={"header": _h(20), "foot_contact": [True, False, False, False]})
-    gt = m.GroundTruthFeet(header=_h(20), friction=[0.8, 0.8, 0.8, 0.8], stiffness=[5, 5, 5, 5], material_id=[1, 2, 2, 2])
-    est = m.DecoderEstimate(header=_h(20), friction=[0.7, 0.8, 0.8, 0.8], stiffness=[5, 5, 5, 7], valid=True,
-                            gate_friction=[0.5] * 4, gate_stiffness=[0.5] * 4)
+    gt = m.GroundTruthFeet(
+        header=_h(20), friction=[0.8, 0.8, 0.8, 0.8], stiffness=[5, 5, 5, 5], material_id=[1, 2, 2, 2]
+    )
+    est = m.DecoderEstimate(
+        header=_h(20),
+        friction=[0.7, 0.8, 0.8, 0.8],
+        stiffness=[5, 5, 5, 7],
+        valid=True,
+        gate_friction=[0.5] * 4,
+        gate_stiffness=[0.5] * 4,
+    )
     for topic, msg in ((t.DECODER_ESTIMATE, est), (t.PROPRIOCEPTION, proprio), (t.GT_FEET, gt)):
         s.observe(_env(topic, msg))
     mae = s.decoder_mae()
     assert abs(mae["friction"]["FR"] - 0.1) < 1e-6 and mae["friction"]["FL"] < 1e-6
     assert abs(mae["stiffness"]["overall"] - 0.5) < 1e-6
-    assert s.visited == {1: 20}  # only the foot in contact marks its material visited
+    assert s.visited == {}  # one step of contact is not yet a stable foothold
+    # FL brushes material 2 for one step; FR stays on material 1 for two more steps.
+    for stamp, contact in ((25, [True, True, False, False]), (30, [True, False, False, False])):
+        s.observe(_env(t.GT_FEET, gt.model_copy(update={"header": _h(stamp)})))
+        s.observe(_env(t.PROPRIOCEPTION, proprio.model_copy(update={"header": _h(stamp), "foot_contact": contact})))
+    assert s.visited == {1: 30}  # stable contact (3 of the last 5 steps, in contact now) visits
 
     # A 4x4 camera frame: left half material 1 (visited), right half material 2, top row scenery.
     material = np.array([[-1, -1, -1, -1], [1, 1, 2, 2], [1, 1, 2, 2], [1, 1, 2, 2]], np.int32)
     friction = np.where(material >= 0, 0.8, np.nan).astype(np.float32)
     cam = m.CameraModel(width=4, height=4, fx=4, fy=4, cx=1.5, cy=1.5, T_world_camera=list(np.eye(4).ravel()))
     frame = sample(m.CameraFrame, size=4).model_copy(update={"header": _h(40, seq=7), "camera": cam})
-    gt_img = m.GroundTruthImage(header=_h(40), frame_seq=7, friction=NDArray.from_numpy(friction),
-                                stiffness=NDArray.from_numpy(np.full((4, 4), 5, np.float32)),
-                                material_id=NDArray.from_numpy(material))
+    gt_img = m.GroundTruthImage(
+        header=_h(40),
+        frame_seq=7,
+        friction=NDArray.from_numpy(friction),
+        stiffness=NDArray.from_numpy(np.full((4, 4), 5, np.float32)),
+        material_id=NDArray.from_numpy(material),
+    )
     confident = np.zeros((4, 4), np.uint8)
     confident[1:, :2] = 1
     confident[1, 2] = 1  # one false positive
     pred = m.DensePrediction(
-        header=_h(40), frame_seq=7, friction=NDArray.from_numpy(np.full((4, 4), 0.7, np.float32)),
-        stiffness=NDArray.from_numpy(np.full((4, 4), 5, np.float32)), confidence=NDArray.from_numpy(confident),
+        header=_h(40),
+        frame_seq=7,
+        friction=NDArray.from_numpy(np.full((4, 4), 0.7, np.float32)),
+        stiffness=NDArray.from_numpy(np.full((4, 4), 5, np.float32)),
+        confidence=NDArray.from_numpy(confident),
         confidence_baseline=NDArray.from_numpy(np.zeros((4, 4), np.uint8)),
-        reconstruction_error=NDArray.from_numpy(np.zeros((4, 4), np.float32)), camera=cam, model_version=1, threshold=0.1,
+        reconstruction_error=NDArray.from_numpy(np.zeros((4, 4), np.float32)),
+        camera=cam,
+        model_version=1,
+        threshold=0.1,
     )
     s.observe(_env(t.WEIGHTS, sample(m.ModelWeights).model_copy(update={"version": 1, "step": 2})))
     for topic, msg in ((t.DENSE_PREDICTION, pred), (t.GT_IMAGE, gt_img), (t.CAMERA, frame)):
@@ -72,4 +95,12 @@ def test_scorer_matches_by_stamp_and_seq_and_scores_against_visited_materials():
     assert abs(f.iou_gmm - 6 / 7) < 1e-6 and f.iou_baseline == 0.0
     assert f.training_step == 2
     assert abs(f.friction_error - 0.1) < 1e-6 and f.friction_range_error == 0.0
+    assert f.friction_appearance_floor == 0.0  # every patch in view has friction 0.8
     assert len(s.samples) == 1
+
+
+def test_appearance_floor_is_the_spread_of_truth_within_each_material():
+    from evaluation.mission_scorer import _appearance_floor
+
+    material = np.array([1, 1, 2, 2])
+    assert abs(_appearance_floor(material, np.array([0.4, 0.6, 0.9, 0.9])) - 0.05) < 1e-12

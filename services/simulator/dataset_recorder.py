@@ -123,10 +123,11 @@ def plan(args: argparse.Namespace) -> list[Episode]:
     return episodes
 
 
-def _progress(done_s: float, total_s: float, started: float, falls: int) -> None:
+def _progress(done_s: float, recorded_s: float, total_s: float, started: float, falls: int) -> None:
+    """``done_s`` counts episodes kept from an earlier run; the rate and ETA only what this run recorded."""
     elapsed = time.monotonic() - started
     fraction = done_s / total_s if total_s else 1.0
-    rate = done_s / 3600 / (elapsed / 3600) if elapsed > 0 else 0.0
+    rate = recorded_s / 3600 / (elapsed / 3600) if elapsed > 0 else 0.0
     eta = (total_s - done_s) / 3600 / rate * 60 if rate > 0 else float("inf")
     bar = "#" * int(30 * fraction)
     sys.stderr.write(
@@ -150,7 +151,7 @@ def run(args: argparse.Namespace) -> dict:
             done += episode.seconds
             falls += int(result["falls"])
             recorded_s += 0.0 if result["skipped"] else episode.seconds
-            _progress(done, total, started, falls)
+            _progress(done, recorded_s, total, started, falls)
     sys.stderr.write("\n")
     wall = time.monotonic() - started
     splits: dict[str, dict] = {}

@@ -150,7 +150,10 @@ def outdoor_scenario(seed: int) -> Scenario:
             )
         )
     layout = TerrainLayout(patches, scenery)
-    return Scenario("outdoor", seed, layout, (-3.0, -3.5), 0.0, follower)
+    # Start in the middle of the band patch under (-3, -ly), so all four feet stand on one
+    # material: a foot on a patch edge at spawn would "visit" a material nothing labels.
+    first = next(p for p in patches if p.x0 <= -3.0 <= p.x1 and p.y0 <= -ly <= p.y1)
+    return Scenario("outdoor", seed, layout, (0.5 * (first.x0 + first.x1), -ly), 0.0, follower)
 
 
 SCENARIOS: dict[str, Callable[[int], Scenario]] = {

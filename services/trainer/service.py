@@ -23,7 +23,7 @@ class Settings(ServiceSettings):
     hidden: tuple[int, int, int] = Field(
         default=(128, 32, 128), description="visual network hidden layers (paper: 128, 32, 128 for 384-d DINOv2)"
     )
-    updates_per_step: int = Field(default=4, ge=1, le=64, description="minibatch Adam updates per learning step")
+    updates_per_step: int = Field(default=16, ge=1, le=64, description="minibatch Adam updates per learning step")
     publish_every: int = Field(default=2, ge=1, description="publish weights every N steps")
     checkpoint_every: int = Field(default=10, ge=1, description="checkpoint every N steps (and on close)")
     error_momentum: float = Field(default=0.1, gt=0, le=1, description="running supervised-error statistics")

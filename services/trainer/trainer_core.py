@@ -39,9 +39,11 @@ class TrainerConfig:
     weight_decay: float = 1e-3
     batch_nodes: int = 100
     batch_pixels: int = 2048
-    # One learning step consumes its batch in this many shuffled minibatch updates: measured
-    # in the closed loop, one update per step left the mask IoU below 0.8 until step ~45.
-    updates_per_step: int = 4
+    # One learning step consumes its batch in this many shuffled minibatch updates: measured in
+    # the lockstep outdoor mission, the mask IoU at learning steps 16-25 was 0.21 with 4 updates
+    # and 0.62 with 16 (32 did no better); each new material is then learnt about 1 s after
+    # the robot first stands on it.
+    updates_per_step: int = 16
     hidden: tuple[int, int, int] = (128, 32, 128)  # the visual network's hidden layers (paper)
     publish_every: int = 2
     checkpoint_every: int = 10

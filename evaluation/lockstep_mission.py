@@ -1,0 +1,173 @@
+"""A whole mission with every service core in one process, stepped in simulation time.
+
+The same cores `make demo` runs as processes, wired by the service table, without the network
+and without the wall clock: the simulator ticks at its rate, every message goes through the wire
+codec to each service that reads its topic, the trainer ticks at its rate in simulation time and
+its queries are answered by the service that serves them. Processing takes no simulated time
+(the real stack adds its latencies), and the result is deterministic: run it twice, get the same
+mission. It runs as fast as the CPU allows, so it is the tool for studying the learning loop
+(e.g. the IoU over the first learning steps) and for comparing settings side by side.
+
+    python -m evaluation.lockstep_mission --duration 30 --set trainer.updates_per_step=8 --set 'trainer.hidden=[64,4,64]'
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from collections import defaultdict, deque
+from dataclasses import dataclass
+from pathlib import Path
+
+from evaluation.mission_scorer import MissionScorer
+from proto import keys
+from shared.codec import decode_envelope, encode
+from shared.service_core import Envelope, ServiceCore
+from shared.service_main import load_service
+from shared.service_table import SERVICES, ServiceSpec
+
+
+@dataclass
+class LockstepService:
+    spec: ServiceSpec
+    core: ServiceCore
+    period_ns: int  # tick period in simulation time; 0 for services that do not tick
+    next_tick_ns: int = 0
+
+
+def _wire(envelope: Envelope, request: bool = False) -> Envelope:
+    """What a receiver gets: the message encoded and decoded (and so validated) as on Zenoh."""
+    key = keys.key(envelope.topic, envelope.robot)
+    return decode_envelope(key, encode(envelope.message), request=request)
+
+
+class LockstepMission:
+    """Every core of the service table; `settings[name]` overrides that service's settings."""
+
+    def __init__(self, settings: dict[str, dict] | None = None):
+        settings = settings or {}
+        unknown = set(settings) - {s.name for s in SERVICES}
+        if unknown:
+            raise ValueError(f"no such service: {', '.join(sorted(unknown))}")
+        self.services: list[LockstepService] = []
+        for spec in SERVICES:
+            _, module = load_service(spec.name)
+            core = module.build_core(module.Settings(**settings.get(spec.name, {})))
+            period = round(1e9 / spec.rate_hz) if spec.ticks else 0
+            self.services.append(LockstepService(spec, core, period))
+        self.readers = defaultdict(list)
+        self.servers = {}
+        for s in self.services:
+            for topic in s.spec.reads:
+                self.readers[topic].append(s)
+            for topic in s.spec.serves:
+                self.servers[topic] = s
+        self.simulator = next(s for s in self.services if s.spec.name == "simulator")
+        self.time_ns = 0
+        self.delivered = 0
+
+    def run(self, duration_s: float, observe=None, progress_every_s: float = 10.0) -> None:
+        """Step until `duration_s` of simulated time; `observe(envelope)` sees every message."""
+        deadline = int(duration_s * 1e9)
+        next_progress = progress_every_s
+        wall = time.monotonic()
+        while self.time_ns < deadline:
+            # The simulator's tick advances simulation time; the other tickers follow it.
+            self._dispatch(self.simulator.core.tick(), observe)
+            for s in self.services:
+                if s is not self.simulator and s.period_ns and self.time_ns >= s.next_tick_ns:
+                    s.next_tick_ns = self.time_ns + s.period_ns
+                    self._dispatch(s.core.tick(), observe, asker=s)
+            if self.time_ns / 1e9 >= next_progress:
+                rate = self.time_ns / 1e9 / max(time.monotonic() - wall, 1e-9)
+                print(f"[lockstep] sim {self.time_ns / 1e9:6.1f} s  ({rate:.2f}x real time)", file=sys.stderr)
+                next_progress += progress_every_s
+
+    def _dispatch(self, produced: list[Envelope], observe, asker: LockstepService | None = None) -> None:
+        queue = deque((e, asker) for e in produced)
+        while queue:
+            envelope, origin = queue.popleft()
+            if envelope.is_query:
+                reply = self.servers[envelope.topic].core.answer(_wire(envelope, request=True))
+                if reply is not None and origin is not None:
+                    answer = _wire(Envelope(envelope.topic, envelope.robot, reply))
+                    queue.extend((e, origin) for e in origin.core.step(answer))
+                continue
+            received = _wire(envelope)
+            self.time_ns = max(self.time_ns, received.message.header.stamp_ns)
+            self.delivered += 1
+            if observe is not None:
+                observe(received)
+            for reader in self.readers[received.topic]:
+                queue.extend((e, reader) for e in reader.core.step(received))
+
+    def close(self) -> None:
+        for s in self.services:
+            s.core.close()
+
+
+def _parse_overrides(pairs: list[str]) -> dict[str, dict]:
+    out: dict[str, dict] = defaultdict(dict)
+    for pair in pairs:
+        name, sep, value = pair.partition("=")
+        service, dot, field = name.partition(".")
+        if not sep or not dot:
+            raise SystemExit(f"--set takes service.field=value, got {pair!r}")
+        try:  # JSON for numbers, lists and booleans; anything else is a string setting
+            out[service][field] = json.loads(value)
+        except json.JSONDecodeError:
+            out[service][field] = value
+    return dict(out)
+
+
+def run_lockstep(
+    duration_s: float, settings: dict[str, dict] | None = None, scenario: str = "outdoor", seed: int = 0
+) -> MissionScorer:
+    """A fresh mission (its own graph store and trainer checkpoint), scored like `make demo`."""
+    scorer = MissionScorer()
+    with tempfile.TemporaryDirectory(prefix="ptp-lockstep-") as state:
+        merged = {name: dict(values) for name, values in (settings or {}).items()}
+        merged.setdefault("simulator", {}).update(scenario=scenario, seed=seed)
+        merged.setdefault("self_supervision", {}).setdefault("store_path", str(Path(state) / "graph.sqlite"))
+        merged.setdefault("trainer", {}).setdefault("checkpoint_path", str(Path(state) / "trainer.pt"))
+        mission = LockstepMission(merged)
+        try:
+            mission.run(duration_s, scorer.observe)
+        finally:
+            mission.close()
+    return scorer
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m evaluation.lockstep_mission", description=__doc__)
+    parser.add_argument("--duration", type=float, default=30.0, help="simulated seconds")
+    parser.add_argument("--scenario", default="outdoor")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", action="append", default=[], metavar="SERVICE.FIELD=VALUE")
+    args = parser.parse_args(argv)
+    scorer = run_lockstep(args.duration, _parse_overrides(args.set), args.scenario, args.seed)
+    vision = scorer.vision_summary()
+    for name in (
+        "iou_gmm_mean",
+        "iou_baseline_mean",
+        "iou_gmm_at_step_20",
+        "friction_error_confident",
+        "friction_appearance_floor",
+    ):
+        print(f"{name:28s} {vision[name]}")
+    print("step  frames  IoU GMM  IoU WVN")
+    by_step = defaultdict(list)
+    for f in scorer.trained_frames():
+        by_step[min(f.training_step // 10 * 10, 100)].append(f)
+    for step, frames in sorted(by_step.items()):
+        gmm = sum(f.iou_gmm for f in frames) / len(frames)
+        wvn = sum(f.iou_baseline for f in frames) / len(frames)
+        print(f"{step:4d}  {len(frames):6d}  {gmm:7.3f}  {wvn:7.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,31 @@
+"""The in-process lockstep mission: every core of the service table, stepped in simulation time."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evaluation.lockstep_mission import LockstepMission, _parse_overrides, run_lockstep
+
+
+def test_overrides_take_json_values_and_plain_strings():
+    parsed = _parse_overrides(["trainer.updates_per_step=8", "trainer.hidden=[64,4,64]", "simulator.scenario=foam"])
+    assert parsed == {"trainer": {"updates_per_step": 8, "hidden": [64, 4, 64]}, "simulator": {"scenario": "foam"}}
+    with pytest.raises(SystemExit, match="service.field=value"):
+        _parse_overrides(["updates_per_step=8"])
+
+
+def test_an_unknown_service_is_refused_before_anything_is_built():
+    with pytest.raises(ValueError, match="no such service: nope"):
+        LockstepMission({"nope": {}})
+
+
+def test_a_mission_closes_the_loop_and_replays_identically():
+    first = run_lockstep(8.0)
+    second = run_lockstep(8.0)
+    assert first.footholds > 50
+    assert max(first.weights_step) > 5  # the trainer published weights and inference served them
+    assert any(f.model_version > 0 for f in first.frames)
+    # Time comes from message headers only: the same mission, frame by frame.
+    np.testing.assert_equal([f.__dict__ for f in first.frames], [f.__dict__ for f in second.frames])  # NaN == NaN
+    assert first.visited == second.visited
