@@ -187,11 +187,12 @@ def _markdown(report: dict, scorer: MissionScorer) -> str:
         "",
         "## Vision (confidence mask and dense prediction)",
         "",
-        "IoU: the confidence mask against the pixels of materials the robot had stood on before the frame. "
-        "Dense friction error on confident terrain pixels, three ways: the paper's range-based error "
+        "IoU: the confidence mask against the pixels of materials the robot had stood on (stable contact) "
+        "before the frame. Dense friction error on confident terrain pixels: the paper's range-based error "
         "(WB (0, 0.2), GROUND (0.3, 1.0)), the absolute error against the truth (bounded below by the "
-        "decoder's error, since vision learns the decoder's labels), and against the mean decoder label "
-        "of the pixel's material (what the visual network adds).",
+        "decoder's error, since vision learns the decoder's labels), against the mean decoder label "
+        "of the pixel's material (what the visual network adds), and the appearance floor (the error "
+        "of predicting each material's mean true friction in view: what looks cannot tell apart).",
         "",
         "| metric | value |",
         "|---|---|",
