@@ -45,7 +45,9 @@ def _plot_iou(scorer: MissionScorer, path: Path) -> None:
         ax[1].plot(t, [f.friction_error for f in frames], ".", ms=3, label="friction |err| vs truth")
         ax[1].plot(t, [f.friction_range_error for f in frames], ".", ms=3, label="friction range-based err (paper)")
         ax[1].plot(t, [f.friction_error_vs_labels for f in frames], ".", ms=3, label="friction |err| vs decoder labels")
-        ax[1].plot(t, [f.friction_appearance_floor for f in frames], ".", ms=3, label="friction appearance floor")
+        floor = scorer.vision_summary()["friction_appearance_floor"]
+        if floor is not None:
+            ax[1].axhline(floor, color="tab:purple", lw=0.8, label="friction appearance floor (mission)")
         ax[1].plot(t, [f.stiffness_error / 9.0 for f in frames], ".", ms=3, label="stiffness |err| / 9")
         ax[1].axhline(0.05, color="gray", ls="--", lw=0.8)
         ax[1].set(xlabel="sim time [s]", ylabel="dense error", title="dense prediction error on confident pixels")
@@ -192,7 +194,7 @@ def _markdown(report: dict, scorer: MissionScorer) -> str:
         "(WB (0, 0.2), GROUND (0.3, 1.0)), the absolute error against the truth (bounded below by the "
         "decoder's error, since vision learns the decoder's labels), against the mean decoder label "
         "of the pixel's material (what the visual network adds), and the appearance floor (the error "
-        "of predicting each material's mean true friction in view: what looks cannot tell apart).",
+        "of predicting each material's mean true friction over the mission: what looks cannot tell apart).",
         "",
         "| metric | value |",
         "|---|---|",

@@ -11,9 +11,9 @@ weights) and what only evaluation reads (gt_feet, gt_image), matched by stamp an
   paper's range-based error (its `tab:dense_pred_err` metric), the absolute error against the
   truth (bounded below by the decoder's own error, since vision learns the decoder's labels),
   the absolute error against the mean decoder label of the pixel's material (what vision itself
-  adds), and the appearance floor: the error of the best prediction one material's look allows,
-  its patches' mean friction in view, since patches of one material look alike but each has its
-  own friction.
+  adds), and the appearance floor: the error, on the same pixels, of predicting each material's
+  mean true friction over the mission, the best a prediction from looks alone can do, since
+  patches of one material look alike but each has its own friction.
 """
 
 from __future__ import annotations
@@ -45,7 +45,6 @@ class FrameScore:
     friction_error: float  # mean |pred - truth| on confident terrain pixels (NaN if none)
     friction_range_error: float  # the paper's range-based error on the same pixels
     friction_error_vs_labels: float  # |pred - mean decoder label of the pixel's material|
-    friction_appearance_floor: float  # |truth - mean truth of the pixel's material| on the same pixels
     stiffness_error: float
     confident_fraction: float
     in_distribution_fraction: float
@@ -85,12 +84,20 @@ def truth_at_prediction_pixels(camera_pred: m.CameraModel, camera_full: m.Camera
     return np.ix_(rows, cols)
 
 
-def _appearance_floor(material: np.ndarray, truth: np.ndarray) -> float:
-    """Mean |truth - mean truth of the pixel's material| over the given pixels."""
-    _, which = np.unique(material, return_inverse=True)
-    which = which.ravel()
-    means = np.bincount(which, weights=truth) / np.bincount(which)
-    return float(np.abs(truth - means[which]).mean())
+def appearance_floor(pixels: dict[tuple[int, float], int]) -> float | None:
+    """Mean |truth - the material's mean truth| over pixels counted by (material, true friction);
+    a patch has one friction, so these counts are small however many frames were scored."""
+    if not pixels:
+        return None
+    keys = np.array(list(pixels), dtype=float)
+    counts = np.array(list(pixels.values()), dtype=float)
+    material, truth = keys[:, 0], keys[:, 1]
+    error = 0.0
+    for mid in np.unique(material):
+        sel = material == mid
+        mean = np.average(truth[sel], weights=counts[sel])
+        error += float(np.sum(counts[sel] * np.abs(truth[sel] - mean)))
+    return error / float(counts.sum())
 
 
 @dataclass
@@ -108,6 +115,8 @@ class MissionScorer:
     status_history: dict[str, list[tuple[float, float]]] = field(default_factory=dict)
     footholds: int = 0
     label_sums: dict[int, list[float]] = field(default_factory=dict)  # material -> [friction sum, count]
+    # Confident terrain pixels of frames with trained weights, by (material, true friction).
+    floor_pixels: dict[tuple[int, float], int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self._gt_feet: OrderedDict[int, m.GroundTruthFeet] = OrderedDict()
@@ -221,7 +230,10 @@ class MissionScorer:
         truth = gt.friction.to_numpy()[idx]
         sel = terrain & np.isfinite(truth)
         range_err = float(friction_range_error(friction[sel], truth[sel]).mean()) if sel.any() else float("nan")
-        floor = _appearance_floor(material[sel], truth[sel]) if sel.any() else float("nan")
+        if pred.model_version > 0:
+            pairs, counts = np.unique(np.stack((material[sel], truth[sel]), axis=1), axis=0, return_counts=True)
+            for (mid, value), n in zip(pairs.tolist(), counts.tolist(), strict=True):
+                self.floor_pixels[(int(mid), value)] = self.floor_pixels.get((int(mid), value), 0) + n
         label_mean = {mid: total / n for mid, (total, n) in self.label_sums.items()}
         target = np.vectorize(lambda mid: label_mean.get(int(mid), np.nan), otypes=[float])(material)
         sel = confident & np.isfinite(target)
@@ -237,7 +249,6 @@ class MissionScorer:
             friction_error=errors[0],
             friction_range_error=range_err,
             friction_error_vs_labels=label_err,
-            friction_appearance_floor=floor,
             stiffness_error=errors[1],
             confident_fraction=float(confident.mean()),
             in_distribution_fraction=float(truth_id.mean()),
@@ -281,7 +292,7 @@ class MissionScorer:
             "friction_range_error_confident": mean(f.friction_range_error for f in trained),
             "friction_error_confident": mean(f.friction_error for f in trained),
             "friction_error_vs_labels": mean(f.friction_error_vs_labels for f in trained),
-            "friction_appearance_floor": mean(f.friction_appearance_floor for f in trained),
+            "friction_appearance_floor": appearance_floor(self.floor_pixels),
             "stiffness_error_confident": mean(f.stiffness_error for f in trained),
             "iou_gmm_at_step_20": mean(around_20),
             "iou_baseline_at_step_20": mean(around_20_baseline),

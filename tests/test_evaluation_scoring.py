@@ -95,12 +95,14 @@ def test_scorer_matches_by_stamp_and_seq_and_scores_against_visited_materials():
     assert abs(f.iou_gmm - 6 / 7) < 1e-6 and f.iou_baseline == 0.0
     assert f.training_step == 2
     assert abs(f.friction_error - 0.1) < 1e-6 and f.friction_range_error == 0.0
-    assert f.friction_appearance_floor == 0.0  # every patch in view has friction 0.8
+    assert s.floor_pixels == {(1, np.float32(0.8).item()): 6, (2, np.float32(0.8).item()): 1}
+    assert s.vision_summary()["friction_appearance_floor"] == 0.0  # one friction per material
     assert len(s.samples) == 1
 
 
 def test_appearance_floor_is_the_spread_of_truth_within_each_material():
-    from evaluation.mission_scorer import _appearance_floor
+    from evaluation.mission_scorer import appearance_floor
 
-    material = np.array([1, 1, 2, 2])
-    assert abs(_appearance_floor(material, np.array([0.4, 0.6, 0.9, 0.9])) - 0.05) < 1e-12
+    # Material 1: patches of 0.4 and 0.6 (mean 0.5), one pixel each; material 2: one patch.
+    assert abs(appearance_floor({(1, 0.4): 1, (1, 0.6): 1, (2, 0.9): 2}) - 0.05) < 1e-12
+    assert appearance_floor({}) is None
