@@ -26,12 +26,10 @@ import numpy as np
 from evaluation.range_error import friction_range_error
 from proto import messages as m
 from proto.messages import FOOT_NAMES
+from services.decoder.stable_contact import MIN_IN, WINDOW, stable_contact
 from shared.service_core import Envelope
 
 KEEP = 64  # frames / stamps kept while waiting for their partner message
-# Stood on = stable contact, the decoder's rule for a foothold: in contact now and in at least
-# 3 of the last 5 control steps (a foot brushing a patch edge does not make it visited).
-STABLE_WINDOW, STABLE_MIN = 5, 3
 
 
 @dataclass
@@ -127,7 +125,7 @@ class MissionScorer:
         self._predictions: OrderedDict[int, m.DensePrediction] = OrderedDict()
         self._labels: OrderedDict[int, list[m.FootholdLabel]] = OrderedDict()
         self._last_sample_ns = -(10**18)
-        self._recent_contacts: deque[tuple[int, np.ndarray]] = deque(maxlen=STABLE_WINDOW)
+        self._recent_contacts: deque[tuple[int, np.ndarray]] = deque(maxlen=WINDOW)
 
     # --- input -----------------------------------------------------------------------------
 
@@ -180,12 +178,12 @@ class MissionScorer:
             sums[0] += label.friction
             sums[1] += 1
         contact = self._contacts.get(stamp)
-        # Each stamp is matched once: its ground truth and its contacts both arrived.
+        # Stood on = stable contact, the decoder's foothold rule at its defaults (a foot brushing
+        # a patch edge does not visit that material). Each stamp is matched once.
         if contact is not None and (not self._recent_contacts or stamp > self._recent_contacts[-1][0]):
             self._recent_contacts.append((stamp, np.asarray(contact, dtype=bool)))
             recent = np.stack([c for _, c in self._recent_contacts])
-            stable = recent[-1] & (recent.sum(axis=0) >= STABLE_MIN)
-            for foot in np.flatnonzero(stable):
+            for foot in np.flatnonzero(stable_contact(recent, MIN_IN)):
                 self.visited.setdefault(gt.material_id[foot], stamp)
         est = self._estimates.pop(stamp, None)
         if est is None or not est.valid:

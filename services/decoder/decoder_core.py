@@ -19,6 +19,7 @@ import numpy as np
 
 from proto import topics
 from proto.messages import DecoderEstimate, FootholdLabel, HeightSamples, Proprioception
+from services.decoder import stable_contact
 from services.decoder.history_window import Admit, HistoryWindow, Step
 from services.decoder.observation import live_fields, observation
 from services.decoder.stable_contact import StableContactFilter
@@ -34,8 +35,8 @@ class CoreParams:
     period_ns: int = 20_000_000
     gap_factor: float = 1.5
     min_valid_steps: int = 50
-    contact_window: int = 5
-    contact_min: int = 3
+    contact_window: int = stable_contact.WINDOW
+    contact_min: int = stable_contact.MIN_IN
     label_period_steps: int = 5
     foot_radius_m: float = 0.02
     max_pending: int = 8  # unpaired stamps kept per robot and kind

@@ -9,6 +9,7 @@ from typing import Literal
 import torch
 from pydantic import Field
 
+from services.decoder import stable_contact
 from services.decoder.decoder_core import CoreParams, DecoderCore
 from services.decoder.streaming_twin import StreamingTwin
 from services.decoder.twin_estimator import TwinEstimator
@@ -27,8 +28,8 @@ class Settings(ServiceSettings):
     control_period_s: float = Field(default=0.02, gt=0)
     gap_factor: float = Field(default=1.5, ge=1.0, description="a stamp gap above gap_factor periods resets the window")
     min_valid_steps: int = Field(default=50, ge=1, description="window length from which estimates are valid")
-    contact_window: int = Field(default=5, ge=1)
-    contact_min: int = Field(default=3, ge=1)
+    contact_window: int = Field(default=stable_contact.WINDOW, ge=1)
+    contact_min: int = Field(default=stable_contact.MIN_IN, ge=1)
     label_period_steps: int = Field(
         default=5, ge=1, description="while stable, one foothold label per foot every N steps"
     )

@@ -32,9 +32,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from proto.messages import FRICTION_MAX, FRICTION_MIN, STIFFNESS_MAX, STIFFNESS_MIN
 from services.decoder.physical_decoder import PhysicalDecoder, RecurrentPath
-from services.decoder.twin_estimator import TwinEstimate
+from services.decoder.twin_estimator import TwinEstimate, check_twin
 
 log = logging.getLogger(__name__)
 
@@ -346,9 +345,8 @@ class StreamingTwin:
     """Both networks, compiled; :meth:`stream` gives one robot's streaming state."""
 
     def __init__(self, friction: PhysicalDecoder, stiffness: PhysicalDecoder):
-        fc, sc = friction.cfg, stiffness.cfg
-        if (fc.history, fc.proprio_dim, fc.extero_dim) != (sc.history, sc.proprio_dim, sc.extero_dim):
-            raise ValueError("friction and stiffness networks must share history length and input sizes")
+        check_twin(friction, stiffness)
+        fc = friction.cfg
         self.friction, self.stiffness = _CompiledDecoder(friction), _CompiledDecoder(stiffness)
         self.history, self.proprio_dim, self.extero_dim = fc.history, fc.proprio_dim, fc.extero_dim
         # Compile (or load from numba's cache) now, not on the first live step.
@@ -392,9 +390,4 @@ class TwinStream:
             net.predict(projections, self.newest, len(self))
             for net, projections in zip(self.nets, self.projections, strict=True)
         )
-        return TwinEstimate(
-            friction=np.clip(friction, FRICTION_MIN, FRICTION_MAX)[None],
-            stiffness=np.clip(stiffness, STIFFNESS_MIN, STIFFNESS_MAX)[None],
-            gate_friction=gate_f[None],
-            gate_stiffness=gate_s[None],
-        )
+        return TwinEstimate.clamped(friction[None], stiffness[None], gate_f[None], gate_s[None])

@@ -19,11 +19,27 @@ class TwinEstimate:
     gate_friction: np.ndarray  # (B, 4) weight of the proprioception-only path
     gate_stiffness: np.ndarray
 
+    @classmethod
+    def clamped(cls, friction, stiffness, gate_friction, gate_stiffness) -> TwinEstimate:
+        """The networks' raw values, clamped to the parameters' ranges."""
+        return cls(
+            np.clip(friction, FRICTION_MIN, FRICTION_MAX),
+            np.clip(stiffness, STIFFNESS_MIN, STIFFNESS_MAX),
+            np.asarray(gate_friction),
+            np.asarray(gate_stiffness),
+        )
+
+
+def check_twin(friction: PhysicalDecoder, stiffness: PhysicalDecoder) -> None:
+    """Both networks read the same windows: one history length and the same input sizes."""
+    fc, sc = friction.cfg, stiffness.cfg
+    if (fc.history, fc.proprio_dim, fc.extero_dim) != (sc.history, sc.proprio_dim, sc.extero_dim):
+        raise ValueError("friction and stiffness networks must share history length and input sizes")
+
 
 class TwinEstimator:
     def __init__(self, friction: PhysicalDecoder, stiffness: PhysicalDecoder):
-        if friction.cfg.history != stiffness.cfg.history or friction.cfg.extero_dim != stiffness.cfg.extero_dim:
-            raise ValueError("friction and stiffness networks must share history length and input sizes")
+        check_twin(friction, stiffness)
         self.friction, self.stiffness = friction.eval(), stiffness.eval()
         self.history = friction.cfg.history
         self.proprio_dim, self.extero_dim = friction.cfg.proprio_dim, friction.cfg.extero_dim
@@ -38,9 +54,4 @@ class TwinEstimator:
         p, g, v = torch.from_numpy(proprio), torch.from_numpy(extero), torch.from_numpy(valid)
         f = self.friction.predict(p, g, v)
         s = self.stiffness.predict(p, g, v)
-        return TwinEstimate(
-            friction=f["value"].clamp(FRICTION_MIN, FRICTION_MAX).numpy(),
-            stiffness=s["value"].clamp(STIFFNESS_MIN, STIFFNESS_MAX).numpy(),
-            gate_friction=f["gate"].numpy(),
-            gate_stiffness=s["gate"].numpy(),
-        )
+        return TwinEstimate.clamped(f["value"].numpy(), s["value"].numpy(), f["gate"].numpy(), s["gate"].numpy())
