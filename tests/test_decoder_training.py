@@ -85,6 +85,9 @@ def test_training_lowers_the_loss_and_resumes(dataset, tmp_path):
     resumed = _train(dataset, tmp_path, "friction", 5)
     assert [h["epoch"] for h in resumed["state"]["history"]] == [1, 2, 3, 4, 5]
     assert resumed["state"]["history"][:4] == result["state"]["history"]
+    # The card lists both runs, so the shipped checkpoint says how it was reached.
+    assert [r["from_epoch"] for r in resumed["state"]["runs"]] == [0, 4]
+    assert "each resuming the one before" in (tmp_path / "models" / "friction.md").read_text()
 
 
 def test_evaluation_report_has_every_part(dataset, tmp_path):

@@ -6,6 +6,18 @@ import json
 from pathlib import Path
 
 
+def _reproduce(card: dict) -> list[str]:
+    runs = card.get("runs") or [{"command": card["command"]}]
+    if len(runs) == 1:
+        return [f"    {runs[0]['command']}"]
+    lines = ["Runs in order, each resuming the one before (from its `last.pt`):", ""]
+    for run in runs:
+        lines.append(
+            f"    {run['command']}   # {run['train_hours']} h of training data, from epoch {run['from_epoch']}"
+        )
+    return lines
+
+
 def write_card(checkpoint: Path, card: dict, test_metrics: dict | None = None) -> Path:
     """``<checkpoint>.md``: data, seeds, command and metrics; test metrics once evaluated."""
     path = Path(checkpoint).with_suffix(".md")
@@ -16,7 +28,7 @@ def write_card(checkpoint: Path, card: dict, test_metrics: dict | None = None) -
         "",
         "## Reproduce",
         "",
-        f"    {card['command']}",
+        *_reproduce(card),
         "",
         "## Data",
         "",

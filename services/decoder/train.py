@@ -133,6 +133,11 @@ def train(args: argparse.Namespace) -> dict:
         torch.set_rng_state(saved["torch_rng"])
         state = saved["state"]
         print(f"[{args.model}] resumed after epoch {state['epoch']}", file=sys.stderr)
+    if "runs" not in state:  # a checkpoint from before runs were recorded: its run is on the card
+        state["runs"] = _earlier_run(args) if state["epoch"] else []
+    state["runs"].append(
+        {"command": _command(), "train_hours": round(train_set.hours, 3), "from_epoch": state["epoch"]}
+    )
     val_ends = val_set.ends(args.val_stride)
     started = time.monotonic()
     while state["epoch"] < args.epochs:
@@ -214,12 +219,25 @@ def train(args: argparse.Namespace) -> dict:
     return result
 
 
+def _command() -> str:
+    return "python -m services.decoder.train " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+
+def _earlier_run(args: argparse.Namespace) -> list[dict]:
+    if not args.export.exists():
+        return []
+    card = Checkpoint.load(args.export).card
+    return [{"command": card["command"], "train_hours": card["data"]["train_hours"], "from_epoch": 0}]
+
+
 def export(args: argparse.Namespace, result: dict) -> None:
     state = result["state"]
     best = state["history"][state["best_epoch"] - 1]
     card = {
         "model": args.model,
-        "command": "python -m services.decoder.train " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+        "command": _command(),
+        # Every run that led here, in order; a resumed run continues the one before it.
+        "runs": state["runs"],
         "data": {
             "root": str(args.data),
             "train_hours": round(result["train_hours"], 3),
