@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from evaluation.range_error import FRICTION_RANGES, friction_scene, range_error  # noqa: E402
+from evaluation.range_error import FRICTION_RANGES, friction_range_error, friction_scene  # noqa: E402
 from proto.messages import FOOT_NAMES  # noqa: E402
 from services.decoder.dataset import WindowSet, load_episode  # noqa: E402
 from services.decoder.evaluate import load_models, predict  # noqa: E402
@@ -49,11 +49,8 @@ def _scene_table(scenes: dict[str, np.ndarray], error_ours: np.ndarray, error_ba
 
 def _friction_table(truth: np.ndarray, ours: np.ndarray, base: np.ndarray) -> dict:
     low = friction_scene(truth)
-    ranges = np.where(low[:, None], FRICTION_RANGES["WB"], FRICTION_RANGES["GROUND"])
     return _scene_table(
-        {"WB": low, "GROUND": ~low},
-        range_error(ours, ranges[:, 0], ranges[:, 1]),
-        range_error(base, ranges[:, 0], ranges[:, 1]),
+        {"WB": low, "GROUND": ~low}, friction_range_error(ours, truth), friction_range_error(base, truth)
     )
 
 

@@ -10,13 +10,13 @@ decoder's behaviour shows up as a failing test, not as a silent drift.
 from __future__ import annotations
 
 import argparse
-import importlib
 from pathlib import Path
 
 from proto import keys
 from shared.bus import InMemoryBus
 from shared.codec import encode
 from shared.mcap_recording import McapRecorder, read_recording
+from shared.service_main import load_service
 from shared.service_runner import ServiceRunner
 from shared.service_table import spec
 
@@ -26,8 +26,7 @@ FIXTURES = ROOT / "tests" / "data" / "replay"
 
 def replay_through(service: str, recording: Path, settings_overrides: dict | None = None) -> list:
     """Feed a recording to one service core on the in-memory bus; the (key, message) it publishes."""
-    s = spec(service)
-    module = importlib.import_module(f"{s.module}.service")
+    s, module = load_service(service)
     settings = module.Settings(**(settings_overrides or {}))
     bus = InMemoryBus()
     runner = ServiceRunner(module.build_core(settings), s, bus, settings)

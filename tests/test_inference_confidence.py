@@ -3,13 +3,14 @@ fallback, and the WVN running-Gaussian baseline."""
 
 import numpy as np
 import pytest
+import torch
 
 from services.inference.confidence import (
     GmmThreshold,
     apply_threshold,
     gaussian_threshold,
-    reconstruction_error,
 )
+from services.inference.visual_network import pixel_reconstruction_error
 
 
 def _bimodal(seed=0, n_in=2000, n_out=1136):
@@ -80,6 +81,6 @@ def test_wvn_baseline_threshold():
 
 
 def test_reconstruction_error_is_the_per_pixel_channel_mean():
-    f = np.zeros((3, 4))
-    r = np.array([[1.0, 1, 1, 1], [2, 0, 0, 0], [0, 0, 0, 0]])
-    assert reconstruction_error(f, r).tolist() == [1.0, 1.0, 0.0]
+    f = torch.zeros((3, 4))
+    r = torch.tensor([[1.0, 1, 1, 1], [2, 0, 0, 0], [0, 0, 0, 0]])
+    assert pixel_reconstruction_error(r, f).tolist() == [1.0, 1.0, 0.0]

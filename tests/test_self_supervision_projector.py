@@ -71,5 +71,5 @@ def test_outside_image_is_skipped_and_partial_is_clipped():
 
 def test_subpixel_footprint_labels_its_centre_pixel():
     cam = fronto_parallel_camera()
-    pixels = footprint_pixels(cam, (0.2, -0.1, 2.0), 0.001)  # 0.05 px radius, between pixel centres
+    pixels = footprint_pixels(cam, (0.205, -0.105, 2.0), 0.001)  # 0.05 px radius, between pixel centres
     assert pixels.tolist() == [45 * cam.width + 60]

@@ -28,11 +28,6 @@ from sklearn.mixture import GaussianMixture
 _DENSITY_GRID = 257  # points between the two means when counting the mixture's modes
 
 
-def reconstruction_error(features: np.ndarray, reconstruction: np.ndarray) -> np.ndarray:
-    """Mean squared error over the channel axis: (N, C), (N, C) -> (N,)."""
-    return np.mean((reconstruction - features) ** 2, axis=1)
-
-
 def gaussian_threshold(mean: float, std: float, k: float) -> float | None:
     """WVN's threshold mean + k * std, or None when there are no statistics yet (std == 0)."""
     return mean + k * std if std > 0 else None

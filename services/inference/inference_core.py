@@ -13,9 +13,9 @@ import torch
 from proto import topics
 from proto.arrays import NDArray
 from proto.messages import CameraFrame, DenseFeatures, DensePrediction, ModelWeights
-from services.inference.confidence import GmmThreshold, apply_threshold, gaussian_threshold, reconstruction_error
+from services.inference.confidence import GmmThreshold, apply_threshold, gaussian_threshold
 from services.inference.features import FeatureExtractor
-from services.inference.visual_network import VisualNetwork, WeightsRejected, load_weights
+from services.inference.visual_network import VisualNetwork, WeightsRejected, load_weights, pixel_reconstruction_error
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
 log = logging.getLogger(__name__)
@@ -106,7 +106,7 @@ class InferenceCore(ServiceCore):
         x = torch.from_numpy(feats.reshape(c, h * w).T.copy())
         model = self.model
         recon, friction, stiffness = model.net.predict_physical(x)
-        errors = reconstruction_error(x.numpy(), recon.numpy()).reshape(h, w)
+        errors = pixel_reconstruction_error(recon, x).numpy().reshape(h, w)
         t2 = time.perf_counter()
 
         if model.version == 0:

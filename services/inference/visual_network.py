@@ -89,6 +89,12 @@ class VisualNetwork(nn.Module):
         return cls(arch["feature_dim"], (arch["hidden_0"], arch["hidden_1"], arch["hidden_2"]))
 
 
+def pixel_reconstruction_error(reconstruction: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over channels, (N, C), (N, C) -> (N,): what the confidence mask
+    thresholds in inference, and what the trainer's supervised statistics describe."""
+    return torch.mean((reconstruction - features) ** 2, dim=1)
+
+
 def visual_loss(
     net_out: tuple[torch.Tensor, torch.Tensor], features: torch.Tensor, labels_nan: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -8,6 +8,7 @@ from pathlib import Path
 import torch
 from pydantic import Field
 
+from services.inference.visual_network import HIDDEN
 from services.trainer.trainer_core import TrainerConfig, TrainerCore
 from shared.service_core import ServiceCore
 from shared.settings import ServiceSettings, service_config
@@ -21,8 +22,10 @@ class Settings(ServiceSettings):
     batch_nodes: int = Field(default=100, gt=0, le=1000, description="supervised nodes sampled per step (paper: 100)")
     batch_pixels: int = Field(default=2048, gt=0, le=1_000_000, description="supervised pixels per step, at most")
     hidden: tuple[int, int, int] = Field(
-        default=(128, 32, 128), description="visual network hidden layers (paper: 128, 32, 128 for 384-d DINOv2)"
+        default=HIDDEN, description="visual network hidden layers (paper: 128, 32, 128 for 384-d DINOv2)"
     )
+    # Measured in the lockstep outdoor mission: the mask IoU at learning steps 16-25 was 0.21 with
+    # 4 updates per step and 0.62 with 16 (32 did no better).
     updates_per_step: int = Field(default=16, ge=1, le=64, description="minibatch Adam updates per learning step")
     publish_every: int = Field(default=2, ge=1, description="publish weights every N steps")
     checkpoint_every: int = Field(default=10, ge=1, description="checkpoint every N steps (and on close)")

@@ -23,7 +23,7 @@ import torch
 
 from proto import topics as t
 from proto.messages import TrainingBatch, TrainingBatchRequest, TrainingStats
-from services.inference.visual_network import VisualNetwork, visual_loss, weights_message
+from services.inference.visual_network import VisualNetwork, pixel_reconstruction_error, visual_loss, weights_message
 from services.trainer.checkpoint import load_checkpoint, save_checkpoint
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
@@ -34,21 +34,19 @@ RATE_WINDOW_STEPS = 20
 
 @dataclass(frozen=True)
 class TrainerConfig:
+    """What the core needs of the trainer's settings (defaults and meanings: service.Settings)."""
+
     checkpoint_path: Path
-    learning_rate: float = 1e-3
-    weight_decay: float = 1e-3
-    batch_nodes: int = 100
-    batch_pixels: int = 2048
-    # One learning step consumes its batch in this many shuffled minibatch updates: measured in
-    # the lockstep outdoor mission, the mask IoU at learning steps 16-25 was 0.21 with 4 updates
-    # and 0.62 with 16 (32 did no better); each new material is then learnt about 1 s after
-    # the robot first stands on it.
-    updates_per_step: int = 16
-    hidden: tuple[int, int, int] = (128, 32, 128)  # the visual network's hidden layers (paper)
-    publish_every: int = 2
-    checkpoint_every: int = 10
-    error_momentum: float = 0.1
-    seed: int = 0
+    learning_rate: float
+    weight_decay: float
+    batch_nodes: int
+    batch_pixels: int
+    updates_per_step: int
+    hidden: tuple[int, int, int]
+    publish_every: int
+    checkpoint_every: int
+    error_momentum: float
+    seed: int
 
 
 class RunningError:
@@ -180,13 +178,16 @@ class TrainerCore(ServiceCore):
         net.train()
         generator = torch.Generator().manual_seed(self.config.seed + self.step_count)
         order = torch.randperm(features.shape[0], generator=generator)
+        losses = torch.zeros(3)
         for chunk in order.chunk(min(self.config.updates_per_step, features.shape[0])):
-            total, recon, pred = visual_loss(net(features[chunk]), features[chunk], labels[chunk])
+            terms = visual_loss(net(features[chunk]), features[chunk], labels[chunk])
             self.optimizer.zero_grad(set_to_none=True)
-            total.backward()
+            terms[0].backward()
             self.optimizer.step()
+            losses += torch.stack([term.detach() for term in terms]) * (chunk.numel() / features.shape[0])
         self.step_count += 1
-        self._last_losses = (total.item(), recon.item(), pred.item())
+        # The step's losses: each minibatch's, weighted by its share of the batch, as it was updated on.
+        self._last_losses = tuple(losses.tolist())
         self._measure_errors(features, context)
 
         stamp = batch.header.stamp_ns
@@ -229,13 +230,12 @@ class TrainerCore(ServiceCore):
 
     @torch.no_grad()
     def _measure_errors(self, features: torch.Tensor, context: torch.Tensor) -> None:
-        """Per-pixel reconstruction error (mean squared over channels, as inference computes it)
-        of the updated network: supervised pixels feed the running statistics, context pixels
-        the monitoring figure."""
+        """Per-pixel reconstruction error of the updated network: supervised pixels feed the
+        running statistics, context pixels the monitoring figure."""
         self.net.eval()
-        self.errors.update(((self.net(features)[0] - features) ** 2).mean(dim=1))
+        self.errors.update(pixel_reconstruction_error(self.net(features)[0], features))
         if context.shape[0]:
-            self._context_error = float(((self.net(context)[0] - context) ** 2).mean())
+            self._context_error = float(pixel_reconstruction_error(self.net(context)[0], context).mean())
 
     def rate_hz(self) -> float:
         if len(self._stamps) < 2 or self._stamps[-1] <= self._stamps[0]:
