@@ -104,12 +104,6 @@ class MissionObserver:
         with self.lock:
             self.scorer.observe(envelope)
 
-    def rate(self, topic: Topic, window_s: float = 10.0) -> float:
-        now = time.monotonic()
-        with self.lock:
-            recent = [a for a in self.arrivals[topic.name] if now - a <= window_s]
-        return len(recent) / window_s
-
     def rates_over_mission(self, start: float, end: float) -> dict[str, float]:
         with self.lock:
             return {
@@ -147,7 +141,6 @@ def run_mission(
     scenario: str = "outdoor",
     seed: int = 0,
     progress_every_s: float = 10.0,
-    extra_env: dict[str, str] | None = None,
 ) -> tuple[MissionScorer, dict]:
     """Run the stack until `duration_s` of simulated time; returns the scorer and run facts."""
     out.mkdir(parents=True, exist_ok=True)
@@ -158,7 +151,6 @@ def run_mission(
         # A fresh Mission Graph and trainer per run: a demo must not start from an old mission.
         "PTP_SELF_SUPERVISION_STORE_PATH": str(state / "mission_graph.sqlite"),
         "PTP_TRAINER_CHECKPOINT_PATH": str(state / "trainer_checkpoint.pt"),
-        **(extra_env or {}),
     }
     scorer = MissionScorer()
     bus = ZenohBus(build_config())

@@ -219,21 +219,24 @@ class MissionScorer:
         confident = pred.confidence.to_numpy().astype(bool)
         baseline = pred.confidence_baseline.to_numpy().astype(bool)
         terrain = confident & (material >= 0)
-        errors = []
-        for pred_map, gt_map in ((pred.friction, gt.friction), (pred.stiffness, gt.stiffness)):
-            truth = gt_map.to_numpy()[idx]
-            sel = terrain & np.isfinite(truth)
-            errors.append(float(np.abs(pred_map.to_numpy()[sel] - truth[sel]).mean()) if sel.any() else float("nan"))
-        friction = pred.friction.to_numpy()
-        truth = gt.friction.to_numpy()[idx]
-        sel = terrain & np.isfinite(truth)
+        friction, truth = pred.friction.to_numpy(), gt.friction.to_numpy()[idx]
+        stiffness, stiffness_truth = pred.stiffness.to_numpy(), gt.stiffness.to_numpy()[idx]
+
+        def confident_error(p: np.ndarray, t: np.ndarray) -> tuple[float, np.ndarray]:
+            sel = terrain & np.isfinite(t)
+            return (float(np.abs(p[sel] - t[sel]).mean()) if sel.any() else float("nan")), sel
+
+        friction_error, sel = confident_error(friction, truth)
+        stiffness_error, _ = confident_error(stiffness, stiffness_truth)
         range_err = float(friction_range_error(friction[sel], truth[sel]).mean()) if sel.any() else float("nan")
         if pred.model_version > 0:
             pairs, counts = np.unique(np.stack((material[sel], truth[sel]), axis=1), axis=0, return_counts=True)
             for (mid, value), n in zip(pairs.tolist(), counts.tolist(), strict=True):
                 self.floor_pixels[(int(mid), value)] = self.floor_pixels.get((int(mid), value), 0) + n
         label_mean = {mid: total / n for mid, (total, n) in self.label_sums.items()}
-        target = np.vectorize(lambda mid: label_mean.get(int(mid), np.nan), otypes=[float])(material)
+        # One lookup per material in view, not per pixel.
+        ids, where = np.unique(material, return_inverse=True)
+        target = np.array([label_mean.get(int(i), np.nan) for i in ids])[where.ravel()].reshape(material.shape)
         sel = confident & np.isfinite(target)
         label_err = float(np.abs(friction[sel] - target[sel]).mean()) if sel.any() else float("nan")
         step = self.weights_step.get(pred.model_version, 0)
@@ -244,10 +247,10 @@ class MissionScorer:
             training_step=step,
             iou_gmm=iou(confident, truth_id),
             iou_baseline=iou(baseline, truth_id),
-            friction_error=errors[0],
+            friction_error=friction_error,
             friction_range_error=range_err,
             friction_error_vs_labels=label_err,
-            stiffness_error=errors[1],
+            stiffness_error=stiffness_error,
             confident_fraction=float(confident.mean()),
             in_distribution_fraction=float(truth_id.mean()),
         )

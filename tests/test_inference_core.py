@@ -121,6 +121,16 @@ def test_hot_swap_takes_effect_on_the_next_frame(core):
     assert core.status_detail()["model_version"] == 1 and core.status_detail()["weights_accepted"] == 1
 
 
+def test_frames_the_gmm_cannot_split_are_counted_as_fallbacks():
+    core = build_core(Settings(robot=ROBOT))
+    msg, _ = _weights(core, version=1, seed=11)
+    _step(core, msg)
+    # One colour: every pixel's error is the same up to float32 rounding, one population.
+    pred = _step(core, _frame(1, 10, image=np.full((240, 320, 3), 128, np.uint8)))[1].message
+    assert core.status_detail()["gmm_fallbacks"] == 1
+    assert pred.threshold == pytest.approx(0.1 + 2.0 * 0.02)  # the WVN threshold decided
+
+
 def _rehash(msg, state):
     return msg.model_copy(update={"state": state, "sha256": hashlib.sha256(state).hexdigest()})
 

@@ -25,6 +25,7 @@ import numpy as np
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import GaussianMixture
 
+FLOAT32_SPREAD = 1e-5  # relative spread below which errors differ only by float32 rounding
 _DENSITY_GRID = 257  # points between the two means when counting the mixture's modes
 
 
@@ -59,7 +60,9 @@ class GmmThreshold:
         e = errors[np.isfinite(errors)].ravel().astype(np.float64)
         if e.size > self.samples:
             e = np.random.default_rng(self.seed).choice(e, self.samples, replace=False)
-        if e.size < 16 or float(np.ptp(e)) <= 0.0:
+        # Errors equal up to float32 rounding (one uniform colour) are one population: a mixture
+        # fitted to rounding noise would split the image at random.
+        if e.size < 16 or float(np.ptp(e)) <= FLOAT32_SPREAD * float(np.abs(e).max()):
             return None
         centre, scale = float(e.mean()), float(e.std())
         z = (e - centre) / scale

@@ -59,6 +59,7 @@ class InferenceCore(ServiceCore):
         self.headers = HeaderFactory(self.name)
         self.frames = 0
         self.stale_frames = 0
+        self.gmm_fallbacks = 0
         self.weights_accepted = 0
         self.weights_rejected = 0
         self.last_rejection = ""
@@ -116,6 +117,8 @@ class InferenceCore(ServiceCore):
             wvn = gaussian_threshold(model.error_mean, model.error_std, self.baseline_k)
             baseline = apply_threshold(errors, wvn)
             gmm = self.gmm(errors, fallback=wvn)
+            # Frames whose errors were unimodal: the mask came from the fallback, not the GMM.
+            self.gmm_fallbacks += not gmm.bimodal
         t3 = time.perf_counter()
 
         self.frames += 1
@@ -154,6 +157,7 @@ class InferenceCore(ServiceCore):
             "model_version": self.model.version,
             "frames": self.frames,
             "stale_frames": self.stale_frames,
+            "gmm_fallbacks": self.gmm_fallbacks,
             "weights_accepted": self.weights_accepted,
             "weights_rejected": self.weights_rejected,
             "last_rejection": self.last_rejection,

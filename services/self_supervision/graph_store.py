@@ -2,7 +2,7 @@
 
 Layout:
 - ``nodes``: one row per node: stamp, frame_seq, camera and pose as JSON, the camera position
-  (for range queries after a restart) and the dense features as one BLOB, pixel-major
+  (columns, so a person can find nodes by place with the sqlite3 shell) and the dense features as one BLOB, pixel-major
   (H*W, C) so a pixel's feature vector is contiguous.
 - ``labels``: the supervision mask, sparse: one row per labelled pixel of a node with the
   running sums of friction and stiffness and the number of footprints that covered it.
@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from proto.messages import CameraModel, Pose
+from services.self_supervision.foothold_projector import camera_position
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS nodes (
@@ -134,7 +135,7 @@ class GraphStore:
         evict_node_ids: list[int],
     ) -> int:
         """Insert a node with the labels of stored footholds and evict nodes, atomically."""
-        position = np.asarray(camera.T_world_camera, dtype=np.float64).reshape(4, 4)[:3, 3]
+        position = camera_position(camera)
         with self._transaction() as db:
             self._delete_nodes(db, evict_node_ids)
             cur = db.execute(
