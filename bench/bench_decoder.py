@@ -1,5 +1,6 @@
 """Decoder latency: ms per robot per 50 Hz step (target <= 1 ms), one robot through the service core with the
-compiled and the torch runtime side by side, and the torch twin on 64 robots batched."""
+compiled and the torch runtime side by side; for reference, the torch twin on 64 robots batched (the batched
+model only: the service core runs one robot at a time, so the target is not checked against it)."""
 
 from __future__ import annotations
 
@@ -20,12 +21,14 @@ from services.decoder.service import Settings
 from services.decoder.streaming_twin import StreamingTwin
 from services.decoder.synthetic_dataset import write_dataset
 from services.decoder.twin_estimator import TwinEstimator
+from services.simulator.height_sampler import circular_pattern
 from shared.service_core import Envelope
 
-SAMPLES_PER_FOOT = 52  # the simulator's Miki-2022 ring pattern
+SAMPLES_PER_FOOT = len(circular_pattern())  # the simulator's Miki-2022 ring pattern
 TARGET_MS = 1.0
 ROBOTS = 64
 ROUNDS = 3
+BATCHED_ONLY = "(report: the batched model, not a service path)"
 
 
 def _estimator(extero_dim: int) -> tuple[TwinEstimator, str]:
@@ -102,10 +105,10 @@ def run() -> list[tuple[str, str, str]]:
             f"(same run; {default} is the default)",
             f"{core_ms[other]:.2f} ms (torch / compiled: {ratio:.1f}x)",
         ),
-        (f"decoder ms/robot/step, {ROBOTS} robots batched (torch)", f"<= {TARGET_MS} ms", f"{per_robot:.2f} ms"),
+        (f"decoder ms/robot/step, {ROBOTS} robots batched (torch)", BATCHED_ONLY, f"{per_robot:.2f} ms"),
         (
             f"decoder throughput, {ROBOTS} robots batched (torch)",
-            f">= {ROBOTS * 50} robot-steps/s (all at 50 Hz)",
+            BATCHED_ONLY,
             f"{1e3 * ROBOTS / batch_ms:.0f} robot-steps/s",
         ),
     ]

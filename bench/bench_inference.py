@@ -117,6 +117,7 @@ NEAR_ROWS = 40  # of 56: supervision only where footholds land, the ground close
 
 
 def _vision_proxy_rows() -> list[tuple[str, str, str]]:
+    from evaluation.mission_scorer import iou
     from services.inference.confidence import GmmThreshold, gaussian_threshold
     from services.inference.features import FilterBankExtractor
     from services.inference.visual_network import visual_loss
@@ -166,8 +167,10 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
         err = ((net(x)[0] - x) ** 2).mean(dim=1)
     wvn = gaussian_threshold(float(err.mean()), float(err.std()), 2.0)
     gmm = GmmThreshold()
-    # Patches of one material draw their friction from a range, and look alike: the best any
-    # appearance-only predictor can do is the material's mean, which bounds the friction error.
+    # Patches of one material draw their friction from a range, and look alike. For comparison with
+    # the network's error: the error of predicting each material's mean friction over the training
+    # half, on the same held-out pixels (not evaluation.mission_scorer.appearance_floor, which uses
+    # the means over the scored pixels themselves).
     train_m, train_f = np.concatenate(materials[:half]), np.concatenate([y[:, 0] for y in labels[:half]])
     material_mean = {m: float(np.nanmean(train_f[train_m == m])) for m in walked_ids if (train_m == m).any()}
     iou_gmm, iou_wvn, fric_err, floor_err = [], [], [], []
@@ -176,8 +179,8 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
         recon, friction, _ = net.predict_physical(xt)
         e = ((recon - xt) ** 2).mean(dim=1).numpy().reshape(56, 56)
         mask = gmm(e, wvn).mask
-        iou_gmm.append((mask & truth).sum() / max(1, (mask | truth).sum()))
-        iou_wvn.append(((e <= wvn) & truth).sum() / max(1, ((e <= wvn) | truth).sum()))
+        iou_gmm.append(iou(mask, truth))
+        iou_wvn.append(iou(e <= wvn, truth))
         ok = mask.ravel() & np.isfinite(lab[:, 0])
         fric_err.extend(np.abs(friction.numpy()[ok] - lab[ok, 0]))
         known = ok & np.isin(mat, list(material_mean))
@@ -196,8 +199,8 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
             f"{np.mean(fric_err):.3f}",
         ),
         (
-            "vision proxy: same, predicting each material's mean friction",
-            "(appearance-only floor)",
+            "vision proxy: held-out material-mean friction error (first-half means, same pixels)",
+            "(report)",
             f"{np.mean(floor_err):.3f}",
         ),
     ]

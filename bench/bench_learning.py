@@ -30,7 +30,6 @@ from shared.service_runner import ServiceRunner
 from shared.service_table import spec
 from tests.zenoh_peers import free_port, peer, service_process
 
-ROOT = Path(__file__).resolve().parents[1]
 ROBOT = "bench"
 FEATURE_DIM, SIZE, NODES = 384, 56, 40
 LOOP_STEPS = 40

@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import math
-import os
 import queue
 import statistics
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -19,10 +17,8 @@ from proto.arrays import NDArray
 from proto.topics import QoS
 from shared.codec import Frame, decode, encode
 from shared.zenoh_bus import ZenohBus
-from shared.zenoh_config import build_config
-from tests.zenoh_peers import free_port
+from tests.zenoh_peers import free_port, peer, service_process
 
-ROOT = Path(__file__).resolve().parents[1]
 SIZES = {"200 B": 200, "100 KB": 100_000, "1 MB": 1_000_000, "3 MB": 3_000_000}
 BURST = {"200 B": 4000, "100 KB": 2000, "1 MB": 600, "3 MB": 250}
 ROUNDS = 7
@@ -107,20 +103,13 @@ def _measure(side: _Side, label: str) -> tuple[float, float]:
 
 def run() -> list[tuple[str, str, str]]:
     pa, pb = free_port(), free_port()
-    bus = ZenohBus(
-        build_config(env={"PTP_ZENOH_LISTEN": f"tcp/127.0.0.1:{pa}", "PTP_ZENOH_CONNECT": f"tcp/127.0.0.1:{pb}"})
-    )
-    peer = subprocess.Popen(
-        [sys.executable, "-m", "bench.transport_peer", str(pb), str(pa)],
-        cwd=ROOT,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
+    bus = peer(pa, [pb])
+    far = service_process(
+        "bench.transport_peer", [], pb, [pa], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
     )
     rows = []
     try:
-        assert peer.stdout.readline().strip() == "ready"
+        assert far.stdout.readline().strip() == "ready"
         time.sleep(1.0)
         sides = {mode: _Side(bus, mode) for mode in ("raw", "ptp")}
         print(f"{'payload':>8} {'mode':>4} {'msg/s':>9} {'MB/s':>8} {'p50 RTT ms':>11}", file=sys.stderr)
@@ -156,8 +145,8 @@ def run() -> list[tuple[str, str, str]]:
                 )
             )
     finally:
-        peer.stdin.close()
-        peer.wait(10)
+        far.stdin.close()
+        far.wait(10)
         bus.close()
     return rows
 

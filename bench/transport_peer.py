@@ -1,13 +1,14 @@
 """The far end of the transport benchmark, in its own process: echoes pings, counts bursts.
 
-Raw keys move bytes untouched; ptp keys decode the full message (validation included) and
-re-encode it, as a service would. The END marker of a burst is a bare payload.
+Started by tests.zenoh_peers.service_process: a loopback peer on the endpoints that puts in
+PTP_ZENOH_LISTEN / PTP_ZENOH_CONNECT. Raw keys move bytes untouched; ptp keys decode the full
+message (validation included) and re-encode it, as a service would. The END marker of a burst
+is a bare payload.
 """
 
 from __future__ import annotations
 
 import sys
-import threading
 
 import zenoh
 
@@ -23,9 +24,7 @@ def _frame_of(sample, payload: bytes) -> Frame:
 
 
 def main() -> None:
-    listen, connect = sys.argv[1], sys.argv[2]
-    env = {"PTP_ZENOH_LISTEN": f"tcp/127.0.0.1:{listen}", "PTP_ZENOH_CONNECT": f"tcp/127.0.0.1:{connect}"}
-    session = zenoh.open(build_config(env=env))
+    session = zenoh.open(build_config())
     qos = dict(reliability=zenoh.Reliability.RELIABLE, congestion_control=zenoh.CongestionControl.BLOCK)
     pubs = {k: session.declare_publisher(f"bench/{k}", **qos) for k in ("raw/pong", "ptp/pong", "raw/done", "ptp/done")}
     counts = {"raw": 0, "ptp": 0}
@@ -61,7 +60,6 @@ def main() -> None:
     for s in subs:
         s.undeclare()
     session.close()
-    threading.Event().set()
 
 
 if __name__ == "__main__":

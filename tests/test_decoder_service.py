@@ -8,7 +8,7 @@ import torch
 
 from proto import keys, topics
 from proto.arrays import NDArray
-from proto.messages import DecoderEstimate, HeightSamples
+from proto.messages import HeightSamples
 from services.decoder import service
 from services.decoder.dataset import WindowSet, load_episode
 from services.decoder.episode_replay import episode_messages
@@ -59,8 +59,8 @@ def feed(bus, runner, pairs, robot="robot0"):
     runner.process_pending()
 
 
-def outputs(bus, topic):
-    prefix = keys.key(topic, "robot0")
+def outputs(bus, topic, robot="robot0"):
+    prefix = keys.key(topic, robot)
     return [decode(p, topic.message, k) for k, p in bus.published if k == prefix]
 
 
@@ -142,4 +142,7 @@ def test_robots_have_separate_windows(setup):
     feed(bus, runner, pairs, robot="robot0")
     feed(bus, runner, pairs[:2], robot="robot1")
     assert len(runner.core.robots["robot0"].window) == 5 and len(runner.core.robots["robot1"].window) == 2
-    assert all(isinstance(e, DecoderEstimate) for e in outputs(bus, topics.DECODER_ESTIMATE))
+    # one estimate per paired step, on each robot's own key
+    for robot, steps in (("robot0", 5), ("robot1", 2)):
+        estimates = outputs(bus, topics.DECODER_ESTIMATE, robot)
+        assert [e.header.stamp_ns for e in estimates] == [p.header.stamp_ns for p, _ in pairs[:steps]]

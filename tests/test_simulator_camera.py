@@ -3,8 +3,10 @@
 import numpy as np
 import pytest
 
+from services.self_supervision.foothold_projector import project_points
 from services.simulator import onboard_camera
 from services.simulator.simulation import Simulation
+from services.simulator.simulator_core import camera_model
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +27,9 @@ def test_patch_corner_projects_onto_the_segmentation_edge(foam_view):
     p = sim.scenario.layout.patches[board]
     is_board = cap.body_ids == sim.terrain.patch_bodies[board]
     corners = np.array([[p.x0, p.y0, 0.0], [p.x1, p.y0, 0.0], [p.x1, p.y1, 0.0], [p.x0, p.y1, 0.0]])
-    uvz = cap.intrinsics.project(cap.T_world_camera, corners)
+    # Through the published camera model, as the consumers of the camera frames project.
+    uv, z = project_points(camera_model(cap), corners)
+    uvz = np.column_stack([uv, z])
     assert (uvz[:, 2] > 0).all() and (uvz[:, :2] > 2).all() and (uvz[:, :2] < 221).all(), "board must be in view"
     v, u = np.mgrid[0:224, 0:224]
     for cu, cv, _ in uvz:
@@ -54,12 +58,11 @@ def test_ground_truth_maps_agree_with_patch_ids(foam_view):
     # Unprojected terrain pixels lie on the ground and inside the patch the map names.
     on_ground = np.abs(points[..., 2][terrain]) < 0.02
     assert on_ground.mean() > 0.99
+    # (each patch has its own friction and stiffness, so these name the patch itself, not just its material)
     patch = sim.terrain.patch_at(points[..., :2][terrain])
-    agree = sim.terrain.material[patch] == material[terrain]
-    assert agree.mean() > 0.99
-    np.testing.assert_array_equal(
-        friction[terrain], sim.terrain.friction[sim.terrain.patch_of_body[cap.body_ids[terrain]]]
-    )
+    assert (sim.terrain.material[patch] == material[terrain]).mean() > 0.99
+    assert (sim.terrain.friction[patch].astype(np.float32) == friction[terrain]).mean() > 0.99
+    assert (sim.terrain.stiffness[patch].astype(np.float32) == stiffness[terrain]).mean() > 0.99
     assert np.isnan(friction[~terrain]).all() and np.isnan(stiffness[~terrain]).all()
 
 

@@ -34,7 +34,6 @@ class Episode:
     extero: np.ndarray  # (T, Dg)
     friction: np.ndarray  # (T, 4)
     stiffness: np.ndarray  # (T, 4)
-    contact: np.ndarray  # (T, 4) bool
     segment_first: np.ndarray  # (T,) index of the first step of t's segment
 
     @property
@@ -65,7 +64,6 @@ def load_episode(path: Path) -> Episode:
         extero=extero,
         friction=fields["gt_friction"].astype(np.float32),
         stiffness=fields["gt_stiffness"].astype(np.float32),
-        contact=fields["foot_contact"].astype(bool),
         segment_first=segment_first,
     )
 
@@ -101,7 +99,6 @@ class WindowSet:
         self.history = history
         self.episodes = episodes
         offsets = np.cumsum([0] + [e.steps for e in episodes])
-        self.offsets = offsets
         self.proprio = np.concatenate([e.proprio for e in episodes])
         self.extero = np.concatenate([e.extero for e in episodes])
         self.labels = np.concatenate([e.labels(target) for e in episodes])

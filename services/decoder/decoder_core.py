@@ -118,15 +118,7 @@ class DecoderCore(ServiceCore):
             )
             return []
         stamp = proprio.header.stamp_ns
-        admitted = r.window.admit(
-            Step(
-                stamp,
-                o_p,
-                o_g,
-                np.asarray(proprio.foot_contact, dtype=bool),
-                np.asarray(proprio.foot_position_world, dtype=np.float64),
-            )
-        )
+        admitted = r.window.admit(Step(stamp, o_p, o_g, np.asarray(proprio.foot_contact, dtype=bool)))
         if admitted is Admit.RESET:
             self.counts["resets"] += 1
             r.contacts.reset()

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from proto.messages import FRICTION_MAX, FRICTION_MIN, STIFFNESS_MAX, STIFFNESS_MIN
 from services.decoder.dataset import FRICTION_EDGES, STIFFNESS_EDGES, WindowSet, load_split
 from services.decoder.model_card import write_card
 from services.decoder.physical_decoder import Checkpoint
@@ -50,10 +51,10 @@ def predict(
     # The service clamps to the physical ranges; evaluate what it would publish.
     for k in ("friction", "baseline_friction"):
         if k in result:
-            result[k] = np.clip(result[k], 0.0, 1.0)
+            result[k] = np.clip(result[k], FRICTION_MIN, FRICTION_MAX)
     for k in ("stiffness", "baseline_stiffness"):
         if k in result:
-            result[k] = np.clip(result[k], 1.0, 10.0)
+            result[k] = np.clip(result[k], STIFFNESS_MIN, STIFFNESS_MAX)
     return result
 
 

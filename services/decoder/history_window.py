@@ -1,7 +1,8 @@
 """A robot's rolling observation window, kept consistent with the training windows.
 
-Steps must arrive one control period apart. A late or repeated stamp is dropped; a gap longer
-than the tolerance resets the window (training never bridges a gap either).
+Steps must arrive one control period apart, each newer than the last (the caller drops late or
+repeated stamps; admitting one is an error); a gap longer than the tolerance resets the window
+(training never bridges a gap either).
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ from services.decoder.observation import pad_window
 class Admit(enum.Enum):
     APPENDED = "appended"
     RESET = "reset"  # a gap: the window restarted with this step
-    STALE = "stale"  # not newer than the newest step: dropped
 
 
 @dataclass(frozen=True)
@@ -27,7 +27,6 @@ class Step:
     proprio: np.ndarray
     extero: np.ndarray
     contact: np.ndarray  # (4,) bool
-    foot_position_world: np.ndarray  # (4, 3)
 
 
 class HistoryWindow:
@@ -35,7 +34,6 @@ class HistoryWindow:
         self.history = history
         self.max_gap_ns = int(period_ns * gap_factor)
         self.steps: deque[Step] = deque(maxlen=history)
-        self.resets = 0
 
     @property
     def newest_stamp_ns(self) -> int | None:
@@ -44,11 +42,10 @@ class HistoryWindow:
     def admit(self, step: Step) -> Admit:
         newest = self.newest_stamp_ns
         if newest is not None and step.stamp_ns <= newest:
-            return Admit.STALE
+            raise ValueError(f"step at {step.stamp_ns} ns is not newer than the window ({newest} ns)")
         result = Admit.APPENDED
         if newest is not None and step.stamp_ns - newest > self.max_gap_ns:
             self.steps.clear()
-            self.resets += 1
             result = Admit.RESET
         self.steps.append(step)
         return result

@@ -40,10 +40,6 @@ def proprio_dim() -> int:
     return 12 + 36 + 8 + 4
 
 
-def extero_dim(samples_per_foot: int) -> int:
-    return 4 * samples_per_foot
-
-
 def observation(fields: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """o^p (..., proprio_dim()) and o^g (..., 4 * N) as float32 from Proprioception-named arrays
     plus ``heights`` (..., 4, N)."""

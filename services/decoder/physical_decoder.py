@@ -53,10 +53,8 @@ class RunningNorm(nn.Module):
         self.register_buffer("m2", torch.zeros(dim, dtype=torch.float64))
 
     @torch.no_grad()
-    def update(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> None:
+    def update(self, x: torch.Tensor) -> None:
         x = x.reshape(-1, x.shape[-1]).double()
-        if mask is not None:
-            x = x[mask.reshape(-1)]
         n = x.shape[0]
         if n == 0:
             return
@@ -126,7 +124,8 @@ class _WindowModel(nn.Module):
         self, proprio: torch.Tensor, extero: torch.Tensor, valid: torch.Tensor, labels: torch.Tensor
     ) -> None:
         # Each window's current step is a new sample; earlier steps were counted as their own
-        # window's current step, so counting only the last row avoids weighting by overlap.
+        # window's current step, so counting only the last row avoids weighting by overlap. That row
+        # is always valid (windows are front-padded), so ``valid`` is not needed here.
         self.proprio_norm.update(proprio[:, -1])
         self.extero_norm.update(extero[:, -1])
         self.label_norm.update(labels)

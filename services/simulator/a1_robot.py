@@ -67,9 +67,9 @@ class A1Robot:
             colour = rgba if visible else (*rgba[:3], 0.0)
             pb.changeVisualShape(self.body, link, rgbaColor=colour, physicsClientId=self.client)
 
-    def reset(self, xy: tuple[float, float], yaw: float, ground_z: float = 0.0) -> None:
+    def reset(self, xy: tuple[float, float], yaw: float) -> None:
         c = self.client
-        height = GaitParams().body_height + TOE_RADIUS + ground_z + 0.005
+        height = GaitParams().body_height + TOE_RADIUS + 0.005
         pb.resetBasePositionAndOrientation(
             self.body, [xy[0], xy[1], height], pb.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=c
         )

@@ -43,12 +43,6 @@ class Intrinsics:
         f = (height / 2) / np.tan(np.radians(vertical_fov_deg) / 2)
         return cls(width, height, float(f), float(f), width / 2, height / 2 - 1)
 
-    def project(self, T_world_camera: np.ndarray, points_world: np.ndarray) -> np.ndarray:
-        """(K, 3) world points to (K, 3) pixel u, v and depth z."""
-        T_camera_world = np.linalg.inv(T_world_camera)
-        p = points_world @ T_camera_world[:3, :3].T + T_camera_world[:3, 3]
-        return np.column_stack([self.fx * p[:, 0] / p[:, 2] + self.cx, self.fy * p[:, 1] / p[:, 2] + self.cy, p[:, 2]])
-
 
 @dataclass(frozen=True)
 class Capture:

@@ -3,8 +3,8 @@
     python -m services.simulator.render_scenarios --out runs/scenarios
 
 Per scenario: `<name>_onboard.png` (the onboard frame), `<name>_overview.png` (the terrain from
-above with the robot), and `<name>_truth.png` (onboard frame, material ids, friction, stiffness,
-depth side by side).
+above with the robot), `<name>_robot.png` (a close-up of the robot) and
+`<name>_truth.png` (onboard frame, material ids, friction, stiffness, depth side by side).
 """
 
 from __future__ import annotations

@@ -73,7 +73,6 @@ class Simulation:
         self.steps = 0
         self.falls = 0
         self.relocations = 0
-        self.segment_steps = 0
         self._restart(self.scenario.start_xy, self.scenario.start_yaw)
 
     @property
@@ -89,7 +88,6 @@ class Simulation:
         self.controller.reset()
         self._previous_target = self.robot.standing_joints.copy()
         self._new_segment = True
-        self.segment_steps = 0
         self.state = self.robot.state()
 
     def _restart_somewhere(self) -> None:
@@ -118,7 +116,6 @@ class Simulation:
             self._previous_target = target
             pb.stepSimulation(physicsClientId=self.client)
         self.steps += 1
-        self.segment_steps += 1
         self.state = st = self.robot.state()
         contacts = self.robot.foot_contacts()
         patch = self.terrain.patch_at(st.foot_sole_world[:, :2])
@@ -153,7 +150,8 @@ class Simulation:
             self._restart_somewhere()
 
     def capture(self, width: int, height: int) -> onboard_camera.Capture:
-        """Onboard camera image at the current state (the robot itself is not rendered)."""
+        """Onboard camera image at the current state. The robot is rendered unless the caller hides it
+        first (``self.robot.set_visible(False)``, as SimulatorCore and render_scenarios do)."""
         T = onboard_camera.camera_pose(self.state.position, self.state.rotation)
         return onboard_camera.capture(self.client, onboard_camera.Intrinsics.from_fov(width, height), T)
 

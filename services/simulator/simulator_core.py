@@ -26,6 +26,7 @@ from proto.messages import (
     RobotPose,
     VelocityCommand,
 )
+from services.simulator import onboard_camera
 from services.simulator.simulation import CONTROL_DT, Simulation, StepResult
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
@@ -121,16 +122,7 @@ class SimulatorCore(ServiceCore):
     def _camera_messages(self, r: StepResult) -> list[Envelope]:
         c = self.camera
         cap = self.sim.capture(c.width, c.height)
-        k = cap.intrinsics
-        model = CameraModel(
-            width=k.width,
-            height=k.height,
-            fx=k.fx,
-            fy=k.fy,
-            cx=k.cx,
-            cy=k.cy,
-            T_world_camera=cap.T_world_camera.ravel().tolist(),
-        )
+        model = camera_model(cap)
         frame = self._envelope(
             topics.CAMERA,
             CameraFrame,
@@ -170,6 +162,20 @@ class SimulatorCore(ServiceCore):
 
     def close(self) -> None:
         self.sim.close()
+
+
+def camera_model(cap: onboard_camera.Capture) -> CameraModel:
+    """The published camera model of a capture: its intrinsics and its pose at capture time."""
+    k = cap.intrinsics
+    return CameraModel(
+        width=k.width,
+        height=k.height,
+        fx=k.fx,
+        fy=k.fy,
+        cx=k.cx,
+        cy=k.cy,
+        T_world_camera=cap.T_world_camera.ravel().tolist(),
+    )
 
 
 def _pose(position: np.ndarray, orientation_xyzw: np.ndarray) -> Pose:
