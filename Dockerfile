@@ -15,8 +15,11 @@ COPY proto proto
 COPY shared shared
 COPY services services
 COPY models models
-RUN mkdir -p var
 # Services run as an unprivileged user; var/ holds the Mission Graph store and checkpoints.
-RUN useradd --create-home ptp && chown -R ptp /app/var
+# The mount points of docker-compose.yml's named volumes (shared/compose_file.py: /app/var/<service>
+# for each PERSISTENT service) exist in the image, owned by ptp, so Docker seeds each new volume with
+# that owner instead of root; numba is NUMBA_CACHE_DIR.
+RUN mkdir -p var/self_supervision var/trainer var/numba \
+    && useradd --create-home ptp && chown -R ptp /app/var
 USER ptp
 CMD ["python", "-m", "shared.launcher"]

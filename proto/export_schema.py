@@ -1,7 +1,11 @@
 """Export JSON Schema for every message and an index of every key to proto/schema/ (`make proto`).
 
-A tool outside Python decodes a ptp payload with these: the frame layout is in shared/codec.py's
-docstring, the body is msgpack of [type name, fields], arrays are {"__nd__": [dtype, shape, offset, size]}.
+A tool outside Python decodes a ptp sample with these (shared/codec.py is the implementation):
+- the Zenoh payload is the bytes of the message's largest array alone (empty without arrays);
+- the Zenoh attachment is b"PTP" + version byte, a u32 LE body length, the msgpack body, then the
+  other arrays' bytes back to back;
+- the body is msgpack of [type name, fields]; each array is {"__nd__": [dtype, shape, offset, size]},
+  offset -1 meaning "the whole payload", else a byte offset into the bytes after the body.
 """
 
 from __future__ import annotations
@@ -12,9 +16,15 @@ from pathlib import Path
 
 from proto import keys
 from proto.messages import ALL_MESSAGES, SCHEMA_VERSION
-from proto.topics import ALL_TOPICS
+from proto.topics import ALL_TOPICS, status_topic
 
 SCHEMA_DIR = Path(__file__).resolve().parent / "schema"
+# The layout shared/codec.py writes, in one line.
+FRAME = (
+    "Zenoh payload: the bytes of the message's largest array alone (empty without arrays); "
+    "Zenoh attachment: b'PTP\\x01' | u32 LE body length | msgpack [type name, fields] | the other arrays' bytes; "
+    "each array is {'__nd__': [dtype, shape, offset, size]}, offset -1 = the payload, else into the bytes after the body"
+)
 
 
 def rendered() -> dict[str, str]:
@@ -23,9 +33,10 @@ def rendered() -> dict[str, str]:
         f"{t.__name__}.schema.json": json.dumps(t.model_json_schema(), indent=2, sort_keys=True) + "\n"
         for t in ALL_MESSAGES
     }
+    status = status_topic("*")
     index = {
         "schema_version": SCHEMA_VERSION,
-        "frame": "b'PTP\\x01' | u32 LE body length | msgpack [type, fields] | array buffers",
+        "frame": FRAME,
         "topics": [
             {
                 "key": keys.pattern(t),
@@ -36,7 +47,7 @@ def rendered() -> dict[str, str]:
             }
             for t in ALL_TOPICS
         ],
-        "status": {"key": keys.status_pattern(), "message": "ServiceStatus", "qos": "reliable"},
+        "status": {"key": keys.status_pattern(), "message": status.message.__name__, "qos": status.qos.value},
         "liveliness": keys.liveliness_pattern(),
     }
     files["index.json"] = json.dumps(index, indent=2, sort_keys=True) + "\n"

@@ -41,7 +41,8 @@ def _version_chunk() -> str:
 
 
 def key(topic: Topic, robot: str) -> str:
-    return "/".join((ROOT, _chunk(robot, "robot"), topic.service, topic.name, _version_chunk()))
+    """The concrete key of `topic` for one robot."""
+    return pattern(topic, robot)
 
 
 def pattern(topic: Topic, robot: str | None = None) -> str:

@@ -46,7 +46,7 @@ Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\
 class Header(BaseModel):
     model_config = ConfigDict(frozen=True)
 
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[SCHEMA_VERSION] = SCHEMA_VERSION
     stamp_ns: int = Field(ge=0, description="simulation/robot time in ns")
     seq: int = Field(ge=0)
     source: Name

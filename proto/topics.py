@@ -11,7 +11,8 @@ from proto import messages as m
 class QoS(enum.Enum):
     # Must not be lost: reliable transport, congestion control BLOCK, bounded queue.
     RELIABLE = "reliable"
-    # Only the newest matters (frames, feature maps): ring of depth 2, drop the stale.
+    # Only the newest matters (frames, feature maps): best effort, dropped under congestion;
+    # a reader keeps one slot per key, the newest sample replacing an unprocessed one.
     LATEST = "latest"
 
 

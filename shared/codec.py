@@ -1,8 +1,9 @@
 """Message <-> wire frame: msgpack for the structure, array bytes carried beside it uncopied.
 
 A frame is two byte strings, sent as a Zenoh sample's payload and attachment:
-- payload: the bytes of the message's largest array, as they are (no copy on either side);
-  empty for a message without arrays;
+- payload: the bytes of the message's largest array, as they are: encode() does not copy
+  them and decode() uses the payload bytes it is given without copying (the Zenoh bus copies
+  each received payload and attachment once, ``to_bytes()``); empty for a message without arrays;
 - attachment: ``b"PTP" + version byte | u32 LE body length | msgpack body | other arrays``.
 The body is ``[type name, fields]``; each array is ``{"__nd__": [dtype, shape, offset, size]}``,
 offset -1 meaning "the payload", else an offset into the attachment's array section.

@@ -101,8 +101,6 @@ class RunnerStats:
     published: int = 0
     rejected: int = 0
     errors: int = 0
-    steps: int = 0
-    step_seconds: float = 0.0
     last_error: str = ""
     window_steps: int = 0
     window_seconds: float = 0.0
@@ -130,6 +128,7 @@ class ServiceRunner:
         self._clock = clock
         self._handles: list[Closeable] = []
         self._writes = {(t.service, t.name) for t in (*spec.writes, spec.status_topic)}
+        self._queries = {(t.service, t.name) for t in spec.queries}
         self._headers = HeaderFactory(spec.name)
         self._log = RateLimitedLog(log)
         self._state = "starting"
@@ -137,13 +136,18 @@ class ServiceRunner:
 
     # --- wiring --------------------------------------------------------------------------
 
+    def _pattern(self, topic) -> str:
+        # Only a service the table marks multi_robot (the decoder) hears every robot; the others
+        # keep per-robot state and hear their own robot only.
+        return keys.pattern(topic, None if self.spec.multi_robot else self.robot)
+
     def start(self) -> None:
         for topic in self.spec.reads:
             self._handles.append(
-                self.bus.subscribe(keys.pattern(topic), lambda k, p, q=topic.qos: self._on_sample(k, p, q))
+                self.bus.subscribe(self._pattern(topic), lambda k, p, q=topic.qos: self._on_sample(k, p, q))
             )
         for topic in self.spec.serves:
-            self._handles.append(self.bus.serve(keys.pattern(topic), self._on_query))
+            self._handles.append(self.bus.serve(self._pattern(topic), self._on_query))
         self._handles.append(self.bus.declare_liveliness(keys.liveliness(self.robot, self.spec.name)))
         self._state = "running"
 
@@ -168,23 +172,17 @@ class ServiceRunner:
 
     def _timed(self, fn, *args):
         with self._core_lock:
-            return self._timed_unlocked(fn, *args)
-
-    def _timed_unlocked(self, fn, *args):
-        t0 = self._clock()
-        try:
-            return fn(*args)
-        except Exception as exc:  # a core bug must not take the service down
-            self.stats.errors += 1
-            self.stats.last_error = f"{type(exc).__name__}: {exc}"[:500]
-            log.exception("%s core raised; input dropped, service carries on", self.spec.name)
-            return None
-        finally:
-            dt = self._clock() - t0
-            self.stats.steps += 1
-            self.stats.step_seconds += dt
-            self.stats.window_steps += 1
-            self.stats.window_seconds += dt
+            t0 = self._clock()
+            try:
+                return fn(*args)
+            except Exception as exc:  # a core bug must not take the service down
+                self.stats.errors += 1
+                self.stats.last_error = f"{type(exc).__name__}: {exc}"[:500]
+                log.exception("%s core raised; input dropped, service carries on", self.spec.name)
+                return None
+            finally:
+                self.stats.window_steps += 1
+                self.stats.window_seconds += self._clock() - t0
 
     def _decode(self, key: str, payload: Frame, want_request: bool) -> Envelope | None:
         try:
@@ -205,8 +203,10 @@ class ServiceRunner:
         pending = deque(envelopes)
         while pending:
             env = pending.popleft()
-            if (env.topic.service, env.topic.name) not in self._writes and not env.is_query:
-                raise RuntimeError(f"{self.spec.name} emitted {env.topic.name}, which the service table does not list")
+            declared = self._queries if env.is_query else self._writes
+            if (env.topic.service, env.topic.name) not in declared:
+                what = "queried" if env.is_query else "emitted"
+                raise RuntimeError(f"{self.spec.name} {what} {env.topic.name}, which the service table does not list")
             key = keys.key(env.topic, env.robot)
             if env.is_query:
                 for reply_key, data in self.bus.query(key, encode(env.message), QUERY_TIMEOUT_S):
@@ -264,7 +264,7 @@ class ServiceRunner:
 
     def publish_status(self) -> ServiceStatus:
         status = self.status()
-        self.bus.put(keys.key(self.spec.status_topic, self.robot), encode(status), QoS.RELIABLE)
+        self.bus.put(keys.key(self.spec.status_topic, self.robot), encode(status), self.spec.status_topic.qos)
         return status
 
     # --- the loop ------------------------------------------------------------------------
@@ -287,9 +287,11 @@ class ServiceRunner:
             if period is not None and now >= next_tick:
                 self.tick_once()
                 next_tick += period
-                if self._clock() - next_tick > 1.0:  # fell far behind: resync instead of bursting
-                    next_tick = self._clock()
-                continue
+                now = self._clock()
+                if now - next_tick > 1.0:  # fell far behind: resync instead of bursting
+                    next_tick = now
+            # After a tick too: with tick_hz=0, or a tick slower than its period, a tick is always
+            # due, and the inbox must still be served (commands applied, reliable queue drained).
             wait = next_status - now
             if period is not None:
                 wait = min(wait, next_tick - now)

@@ -22,6 +22,8 @@ class ServiceSpec:
     serves: tuple[Topic, ...] = ()  # queryables it answers
     queries: tuple[Topic, ...] = ()  # queryables it asks
     port: int = 0  # loopback listen port in peer mode
+    # Hears every robot's keys (it keeps per-robot state); otherwise only settings.robot's.
+    multi_robot: bool = False
 
     @property
     def status_topic(self) -> Topic:
@@ -45,6 +47,7 @@ SERVICES: tuple[ServiceSpec, ...] = (
         writes=(t.DECODER_ESTIMATE, t.FOOTHOLD),
         rate_hz=50.0,
         port=7452,
+        multi_robot=True,
     ),
     ServiceSpec(
         name="inference",

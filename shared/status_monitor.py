@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 
 from proto import keys
 from proto import messages as m
@@ -19,7 +18,6 @@ class StatusMonitor:
         self._own_bus = bus is None
         self.bus = bus or ZenohBus(build_config())
         self.latest: dict[str, m.ServiceStatus] = {}
-        self.received_at: dict[str, float] = {}
         self._lock = threading.Lock()
         self._sub = self.bus.subscribe(keys.status_pattern(), self._on_status)
 
@@ -30,7 +28,6 @@ class StatusMonitor:
             return
         with self._lock:
             self.latest[status.service] = status
-            self.received_at[status.service] = time.monotonic()
 
     def alive(self) -> set[str]:
         return {keys.parse_liveliness(k)[1] for k in self.bus.alive(keys.liveliness_pattern(), 1.0)}

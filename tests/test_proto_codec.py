@@ -154,3 +154,22 @@ def test_out_of_range_values_rejected_for_every_physical_field():
             bad = [20.0] * 4 if isinstance(tree[field], list) else 20.0
             with pytest.raises(DecodeError):
                 decode(_frame(message_type.__name__, {**tree, field: bad}), message_type)
+
+
+def test_header_takes_this_builds_schema_version_only():
+    header = m.Header(stamp_ns=0, seq=0, source="t")
+    assert header.schema_version == m.SCHEMA_VERSION
+    assert m.Header(schema_version=m.SCHEMA_VERSION, stamp_ns=0, seq=0, source="t") == header
+    with pytest.raises(ValueError):
+        m.Header(schema_version=m.SCHEMA_VERSION + 1, stamp_ns=0, seq=0, source="t")
+
+
+def test_a_key_is_its_one_robot_pattern_and_both_validate_the_robot():
+    from proto import keys
+    from proto import topics as t
+
+    for topic in t.ALL_TOPICS:
+        assert keys.key(topic, "r1") == keys.pattern(topic, "r1") == f"ptp/r1/{topic.service}/{topic.name}/v1"
+    for build in (keys.key, keys.pattern):
+        with pytest.raises(keys.KeyError_):
+            build(t.FOOTHOLD, "r/1")

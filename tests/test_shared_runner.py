@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 
@@ -20,10 +21,10 @@ from tests.message_samples import sample
 from tests.probe_core import PROBE_SPEC, ProbeCore
 
 
-def _runner(core=None):
+def _runner(core=None, spec=PROBE_SPEC, **settings):
     bus = InMemoryBus()
     core = core or ProbeCore()
-    runner = ServiceRunner(core, PROBE_SPEC, bus, ServiceSettings(robot="r1"))
+    runner = ServiceRunner(core, spec, bus, ServiceSettings(robot="r1", **settings))
     runner.start()
     return bus, core, runner
 
@@ -124,6 +125,44 @@ def test_cores_may_only_emit_what_the_table_declares():
         runner._emit([Envelope(t.WEIGHTS, "r1", sample(m.ModelWeights))])
 
 
+def test_a_query_must_be_listed_in_the_table_too():
+    bus, core, runner = _runner()  # PROBE_SPEC serves batches but queries nothing
+    query = Envelope(t.TRAINING_BATCH, "r1", sample(m.TrainingBatchRequest))
+    assert query.is_query
+    with pytest.raises(RuntimeError, match="queried batch, which the service table does not list"):
+        runner._emit([query])
+    _, _, asker = _runner(spec=dataclasses.replace(PROBE_SPEC, serves=(), queries=(t.TRAINING_BATCH,)))
+    asker._emit([query])  # listed: sent (no queryable on this bus answers it)
+
+
+def test_a_single_robot_service_hears_its_own_robot_only():
+    bus, core, runner = _runner()
+    bus.put(keys.key(t.FOOTHOLD, "r2"), encode(_foothold(0)), QoS.RELIABLE)
+    bus.put(keys.key(t.CAMERA, "r2"), encode(sample(m.CameraFrame)), QoS.LATEST)
+    assert bus.query(keys.key(t.TRAINING_BATCH, "r2"), encode(sample(m.TrainingBatchRequest)), 0.1) == []
+    assert runner.process_pending() == 0 and runner.stats.received == 0
+    assert core.footholds == [] and core.frames == []
+    bus.put(keys.key(t.FOOTHOLD, "r1"), encode(_foothold(1)), QoS.RELIABLE)
+    assert runner.process_pending() == 1 and [f.header.seq for f in core.footholds] == [1]
+
+
+def test_a_multi_robot_service_hears_every_robot():
+    bus, core, runner = _runner(spec=dataclasses.replace(PROBE_SPEC, multi_robot=True))
+    for seq, robot in enumerate(("r1", "r2")):
+        bus.put(keys.key(t.FOOTHOLD, robot), encode(_foothold(seq)), QoS.RELIABLE)
+    assert runner.process_pending() == 2 and [f.header.seq for f in core.footholds] == [0, 1]
+    assert len(bus.query(keys.key(t.TRAINING_BATCH, "r2"), encode(sample(m.TrainingBatchRequest)), 1.0)) == 1
+
+
+def test_status_goes_out_with_the_status_topics_qos():
+    bus, core, runner = _runner()
+    sent = []
+    put = bus.put
+    bus.put = lambda key, frame, qos: (sent.append((key, qos)), put(key, frame, qos))
+    runner.publish_status()
+    assert sent == [(keys.key(PROBE_SPEC.status_topic, "r1"), PROBE_SPEC.status_topic.qos)]
+
+
 def test_status_reports_rate_and_liveliness():
     bus, core, runner = _runner()
     assert bus.alive(keys.liveliness_pattern()) == [keys.liveliness("r1", "self_supervision")]
@@ -146,3 +185,37 @@ def test_run_loop_ticks_at_rate_and_stops_promptly():
     th.join(2.0)
     assert not th.is_alive() and time.monotonic() - t0 < 0.5
     assert 3 <= core.ticks <= 8  # 10 Hz for ~0.55 s
+
+
+class _SlowTickProbe(ProbeCore):
+    def __init__(self, tick_s: float):
+        super().__init__()
+        self.tick_s = tick_s
+
+    def tick(self):
+        time.sleep(self.tick_s)
+        return super().tick()
+
+
+@pytest.mark.parametrize(
+    "tick_hz, tick_s", [(0.0, 0.0), (100.0, 0.03)], ids=["as-fast-as-possible", "tick-slower-than-its-period"]
+)
+def test_a_ticking_core_that_is_always_due_still_gets_its_messages(tick_hz, tick_s):
+    bus, core, runner = _runner(_SlowTickProbe(tick_s), tick_hz=tick_hz)
+    assert runner.tick_period_s() == (0.0 if tick_hz == 0 else 1.0 / tick_hz)
+    stop = threading.Event()
+    th = threading.Thread(target=runner.run, args=(stop,))
+    th.start()
+    try:
+        key = keys.key(t.FOOTHOLD, "r1")
+        for seq in range(3):
+            bus.put(key, encode(_foothold(seq)), QoS.RELIABLE)
+        end = time.monotonic() + 5.0
+        while len(core.footholds) < 3 and time.monotonic() < end:
+            time.sleep(0.01)
+        assert [f.header.seq for f in core.footholds] == [0, 1, 2]
+        assert len(runner.inbox) == 0 and core.ticks >= 1
+    finally:
+        stop.set()
+        th.join(2.0)
+    assert not th.is_alive()

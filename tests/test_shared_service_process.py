@@ -2,39 +2,22 @@
 
 from __future__ import annotations
 
-import os
 import signal
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
 
 from proto import keys
 from shared.launcher import Launcher
-from tests.zenoh_peers import free_port, peer, peer_env
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _service_env(tmp_path: Path, port: int, connect: list[int]) -> dict[str, str]:
-    return {
-        **os.environ,
-        "PYTHONPATH": str(ROOT),
-        **peer_env(port, connect),
-        "PTP_SELF_SUPERVISION_STORE_PATH": str(tmp_path / "graph.sqlite"),
-        "PTP_TRAINER_CHECKPOINT_PATH": str(tmp_path / "trainer.pt"),
-    }
+from tests.zenoh_peers import free_port, peer, peer_env, service_process
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_service_stops_cleanly_within_2_s(tmp_path, signum):
     port, watcher_port = free_port(), free_port()
     watcher = peer(watcher_port, [port])
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "services.self_supervision"], cwd=ROOT, env=_service_env(tmp_path, port, [watcher_port])
-    )
+    store = ["--store-path", str(tmp_path / "graph.sqlite")]
+    proc = service_process("services.self_supervision", store, port, [watcher_port])
     try:
         token = keys.liveliness("robot0", "self_supervision")
         end = time.monotonic() + 60

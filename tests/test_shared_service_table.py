@@ -10,7 +10,7 @@ import yaml
 
 from proto import keys
 from proto.export_schema import SCHEMA_DIR, rendered
-from proto.topics import ALL_TOPICS
+from proto.topics import ALL_TOPICS, status_topic
 from shared import compose_file
 from shared.launcher import Launcher, service_command
 from shared.service_core import ServiceCore
@@ -91,9 +91,29 @@ def test_compose_file_is_generated_from_the_table_and_current():
         assert entry["healthcheck"]["test"][-1] == s.name
 
 
+def test_the_image_creates_every_compose_mount_point_before_handing_var_to_its_user():
+    # A named volume mounted where the image has no directory is created root-owned, and the
+    # unprivileged user of the image could not write its store or checkpoints there.
+    dockerfile = (ROOT / "Dockerfile").read_text().replace("\\\n", " ")
+    run = next(line for line in dockerfile.splitlines() if "mkdir -p" in line)
+    made = {f"/app/{d}" for d in run.split("mkdir -p", 1)[1].split("&&")[0].split()}
+    mounts = {v.split(":", 1)[1] for e in compose_file.compose()["services"].values() for v in e.get("volumes", ())}
+    assert mounts == {f"/app/var/{name}" for name in compose_file.PERSISTENT}
+    assert mounts <= made and "/app/var/numba" in made  # NUMBA_CACHE_DIR
+    assert run.index("mkdir -p") < run.index("chown -R ptp /app/var")
+    assert dockerfile.index(run) < dockerfile.index("USER ptp")
+
+
+def test_only_the_decoder_hears_every_robot():
+    assert [s.name for s in SERVICES if s.multi_robot] == ["decoder"]
+
+
 def test_exported_json_schemas_are_current():
     files = rendered()
     on_disk = {p.name: p.read_text() for p in SCHEMA_DIR.glob("*.json")}
     assert on_disk == files, "proto/schema is stale: run `make proto`"
     index = json.loads(files["index.json"])
     assert len(index["topics"]) == len(ALL_TOPICS)
+    status = status_topic("simulator")
+    assert index["status"] == {"key": keys.status_pattern(), "message": "ServiceStatus", "qos": status.qos.value}
+    assert "largest array" in index["frame"] and "offset -1" in index["frame"]

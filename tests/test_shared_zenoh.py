@@ -22,7 +22,7 @@ from shared.settings import ServiceSettings
 from shared.zenoh_config import build_config, session_settings
 from tests.message_samples import sample
 from tests.probe_core import PROBE_SPEC, ProbeCore
-from tests.zenoh_peers import free_port, peer
+from tests.zenoh_peers import free_port, peer, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,15 +35,6 @@ def two_peers():
     yield a, b
     a.close()
     b.close()
-
-
-def _wait(cond, timeout=5.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def test_default_config_is_loopback_peer_without_multicast():
@@ -70,7 +61,7 @@ def test_every_message_type_crosses_two_real_peers(two_peers):
         msg = sample(message_type, i, size=16)
         sent[key] = msg
         a.put(key, encode(msg), QoS.RELIABLE)
-    assert _wait(lambda: len(got) == len(sent)), f"got {len(got)} of {len(sent)}"
+    assert wait_for(lambda: len(got) == len(sent), 5.0), f"got {len(got)} of {len(sent)}"
     for key, msg in sent.items():
         assert decode(got[key], type(msg), key) == msg
 
@@ -85,10 +76,10 @@ def test_runner_over_zenoh_answers_queries_and_reports_liveliness(two_peers):
     th.start()
     try:
         time.sleep(0.5)
-        assert _wait(lambda: keys.liveliness("r1", "self_supervision") in a.alive(keys.liveliness_pattern()))
+        assert wait_for(lambda: keys.liveliness("r1", "self_supervision") in a.alive(keys.liveliness_pattern()), 5.0)
         a.put(keys.key(t.FOOTHOLD, "r1"), encode(sample(m.FootholdLabel, 1)), QoS.RELIABLE)
         a.put(keys.key(t.FOOTHOLD, "r1"), Frame(b"", b"\x00bad"), QoS.RELIABLE)
-        assert _wait(lambda: len(core.footholds) == 1 and runner.stats.rejected == 1)
+        assert wait_for(lambda: len(core.footholds) == 1 and runner.stats.rejected == 1, 5.0)
         replies = a.query(keys.key(t.TRAINING_BATCH, "r1"), encode(sample(m.TrainingBatchRequest)), 2.0)
         assert len(replies) == 1 and decode(replies[0][1], m.TrainingBatch).node_count == 1
     finally:

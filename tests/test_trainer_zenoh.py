@@ -4,7 +4,6 @@ over Zenoh, and the trainer's runner queries it for batches and trains on them."
 
 import signal
 import threading
-import time
 from pathlib import Path
 
 from proto import keys
@@ -15,19 +14,10 @@ from services.trainer.service import Settings, build_core
 from shared.codec import decode
 from shared.service_runner import ServiceRunner
 from shared.service_table import spec
-from tests.zenoh_peers import free_port, peer, service_process
+from tests.zenoh_peers import free_port, peer, service_process, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT = "r1"
-
-
-def wait_for(cond, timeout_s: float = 20.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def test_trainer_trains_on_batches_from_the_self_supervision_process(tmp_path):

@@ -1,4 +1,4 @@
-"""Real Zenoh peers on loopback for tests, on ports away from the service table's."""
+"""Real Zenoh peers on loopback for tests, on ports away from the service table's, and the wait they need."""
 
 from __future__ import annotations
 
@@ -6,10 +6,21 @@ import os
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
+
+
+def wait_for(cond, timeout_s: float = 20.0) -> bool:
+    """Poll `cond` until it is true (True) or `timeout_s` has passed (False)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return False
 
 
 def free_port() -> int:
