@@ -127,6 +127,7 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
 
     print(f"inference bench: rendering {PROXY_FRAMES} outdoor frames ...", file=sys.stderr)
     sim = Simulation("outdoor", seed=0, visual=True)
+    sim.robot.set_visible(False)  # what the onboard camera sees, as the simulator service renders it
     ext = FilterBankExtractor()
     feats, labels, walked, materials = [], [], [], []
     walked_ids = [BY_NAME[n].id for n in OUTDOOR_WALKED]

@@ -275,7 +275,9 @@ class TrainingBatchRequest(Message):
 
 
 class TrainingBatch(Message):
-    """Supervised pixels (features + labels) and a sample of all pixels (for reconstruction)."""
+    """Supervised pixels (features + labels), what the trainer learns from, and as many random
+    pixels of the same nodes as context: not trained on, they measure how much worse unlabelled
+    pixels reconstruct (the trainer's status)."""
 
     features: NDArray = Field(description="float32 (N, C) features of supervised pixels")
     labels: NDArray = Field(description="float32 (N, 2) friction, stiffness; NaN = unlabelled channel")
