@@ -22,6 +22,7 @@ from collections import defaultdict, deque
 from dataclasses import dataclass
 from pathlib import Path
 
+from evaluation.confidence_ablation import AblationCurve, run_confidence_ablation
 from evaluation.mission_scorer import MissionScorer
 from proto import keys
 from shared.codec import decode_envelope, encode
@@ -124,10 +125,15 @@ def _parse_overrides(pairs: list[str]) -> dict[str, dict]:
 
 
 def run_lockstep(
-    duration_s: float, settings: dict[str, dict] | None = None, scenario: str = "outdoor", seed: int = 0
-) -> MissionScorer:
-    """A fresh mission (its own graph store and trainer checkpoint), scored like `make demo`."""
-    scorer = MissionScorer()
+    duration_s: float,
+    settings: dict[str, dict] | None = None,
+    scenario: str = "outdoor",
+    seed: int = 0,
+    ablation_steps: int = 0,
+) -> tuple[MissionScorer, AblationCurve | None]:
+    """A fresh mission (its own graph store and trainer checkpoint), scored like `make demo`;
+    with `ablation_steps`, followed by figure abl1 on the graph it left, as `make demo` does."""
+    scorer, ablation = MissionScorer(), None
     with tempfile.TemporaryDirectory(prefix="ptp-lockstep-") as state:
         merged = {name: dict(values) for name, values in (settings or {}).items()}
         merged.setdefault("simulator", {}).update(scenario=scenario, seed=seed)
@@ -138,7 +144,15 @@ def run_lockstep(
             mission.run(duration_s, scorer.observe)
         finally:
             mission.close()
-    return scorer
+        if ablation_steps and scorer.visited:
+            ablation = run_confidence_ablation(
+                Path(merged["self_supervision"]["store_path"]),
+                scorer.material_maps,
+                set(scorer.visited),
+                steps=ablation_steps,
+                settings=merged,
+            )
+    return scorer, ablation
 
 
 def main(argv=None) -> int:
@@ -147,17 +161,20 @@ def main(argv=None) -> int:
     parser.add_argument("--scenario", default="outdoor")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--set", action="append", default=[], metavar="SERVICE.FIELD=VALUE")
+    parser.add_argument("--abl1", type=int, default=0, metavar="STEPS", help="then figure abl1 for STEPS steps")
     args = parser.parse_args(argv)
-    scorer = run_lockstep(args.duration, _parse_overrides(args.set), args.scenario, args.seed)
+    scorer, ablation = run_lockstep(args.duration, _parse_overrides(args.set), args.scenario, args.seed, args.abl1)
     vision = scorer.vision_summary()
     for name in (
         "iou_gmm_mean",
         "iou_baseline_mean",
-        "iou_gmm_at_step_20",
+        "iou_gmm_at_step_20_online",
         "friction_error_confident",
         "friction_appearance_floor",
     ):
-        print(f"{name:28s} {vision[name]}")
+        print(f"{name:32s} {vision[name]}")
+    for name, value in (ablation.summary() if ablation else {}).items():
+        print(f"abl1 {name:27s} {value}")
     print("step  frames  IoU GMM  IoU WVN")
     by_step = defaultdict(list)
     for f in scorer.trained_frames():

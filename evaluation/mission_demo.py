@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from evaluation.confidence_ablation import AblationCurve, run_confidence_ablation
 from evaluation.mission_scorer import MissionScorer
 from proto import keys
 from proto import topics as t
@@ -201,6 +202,19 @@ def run_mission(
     return scorer, facts
 
 
+def confidence_ablation(out: Path, scorer: MissionScorer) -> AblationCurve | None:
+    """Figure `abl1` on the graph the mission left; the material maps are saved beside it so
+    `python -m evaluation.confidence_ablation <run>` can repeat it."""
+    store = out / "var" / "mission_graph.sqlite"
+    if not store.exists() or not scorer.visited:
+        print("no Mission Graph or no material stood on: skipping the abl1 ablation", file=sys.stderr)
+        return None
+    maps = {str(seq): m for seq, m in scorer.material_maps.items()}
+    np.savez_compressed(out / "material_maps.npz", visited=np.array(sorted(scorer.visited)), **maps)
+    print("abl1: a fresh visual network trained on the mission's graph, IoU per learning step", flush=True)
+    return run_confidence_ablation(store, scorer.material_maps, set(scorer.visited))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="make demo", description=__doc__)
     parser.add_argument("--duration", type=float, default=180.0, help="simulated seconds of the outdoor mission")
@@ -212,6 +226,7 @@ def main(argv=None) -> int:
     out = args.out or ROOT / "runs" / datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
     print(f"ptp demo: outdoor mission for {args.duration:.0f} s of simulated time; report in {out}", flush=True)
     scorer, facts = run_mission(out, duration_s=args.duration, seed=args.seed)
+    ablation = confidence_ablation(out, scorer)
     scenarios = None
     if not args.no_scenarios:
         from evaluation.decoder_scenarios import run_decoder_scenarios
@@ -220,7 +235,7 @@ def main(argv=None) -> int:
         scenarios = run_decoder_scenarios(out)
     from evaluation.mission_report import write_report
 
-    report = write_report(out, scorer, facts, scenarios)
+    report = write_report(out, scorer, facts, scenarios, ablation)
     print(json.dumps(report["targets"], indent=1))
     print(f"report: {out / 'report.md'}")
     return 0

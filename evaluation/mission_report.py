@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 import matplotlib
@@ -11,6 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from evaluation.confidence_ablation import AblationCurve, plot_ablation  # noqa: E402
 from evaluation.mission_scorer import MissionScorer  # noqa: E402
 from proto.messages import FOOT_NAMES  # noqa: E402
 
@@ -39,7 +41,12 @@ def _plot_iou(scorer: MissionScorer, path: Path) -> None:
             uniq = np.unique(steps)
             ax[0].plot(uniq, [values[steps == s].mean() for s in uniq], marker=".", label=label)
         ax[0].axhline(0.82, color="gray", ls="--", lw=0.8, label="paper: 0.82")
-        ax[0].set(xlabel="learning step", ylabel="confidence-mask IoU", ylim=(0, 1.02), title="IoU vs learning step")
+        ax[0].set(
+            xlabel="learning step",
+            ylabel="confidence-mask IoU",
+            ylim=(0, 1.02),
+            title="IoU vs learning step, online (the mission as it unfolds)",
+        )
         ax[0].legend()
         t = np.array([f.stamp_ns / 1e9 for f in frames])
         ax[1].plot(t, [f.friction_error for f in frames], ".", ms=3, label="friction |err| vs truth")
@@ -119,13 +126,16 @@ def _plot_rates(scorer: MissionScorer, facts: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def write_report(out: Path, scorer: MissionScorer, facts: dict, scenarios: dict | None) -> dict:
+def write_report(
+    out: Path, scorer: MissionScorer, facts: dict, scenarios: dict | None, ablation: AblationCurve | None = None
+) -> dict:
     vision = scorer.vision_summary()
     measured = {
         "iou_gmm": vision["iou_gmm_mean"],
         "friction_range_error_confident": vision["friction_range_error_confident"],
         "friction_error_confident": vision["friction_error_confident"],
-        "iou_gmm_at_step_20": vision["iou_gmm_at_step_20"],
+        # As the paper's figure abl1 measures it: a fresh network on a fixed dataset.
+        "iou_gmm_at_step_20": ablation.at_step(20) if ablation else None,
     }
     targets = {
         name: {"target": f"{op} {value}", "measured": measured[name], "met": _met(op, value, measured[name])}
@@ -146,6 +156,7 @@ def write_report(out: Path, scorer: MissionScorer, facts: dict, scenarios: dict 
         "weights_versions": max(scorer.weights_step),
         "footholds_seen": scorer.footholds,
         "scenarios": scenarios,
+        "confidence_ablation": {**ablation.summary(), "curve": asdict(ablation)} if ablation else None,
         "targets": targets,
         "frames": [f.__dict__ for f in scorer.frames],
     }
@@ -154,6 +165,8 @@ def write_report(out: Path, scorer: MissionScorer, facts: dict, scenarios: dict 
     _plot_decoder(scorer, out / "decoder_online.png")
     _plot_frames(scorer, out / "sample_frames.png")
     _plot_rates(scorer, facts, out / "service_rates.png")
+    if ablation:
+        plot_ablation(ablation, out / "confidence_ablation.png")
     (out / "report.md").write_text(_markdown(report, scorer))
     return report
 
@@ -201,6 +214,8 @@ def _markdown(report: dict, scorer: MissionScorer) -> str:
     ]
     lines += [f"| {k} | {_fmt(v)} |" for k, v in report["vision"].items()]
     lines += ["", "![IoU vs learning step](iou_vs_step.png)", "", "![sample frames](sample_frames.png)", ""]
+    if report["confidence_ablation"]:
+        lines += _ablation_markdown(report["confidence_ablation"])
     lines += [
         "## Decoder, online against ground truth",
         "",
@@ -225,6 +240,22 @@ def _markdown(report: dict, scorer: MissionScorer) -> str:
         lines.append(f"| {name} | {_fmt(rate)} | {target:.1f} | {lat_s} | {f['restarts'].get(name, 0)} |")
     lines += ["", "![rates](service_rates.png)", ""]
     return "\n".join(lines) + "\n"
+
+
+def _ablation_markdown(ablation: dict) -> list[str]:
+    lines = [
+        "## Confidence mask against the learning step, on a fixed dataset (paper `abl1`)",
+        "",
+        f"A fresh visual network trained by the trainer's core on the Mission Graph the mission left "
+        f"({ablation['images']} images), every published weights version scored on all of them against the "
+        "materials stood on during the mission. Online (above) the IoU by step also waits for the robot "
+        "to reach each material; here every material is labelled from step 0, as in the paper's dataset.",
+        "",
+        "| metric | value |",
+        "|---|---|",
+    ]
+    lines += [f"| {k} | {_fmt(v)} |" for k, v in ablation.items() if k != "curve"]
+    return lines + ["", "![abl1](confidence_ablation.png)", ""]
 
 
 def _scenario_markdown(scenarios: dict) -> list[str]:

@@ -30,6 +30,9 @@ from services.decoder.stable_contact import MIN_IN, WINDOW, stable_contact
 from shared.service_core import Envelope
 
 KEEP = 64  # frames / stamps kept while waiting for their partner message
+# Ground-truth material maps kept for the offline `abl1` run on the mission's graph: 10 minutes
+# of frames at 5 Hz, more than the graph's nodes span (40 nodes 1 m apart).
+MATERIAL_MAPS_KEPT = 3000
 
 
 @dataclass
@@ -66,9 +69,9 @@ def iou(mask: np.ndarray, truth: np.ndarray) -> float:
     return float(np.logical_and(mask, truth).sum() / union)
 
 
-def _bounded_put(d: OrderedDict, key, value) -> None:
+def _bounded_put(d: OrderedDict, key, value, limit: int = KEEP) -> None:
     d[key] = value
-    while len(d) > KEEP:
+    while len(d) > limit:
         d.popitem(last=False)
 
 
@@ -115,6 +118,8 @@ class MissionScorer:
     label_sums: dict[int, list[float]] = field(default_factory=dict)  # material -> [friction sum, count]
     # Confident terrain pixels of frames with trained weights, by (material, true friction).
     floor_pixels: dict[tuple[int, float], int] = field(default_factory=dict)
+    # Frame seq -> material id at the prediction pixels, the most recent MATERIAL_MAPS_KEPT frames.
+    material_maps: OrderedDict[int, np.ndarray] = field(default_factory=OrderedDict)
 
     def __post_init__(self) -> None:
         self._gt_feet: OrderedDict[int, m.GroundTruthFeet] = OrderedDict()
@@ -214,6 +219,7 @@ class MissionScorer:
         material = gt.material_id.to_numpy()
         idx = truth_at_prediction_pixels(pred.camera, cam.camera, material.shape)
         material = material[idx]
+        _bounded_put(self.material_maps, seq, material.astype(np.int16), MATERIAL_MAPS_KEPT)
         known = [mid for mid, first in self.visited.items() if first <= stamp]
         truth_id = np.isin(material, known) & (material >= 0)
         confident = pred.confidence.to_numpy().astype(bool)
@@ -295,7 +301,7 @@ class MissionScorer:
             "friction_error_vs_labels": mean(f.friction_error_vs_labels for f in trained),
             "friction_appearance_floor": appearance_floor(self.floor_pixels),
             "stiffness_error_confident": mean(f.stiffness_error for f in trained),
-            "iou_gmm_at_step_20": mean(around_20),
-            "iou_baseline_at_step_20": mean(around_20_baseline),
+            "iou_gmm_at_step_20_online": mean(around_20),
+            "iou_baseline_at_step_20_online": mean(around_20_baseline),
             "materials_visited": len(self.visited),
         }

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evaluation.mission_demo import run_mission
+from evaluation.mission_demo import confidence_ablation, run_mission
+from evaluation.mission_report import write_report
 
 pytestmark = pytest.mark.e2e
 
@@ -25,3 +26,11 @@ def test_closed_loop_labels_graph_weights_and_iou(tmp_path):
     if untrained:
         assert np.mean(late) > np.mean(untrained)
     assert all(n == 0 for n in facts["restarts"].values()), facts["restarts"]
+    # Figure abl1 on the graph the stack left, and the report around it.
+    ablation = confidence_ablation(tmp_path, scorer)
+    assert ablation is not None and ablation.images >= 3
+    assert ablation.at_step(20) > 0.7, ablation
+    report = write_report(tmp_path, scorer, facts, None, ablation)
+    assert report["targets"]["iou_gmm_at_step_20"]["measured"] == ablation.at_step(20)
+    for name in ("report.md", "report.json", "confidence_ablation.png", "material_maps.npz", "iou_vs_step.png"):
+        assert (tmp_path / name).stat().st_size > 0, name

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from evaluation.confidence_ablation import AblationCurve
 from evaluation.mission_scorer import MissionScorer, iou
 from evaluation.range_error import friction_range_error
 from proto import messages as m
@@ -106,3 +107,14 @@ def test_appearance_floor_is_the_spread_of_truth_within_each_material():
     # Material 1: patches of 0.4 and 0.6 (mean 0.5), one pixel each; material 2: one patch.
     assert abs(appearance_floor({(1, 0.4): 1, (1, 0.6): 1, (2, 0.9): 2}) - 0.05) < 1e-12
     assert appearance_floor({}) is None
+
+
+def test_ablation_curve_reads_the_iou_of_the_weights_served_at_a_step():
+    curve = AblationCurve(
+        steps=[2, 4, 6], iou_gmm=[0.5, 0.85, 0.9], iou_baseline=[0.4, 0.5, 0.81], images=3, nodes_without_truth=0
+    )
+    assert curve.at_step(1) is None  # no weights published yet
+    assert curve.at_step(5) == 0.85 and curve.at_step(5, "baseline") == 0.5
+    assert curve.first_step_reaching(0.8) == 4 and curve.first_step_reaching(0.8, "baseline") == 6
+    assert curve.first_step_reaching(0.95) is None
+    assert curve.summary()["iou_gmm_at_step_20"] == 0.9

@@ -21,11 +21,15 @@ def test_an_unknown_service_is_refused_before_anything_is_built():
 
 
 def test_a_mission_closes_the_loop_and_replays_identically():
-    first = run_lockstep(8.0)
-    second = run_lockstep(8.0)
+    first, ablation = run_lockstep(8.0, ablation_steps=6)
+    second, _ = run_lockstep(8.0)
     assert first.footholds > 50
     assert max(first.weights_step) > 5  # the trainer published weights and inference served them
     assert any(f.model_version > 0 for f in first.frames)
     # Time comes from message headers only: the same mission, frame by frame.
     np.testing.assert_equal([f.__dict__ for f in first.frames], [f.__dict__ for f in second.frames])  # NaN == NaN
     assert first.visited == second.visited
+    # Figure abl1 on the graph the mission left: a fresh network, scored at every published version.
+    assert ablation.steps == [2, 4, 6]
+    assert ablation.images >= 3 and ablation.nodes_without_truth == 0
+    assert ablation.iou_gmm[-1] > 0.7

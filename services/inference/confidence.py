@@ -47,6 +47,14 @@ def apply_threshold(errors: np.ndarray, threshold: float | None) -> Threshold:
     return Threshold(float(threshold), errors <= threshold, False)
 
 
+def confidence_masks(
+    errors: np.ndarray, gmm: GmmThreshold, error_mean: float, error_std: float, baseline_k: float
+) -> tuple[Threshold, Threshold]:
+    """A trained network's (GMM, WVN) masks: the GMM falls back to WVN's threshold when unimodal."""
+    wvn = gaussian_threshold(error_mean, error_std, baseline_k)
+    return gmm(errors, fallback=wvn), apply_threshold(errors, wvn)
+
+
 class GmmThreshold:
     """Per-image GMM threshold; fits on at most ``samples`` pixels drawn with a fixed seed."""
 

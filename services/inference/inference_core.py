@@ -13,7 +13,7 @@ import torch
 from proto import topics
 from proto.arrays import NDArray
 from proto.messages import CameraFrame, DenseFeatures, DensePrediction, ModelWeights
-from services.inference.confidence import GmmThreshold, apply_threshold, gaussian_threshold
+from services.inference.confidence import GmmThreshold, apply_threshold, confidence_masks
 from services.inference.features import FeatureExtractor
 from services.inference.visual_network import VisualNetwork, WeightsRejected, load_weights, pixel_reconstruction_error
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
@@ -114,9 +114,7 @@ class InferenceCore(ServiceCore):
             # An untrained network has seen no supervision: nothing is in distribution.
             gmm = baseline = apply_threshold(errors, None)
         else:
-            wvn = gaussian_threshold(model.error_mean, model.error_std, self.baseline_k)
-            baseline = apply_threshold(errors, wvn)
-            gmm = self.gmm(errors, fallback=wvn)
+            gmm, baseline = confidence_masks(errors, self.gmm, model.error_mean, model.error_std, self.baseline_k)
             # Frames whose errors were unimodal: the mask came from the fallback, not the GMM.
             self.gmm_fallbacks += not gmm.bimodal
         t3 = time.perf_counter()
