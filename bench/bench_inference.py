@@ -124,6 +124,7 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
     from services.simulator.materials import BY_NAME
     from services.simulator.scenarios import OUTDOOR_WALKED
     from services.simulator.simulation import Simulation
+    from services.trainer.service import Settings as TrainerSettings
 
     print(f"inference bench: rendering {PROXY_FRAMES} outdoor frames ...", file=sys.stderr)
     sim = Simulation("outdoor", seed=0, visual=True)
@@ -157,10 +158,14 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
     y = torch.from_numpy(np.concatenate([b for _, b in sup]))
     torch.manual_seed(0)
     net = VisualNetwork(ext.feature_dim)
-    opt = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-3)
+    # The trainer's defaults for what it shares with this proxy.
+    trainer = {
+        k: TrainerSettings.model_fields[k].default for k in ("learning_rate", "weight_decay", "prediction_weight")
+    }
+    opt = torch.optim.Adam(net.parameters(), lr=trainer["learning_rate"], weight_decay=trainer["weight_decay"])
     for _ in range(PROXY_TRAIN_STEPS):
         idx = torch.randint(0, len(x), (1000,))
-        loss = visual_loss(net(x[idx]), x[idx], y[idx])[0]
+        loss = visual_loss(net(x[idx]), x[idx], y[idx], prediction_weight=trainer["prediction_weight"])[0]
         opt.zero_grad()
         loss.backward()
         opt.step()

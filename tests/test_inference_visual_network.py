@@ -48,10 +48,10 @@ def test_loss_uses_only_labelled_channels():
     x = torch.randn(4, 8)
     out = net(x)
     labels = torch.full((4, 2), float("nan"))
-    total, recon, pred = visual_loss(out, x, labels)
+    total, recon, pred = visual_loss(out, x, labels, prediction_weight=0.1)
     assert float(pred.detach()) == 0.0 and torch.isclose(total, 0.9 * recon)
     labels[0, 0], labels[1, 1] = 0.5, 10.0  # one friction, one stiffness label
-    _, _, pred = visual_loss(out, x, labels)
+    _, _, pred = visual_loss(out, x, labels, prediction_weight=0.1)
     expected = ((out[1][0, 0] - 0.5) ** 2 + (out[1][1, 1] - 1.0) ** 2) / 2
     assert torch.isclose(pred, expected)
 
@@ -70,7 +70,7 @@ def test_network_learns_a_synthetic_feature_to_label_mapping():
     first = None
     for _ in range(600):
         idx = torch.from_numpy(rng.integers(0, 3000, 100))
-        total, _, _ = visual_loss(net(x[idx]), x[idx], y[idx])
+        total, _, _ = visual_loss(net(x[idx]), x[idx], y[idx], prediction_weight=0.5)
         first = total.item() if first is None else first
         opt.zero_grad()
         total.backward()

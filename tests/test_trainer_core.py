@@ -87,7 +87,7 @@ def test_a_step_lowers_the_loss_on_a_synthetic_graph(tmp_path, graph_core):
     stats = out[0].message
     assert isinstance(stats, TrainingStats) and stats.step == 1 and stats.batch_pixels == x.shape[0]
     with torch.no_grad():
-        after = float(visual_loss(core.net(x), x, y)[0])
+        after = float(visual_loss(core.net(x), x, y, prediction_weight=core.config.prediction_weight)[0])
     assert after < stats.loss_total  # the batch's loss after its updates, below their mean loss during them
 
 

@@ -23,8 +23,6 @@ from proto.messages import (
 )
 
 HIDDEN = (128, 32, 128)
-RECONSTRUCTION_WEIGHT = 0.9
-PREDICTION_WEIGHT = 0.1
 # Bounds every width so a hostile architecture field cannot allocate unbounded memory.
 MAX_WIDTH = 4096
 
@@ -96,9 +94,14 @@ def pixel_reconstruction_error(reconstruction: torch.Tensor, features: torch.Ten
 
 
 def visual_loss(
-    net_out: tuple[torch.Tensor, torch.Tensor], features: torch.Tensor, labels_nan: torch.Tensor
+    net_out: tuple[torch.Tensor, torch.Tensor],
+    features: torch.Tensor,
+    labels_nan: torch.Tensor,
+    *,
+    prediction_weight: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """0.9 * MSE(reconstruction) + 0.1 * MSE(prediction); returns (total, recon, pred).
+    """The paper's w_recon * MSE(reconstruction) + w_pred * MSE(prediction), w_pred =
+    ``prediction_weight`` and w_recon = 1 - w_pred; returns (total, recon, pred).
 
     ``labels_nan`` (N, 2) holds PHYSICAL friction and stiffness, NaN where a pixel (or one
     channel of it) has no label; the prediction term averages over labelled entries only and
@@ -110,7 +113,7 @@ def visual_loss(
     mask = torch.isfinite(target)
     # Without labels the term is a zero that keeps the graph connected.
     loss_pred = torch.mean((pred[mask] - target[mask]) ** 2) if bool(mask.any()) else pred.sum() * 0.0
-    total = RECONSTRUCTION_WEIGHT * loss_recon + PREDICTION_WEIGHT * loss_pred
+    total = (1.0 - prediction_weight) * loss_recon + prediction_weight * loss_pred
     return total, loss_recon, loss_pred
 
 

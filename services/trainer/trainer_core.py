@@ -1,7 +1,8 @@
 """The learning task (Sec. III-D): each tick asks the Mission Graph for a batch of supervised
 pixels from randomly selected supervised nodes, and each batch is one learning step on the visual
-network (a few shuffled minibatch Adam updates) (0.9 * reconstruction + 0.1 * prediction; both on supervised pixels, as the paper trains
-the reconstruction of features *with* physical labels so that other pixels reconstruct badly).
+network: a few shuffled minibatch Adam updates of the weighted reconstruction and prediction
+losses, both on supervised pixels, as the paper trains the reconstruction of features *with*
+physical labels so that other pixels reconstruct badly.
 
 The batch's context pixels (random pixels of the same nodes) are not trained on: they measure
 how much worse unlabelled pixels reconstruct, reported in the status.
@@ -39,6 +40,7 @@ class TrainerConfig:
     checkpoint_path: Path
     learning_rate: float
     weight_decay: float
+    prediction_weight: float
     batch_nodes: int
     batch_pixels: int
     updates_per_step: int
@@ -180,7 +182,9 @@ class TrainerCore(ServiceCore):
         order = torch.randperm(features.shape[0], generator=generator)
         losses = torch.zeros(3)
         for chunk in order.chunk(min(self.config.updates_per_step, features.shape[0])):
-            terms = visual_loss(net(features[chunk]), features[chunk], labels[chunk])
+            terms = visual_loss(
+                net(features[chunk]), features[chunk], labels[chunk], prediction_weight=self.config.prediction_weight
+            )
             self.optimizer.zero_grad(set_to_none=True)
             terms[0].backward()
             self.optimizer.step()
