@@ -1,15 +1,23 @@
 """Process replay (as openpilot's): a recorded input stream through one service core, outputs kept.
 
-`python -m evaluation.process_replay record` simulates a short mission with the simulator core
-and records what the decoder reads (tests/data/replay/decoder_input.mcap), then replays it
-through the decoder core and records the reference outputs (decoder_reference.mcap). The test
-replays the input again and compares with the reference within a tolerance, so a change in the
-decoder's behaviour shows up as a failing test, not as a silent drift.
+`python -m evaluation.process_replay record` writes, for each replayed service, what it reads
+(tests/data/replay/<service>_input.mcap) and what its core published when fed that stream
+(<service>_reference.mcap). The tests replay the input again and compare with the reference
+within a tolerance, so a change in a service's behaviour shows up as a failing test, not as a
+silent drift.
+
+- decoder: the simulator core alone, a short outdoor mission without the camera;
+- inference and self_supervision: the lockstep mission (every core in one process), with a
+  small camera so the fixtures stay small; inference's stream carries the trainer's weights.
+
+The trainer reads nothing: its inputs are the answers to its queries, and the lockstep
+mission's replay test covers it.
 """
 
 from __future__ import annotations
 
 import argparse
+import tempfile
 from pathlib import Path
 
 from proto import keys
@@ -22,6 +30,14 @@ from shared.service_table import spec
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = ROOT / "tests" / "data" / "replay"
+MISSION_REPLAYED = ("inference", "self_supervision")
+# The fixture mission's settings, kept small: each camera frame, feature map and weights version
+# is in a fixture. A replay runs its service with the same settings.
+MISSION_SETTINGS = {
+    "simulator": {"camera_width": 64, "camera_height": 64, "camera_depth": False},
+    "inference": {"resize": 64, "crop": 64, "resolution": 16},
+    "trainer": {"publish_every": 6},
+}
 
 
 def replay_through(service: str, recording: Path, settings_overrides: dict | None = None) -> list:
@@ -46,7 +62,12 @@ def replay_through(service: str, recording: Path, settings_overrides: dict | Non
     return published
 
 
-def record_inputs(path: Path, seconds: float, seed: int) -> None:
+def fixture(service: str, kind: str) -> Path:
+    """The replay fixture of `service`: kind 'input' or 'reference'."""
+    return FIXTURES / f"{service}_{kind}.mcap"
+
+
+def record_decoder_inputs(path: Path, seconds: float, seed: int) -> None:
     """What the decoder reads, from the simulator core running a short outdoor mission."""
     from services.simulator.service import Settings, build_core
 
@@ -61,11 +82,44 @@ def record_inputs(path: Path, seconds: float, seed: int) -> None:
     runner.close()
 
 
-def record_reference(inputs: Path, out: Path) -> None:
+def record_mission_inputs(services: tuple[str, ...], seconds: float, seed: int) -> None:
+    """What each of `services` reads, from one lockstep mission at MISSION_SETTINGS."""
+    from evaluation.lockstep_mission import LockstepMission
+
     bus = InMemoryBus()
-    recorder = McapRecorder(bus, out)
-    for key, frame in replay_through("decoder", inputs):
-        bus.put(key, frame, keys.topic_of(key)[1].qos)
+    recorders = [
+        McapRecorder(bus, fixture(name, "input"), [keys.pattern(t) for t in spec(name).reads]) for name in services
+    ]
+    with tempfile.TemporaryDirectory(prefix="ptp-replay-") as state:
+        mission = LockstepMission(
+            {
+                **MISSION_SETTINGS,
+                "simulator": {**MISSION_SETTINGS["simulator"], "seed": seed},
+                "self_supervision": replay_settings("self_supervision", Path(state)),
+                "trainer": {**MISSION_SETTINGS["trainer"], "checkpoint_path": Path(state) / "trainer.pt"},
+            }
+        )
+        try:
+            mission.run(seconds, lambda e: bus.put(keys.key(e.topic, e.robot), encode(e.message), e.topic.qos))
+        finally:
+            mission.close()
+    for recorder in recorders:
+        recorder.close()
+
+
+def replay_settings(service: str, state: Path) -> dict:
+    """The fixture mission's settings of `service`, and a fresh Mission Graph store in `state`
+    (never the one under var/)."""
+    store = {"store_path": state / "graph.sqlite"} if service == "self_supervision" else {}
+    return {**MISSION_SETTINGS.get(service, {}), **store}
+
+
+def record_reference(service: str) -> None:
+    bus = InMemoryBus()
+    recorder = McapRecorder(bus, fixture(service, "reference"))
+    with tempfile.TemporaryDirectory(prefix="ptp-replay-") as state:
+        for key, frame in replay_through(service, fixture(service, "input"), replay_settings(service, Path(state))):
+            bus.put(key, frame, keys.topic_of(key)[1].qos)
     recorder.close()
 
 
@@ -76,8 +130,10 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=11)
     args = parser.parse_args(argv)
     FIXTURES.mkdir(parents=True, exist_ok=True)
-    record_inputs(FIXTURES / "decoder_input.mcap", args.seconds, args.seed)
-    record_reference(FIXTURES / "decoder_input.mcap", FIXTURES / "decoder_reference.mcap")
+    record_decoder_inputs(fixture("decoder", "input"), args.seconds, args.seed)
+    record_mission_inputs(MISSION_REPLAYED, args.seconds, args.seed)
+    for service in ("decoder", *MISSION_REPLAYED):
+        record_reference(service)
     print(f"wrote {FIXTURES}")
 
 
