@@ -20,7 +20,7 @@ import torch
 from proto import topics as t
 from proto.arrays import NDArray
 from proto.messages import DenseFeatures, FootholdLabel, Header, TrainingBatch
-from services.self_supervision.foothold_projector import footprint_pixels
+from services.self_supervision.foothold_projector import footprint_pixels, footprint_rim
 from services.self_supervision.graph_store import GraphStore
 from services.self_supervision.mission_graph import MissionGraph
 from services.self_supervision.synthetic_mission import GraphFeeder, SyntheticMission
@@ -140,16 +140,17 @@ def projection(workdir: Path) -> list[tuple[str, str, str]]:
         t0 = time.perf_counter()
         graph.add_features(frame)
         node_times.append(time.perf_counter() - t0)
-    cameras = [n.camera for n in graph.nodes.values()]
+    pinholes = [n.pinhole for n in graph.nodes.values()]
     # Footholds ahead of the last camera: inside d_reproj of most nodes, visible in many.
     rng = np.random.default_rng(0)
     x0 = max(float(n.position[0]) for n in graph.nodes.values())
     points = np.column_stack([x0 + rng.uniform(0.3, 3.0, 200), rng.uniform(-0.3, 0.3, 200), np.zeros(200)])
     t0 = time.perf_counter()
     for p in points:
-        for cam in cameras:
-            footprint_pixels(cam, p, 0.03)
-    per_node = (time.perf_counter() - t0) / (len(points) * len(cameras))
+        rim = footprint_rim(p, 0.03)  # once per foothold, as the graph does
+        for pinhole in pinholes:
+            footprint_pixels(pinhole, p, 0.03, rim)
+    per_node = (time.perf_counter() - t0) / (len(points) * len(pinholes))
     write_times, labelled = [], 0
     for k, p in enumerate(points):
         label = FootholdLabel(
@@ -166,14 +167,14 @@ def projection(workdir: Path) -> list[tuple[str, str, str]]:
     graph.close()
     per_foothold = statistics.mean(write_times)
     _say(
-        f"projection: {per_node * 1e6:.0f} us per node; foothold into {len(cameras)} nodes incl. commit "
+        f"projection: {per_node * 1e6:.0f} us per node; foothold into {len(pinholes)} nodes incl. commit "
         f"{per_foothold * 1e3:.2f} ms ({labelled / len(points):.0f} px labelled per foothold); "
         f"node insert {1e3 * statistics.median(node_times):.1f} ms"
     )
     return [
-        ("foothold projection per node (rim + polygon fill)", "(report)", f"{per_node * 1e6:.0f} us"),
+        ("foothold projection per node (polygon fill; rim once per foothold)", "(report)", f"{per_node * 1e6:.0f} us"),
         (
-            f"foothold write into a {len(cameras)}-node graph (project + SQLite commit)",
+            f"foothold write into a {len(pinholes)}-node graph (project + SQLite commit)",
             "(report)",
             f"{per_foothold * 1e3:.2f} ms",
         ),

@@ -16,12 +16,46 @@ Rules that make the result well defined:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from proto.messages import CameraModel
 
 RIM_POINTS = 16
 NEAR_PLANE_M = 0.05
+
+
+@dataclass(frozen=True, slots=True)
+class Pinhole:
+    """A camera's pinhole projection, parsed once from its CameraModel: a Mission Graph node
+    projects every foothold walked near it, so it keeps one of these rather than re-reading
+    the flat T_world_camera list each time."""
+
+    rotation: np.ndarray  # R_world_camera (3, 3)
+    position: np.ndarray  # camera centre in the world (3,)
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @classmethod
+    def of(cls, camera: CameraModel) -> Pinhole:
+        T = camera_to_world(camera)
+        return cls(
+            T[:3, :3].copy(), T[:3, 3].copy(), camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height
+        )
+
+    def project(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World points (N, 3) -> pixel coordinates (N, 2) as (u, v) and depth along the optical axis (N,)."""
+        p_cam = (np.asarray(points_world, dtype=np.float64) - self.position) @ self.rotation  # R^T (p - t), row-wise
+        z = p_cam[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = self.fx * p_cam[:, 0] / z + self.cx
+            v = self.fy * p_cam[:, 1] / z + self.cy
+        return np.stack([u, v], axis=1), z
 
 
 def camera_to_world(camera: CameraModel) -> np.ndarray:
@@ -34,14 +68,7 @@ def camera_position(camera: CameraModel) -> np.ndarray:
 
 def project_points(camera: CameraModel, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World points (N, 3) -> pixel coordinates (N, 2) as (u, v) and depth along the optical axis (N,)."""
-    T = camera_to_world(camera)
-    R, t = T[:3, :3], T[:3, 3]
-    p_cam = (np.asarray(points_world, dtype=np.float64) - t) @ R  # R^T (p - t), row-wise
-    z = p_cam[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = camera.fx * p_cam[:, 0] / z + camera.cx
-        v = camera.fy * p_cam[:, 1] / z + camera.cy
-    return np.stack([u, v], axis=1), z
+    return Pinhole.of(camera).project(points_world)
 
 
 def footprint_rim(center_world: np.ndarray, radius: float, points: int = RIM_POINTS) -> np.ndarray:
@@ -54,37 +81,54 @@ def footprint_rim(center_world: np.ndarray, radius: float, points: int = RIM_POI
 
 
 def _fill_convex_polygon(poly_uv: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Flat indices (row * width + col) of the pixels whose centres lie inside a convex polygon."""
-    lo = np.floor(poly_uv.min(axis=0)).astype(np.int64)
-    hi = np.ceil(poly_uv.max(axis=0)).astype(np.int64)
-    j0, i0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
-    j1, i1 = min(int(hi[0]), width - 1), min(int(hi[1]), height - 1)
-    if j0 > j1 or i0 > i1:
+    """Flat indices (row * width + col) of the pixels whose centres lie inside a convex polygon
+    (or on its boundary), row by row: each pixel row's centre line crosses the polygon in one
+    span, bounded by where it meets the edges."""
+    v_lo, v_hi = poly_uv[:, 1].min(), poly_uv[:, 1].max()
+    rows = np.arange(max(int(np.ceil(v_lo)), 0), min(int(np.floor(v_hi)), height - 1) + 1)
+    if rows.size == 0:
         return np.empty(0, dtype=np.int64)
-    jj, ii = np.meshgrid(np.arange(j0, j1 + 1), np.arange(i0, i1 + 1))
-    u, v = jj.ravel().astype(np.float64), ii.ravel().astype(np.float64)
-    a = poly_uv
-    b = np.roll(poly_uv, -1, axis=0)
-    # A point is inside a convex polygon when it is on the same side of every edge; the
-    # orientation of the projected rim depends on the view, so accept either sign.
-    cross = (b[:, 0:1] - a[:, 0:1]) * (v[None, :] - a[:, 1:2]) - (b[:, 1:2] - a[:, 1:2]) * (u[None, :] - a[:, 0:1])
-    inside = np.all(cross >= 0.0, axis=0) | np.all(cross <= 0.0, axis=0)
-    return (ii.ravel()[inside] * width + jj.ravel()[inside]).astype(np.int64)
+    a, b = poly_uv, np.roll(poly_uv, -1, axis=0)
+    dv = b[:, 1] - a[:, 1]
+    v = rows[:, None].astype(np.float64)
+    crosses = (np.minimum(a[:, 1], b[:, 1]) <= v) & (v <= np.maximum(a[:, 1], b[:, 1]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = a[:, 0] + (v - a[:, 1]) * (b[:, 0] - a[:, 0]) / dv
+    # An edge along a row's centre line (dv = 0) spans both its end points.
+    flat = dv == 0
+    u_lo = np.where(flat, np.minimum(a[:, 0], b[:, 0]), u)
+    u_hi = np.where(flat, np.maximum(a[:, 0], b[:, 0]), u)
+    left = np.where(crosses, u_lo, np.inf).min(axis=1)
+    right = np.where(crosses, u_hi, -np.inf).max(axis=1)
+    j0 = np.maximum(np.ceil(left), 0).astype(np.int64)
+    j1 = np.minimum(np.floor(right), width - 1).astype(np.int64)
+    counts = np.maximum(j1 - j0 + 1, 0)
+    if not counts.any():
+        return np.empty(0, dtype=np.int64)
+    # Row i's pixels are i * width + j0[i] ... i * width + j1[i].
+    starts = rows * width + j0
+    offsets = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+    return np.repeat(starts, counts) + offsets
 
 
-def footprint_pixels(camera: CameraModel, center_world, radius: float) -> np.ndarray:
+def footprint_pixels(
+    camera: CameraModel | Pinhole, center_world, radius: float, rim_world: np.ndarray | None = None
+) -> np.ndarray:
     """Flat pixel indices (row * width + col) the footprint covers in ``camera``'s image; empty
-    when the footprint is behind the camera or outside the image."""
+    when the footprint is behind the camera or outside the image. ``rim_world``: the
+    footprint's rim, when the caller projects one foothold into many images."""
+    pinhole = camera if isinstance(camera, Pinhole) else Pinhole.of(camera)
     center = np.asarray(center_world, dtype=np.float64)
-    rim_uv, rim_z = project_points(camera, footprint_rim(center, radius))
+    rim = footprint_rim(center, radius) if rim_world is None else rim_world
+    rim_uv, rim_z = pinhole.project(rim)
     if not np.all(rim_z > NEAR_PLANE_M):
         return np.empty(0, dtype=np.int64)
-    pixels = _fill_convex_polygon(rim_uv, camera.width, camera.height)
+    pixels = _fill_convex_polygon(rim_uv, pinhole.width, pinhole.height)
     if pixels.size:
         return pixels
-    centre_uv, _ = project_points(camera, center[None, :])
+    centre_uv, _ = pinhole.project(center[None, :])
     uc, vc = centre_uv[0]
     j, i = int(np.floor(uc + 0.5)), int(np.floor(vc + 0.5))
-    if 0 <= j < camera.width and 0 <= i < camera.height:
-        return np.array([i * camera.width + j], dtype=np.int64)
+    if 0 <= j < pinhole.width and 0 <= i < pinhole.height:
+        return np.array([i * pinhole.width + j], dtype=np.int64)
     return np.empty(0, dtype=np.int64)

@@ -25,7 +25,7 @@ import numpy as np
 
 from proto.arrays import MAX_ARRAY_BYTES
 from proto.messages import CameraModel, DenseFeatures, FootholdLabel, Pose
-from services.self_supervision.foothold_projector import camera_position, footprint_pixels
+from services.self_supervision.foothold_projector import Pinhole, footprint_pixels, footprint_rim
 from services.self_supervision.graph_store import Footprint, GraphStore, StoredFoothold, StoredNode
 
 Eviction = Literal["oldest", "farthest"]
@@ -39,12 +39,14 @@ class MissionNode:
     camera: CameraModel
     pose: Pose
     features: np.ndarray  # (H*W, C), pixel-major
+    pinhole: Pinhole = field(init=False)  # the camera's projection, parsed once
     position: np.ndarray = field(init=False)  # camera position in the world
     label_sum: np.ndarray = field(init=False)  # (H*W, 2) float64: friction, stiffness sums
     label_count: np.ndarray = field(init=False)  # (H*W,) footprints covering each pixel
 
     def __post_init__(self) -> None:
-        self.position = camera_position(self.camera)
+        self.pinhole = Pinhole.of(self.camera)
+        self.position = self.pinhole.position
         pixels = self.camera.height * self.camera.width
         self.label_sum = np.zeros((pixels, 2))
         self.label_count = np.zeros(pixels, dtype=np.int64)
@@ -129,7 +131,8 @@ class MissionGraph:
 
     def add_features(self, msg: DenseFeatures) -> MissionNode | None:
         """Store ``msg`` as a node if its camera is farther than d_main from the last node's."""
-        position = camera_position(msg.camera)
+        pinhole = Pinhole.of(msg.camera)
+        position = pinhole.position
         last = self.nodes.get(self._last_node_id) if self._last_node_id is not None else None
         if last is not None and np.linalg.norm(position - last.position) <= self.d_main:
             return None
@@ -141,7 +144,7 @@ class MissionGraph:
             fp
             for fh, distance in zip(footholds, near, strict=True)
             if distance <= self.d_reproj
-            and (fp := _footprint(msg.camera, fh.position, fh.radius, fh.friction, fh.stiffness)) is not None
+            and (fp := _footprint(pinhole, fh.position, fh.radius, fh.friction, fh.stiffness)) is not None
         ]
         evicted = self._eviction_victims(position)
         node_id = self.store.add_node(
@@ -168,11 +171,13 @@ class MissionGraph:
     def add_foothold(self, label: FootholdLabel) -> int:
         """Project ``label`` into every node within d_reproj; returns the pixels it labelled."""
         position = np.asarray(label.position_world, dtype=np.float64)
+        rim = footprint_rim(position, label.radius)
         footprints = [
             (node.id, fp)
             for node in self.nodes.values()
             if np.linalg.norm(node.position - position) <= self.d_reproj
-            and (fp := _footprint(node.camera, position, label.radius, label.friction, label.stiffness)) is not None
+            and (fp := _footprint(node.pinhole, position, label.radius, label.friction, label.stiffness, rim))
+            is not None
         ]
         excess = len(self.footholds) + 1 - self.max_footholds
         evicted = [self.footholds[i].id for i in range(max(excess, 0))]
@@ -249,6 +254,8 @@ class MissionGraph:
         return BatchArrays(features, labels, context, len(self.nodes), len(supervised))
 
 
-def _footprint(camera: CameraModel, position, radius: float, friction: float, stiffness: float) -> Footprint | None:
-    pixels = footprint_pixels(camera, position, radius)
+def _footprint(
+    pinhole: Pinhole, position, radius: float, friction: float, stiffness: float, rim: np.ndarray | None = None
+) -> Footprint | None:
+    pixels = footprint_pixels(pinhole, position, radius, rim)
     return Footprint(pixels, float(friction), float(stiffness)) if pixels.size else None
