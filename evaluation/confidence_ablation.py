@@ -38,8 +38,6 @@ from services.inference.visual_network import load_weights, pixel_reconstruction
 from shared.service_core import Envelope
 from shared.service_main import load_service
 
-ROBOT = "robot0"
-
 
 @dataclass(frozen=True)
 class AblationCurve:
@@ -113,7 +111,7 @@ def run_confidence_ablation(
             for _ in range(steps):
                 request = trainer.tick()[0]
                 batch = graph_core.answer(request)
-                for out in trainer.step(Envelope(t.TRAINING_BATCH, ROBOT, batch)):
+                for out in trainer.step(Envelope(t.TRAINING_BATCH, trainer.robot, batch)):
                     if isinstance(out.message, ModelWeights) and dataset:
                         scored.append(_score(out.message, dataset, gmm, inference_settings.baseline_k))
         finally:

@@ -141,6 +141,12 @@ def write_report(
         name: {"target": f"{op} {value}", "measured": measured[name], "met": _met(op, value, measured[name])}
         for name, (op, value) in TARGETS.items()
     }
+    # The same IoU read online, where it also waits for the robot to reach each material.
+    targets["iou_gmm_at_step_20_online"] = {
+        "target": "(reported)",
+        "measured": vision["iou_gmm_at_step_20_online"],
+        "met": None,
+    }
     rate_ok = {n: facts["rates_hz"][n] >= 0.9 * facts["rate_targets_hz"][n] for n in facts["rates_hz"]}
     targets["services_keep_rate"] = {
         "target": ">= 0.9 x table rate",
