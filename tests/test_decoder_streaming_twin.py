@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from evaluation.process_replay import FIXTURES
+from evaluation.process_replay import fixture
 from proto import keys
 from proto.messages import DecoderEstimate
 from services.decoder import service
@@ -141,7 +141,7 @@ def test_unsupported_networks_fall_back_to_torch(tmp_path, caplog):
 def test_decoder_core_compiled_and_torch_runtimes_publish_the_same():
     """The recorded simulator stream, with a gap and a repeated step, through both runtimes."""
     steps: list[list[Envelope]] = []  # the recording holds one proprioception + height pair per step
-    for _t, key, message in read_recording(FIXTURES / "decoder_input.mcap"):
+    for _t, key, message in read_recording(fixture("decoder", "input")):
         robot, topic = keys.topic_of(key)
         if not steps or steps[-1][0].message.header.stamp_ns != message.header.stamp_ns:
             steps.append([])
