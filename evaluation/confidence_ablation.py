@@ -20,21 +20,24 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
+import sqlite3
 import sys
 import tempfile
 from collections.abc import Mapping
+from contextlib import closing
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from evaluation.mission_scorer import iou
+from evaluation import run_folder
+from evaluation.mission_scorer import in_distribution, iou
 from proto import topics as t
 from proto.messages import ModelWeights
 from services.inference.confidence import GmmThreshold, confidence_masks
 from services.inference.visual_network import load_weights, pixel_reconstruction_error
+from shared.codec import through_the_wire
 from shared.service_core import Envelope
 from shared.service_main import load_service
 
@@ -46,6 +49,8 @@ class AblationCurve:
     iou_baseline: list[float]
     images: int  # nodes scored (those with a ground-truth material map)
     nodes_without_truth: int
+    frames: list[int]  # frame seq of each scored image
+    materials: list[int]  # the truth's in-distribution materials: stood on and labelled in the dataset
 
     def at_step(self, step: int, which: str = "gmm") -> float | None:
         """IoU of the last weights published at or before `step`."""
@@ -70,6 +75,14 @@ class AblationCurve:
         }
 
 
+@dataclass(frozen=True)
+class _Image:
+    frame_seq: int
+    features: torch.Tensor  # (H*W, C)
+    shape: tuple[int, int]
+    truth: np.ndarray  # (H, W) bool
+
+
 def run_confidence_ablation(
     store_path: Path,
     material_maps: Mapping[int, np.ndarray],
@@ -90,10 +103,13 @@ def run_confidence_ablation(
     _, inference = load_service("inference")
     inference_settings = inference.Settings(**settings.get("inference", {}))
     gmm = GmmThreshold(inference_settings.gmm_samples, inference_settings.seed)
+    threads = torch.get_num_threads()  # building the trainer sets its own; the caller keeps theirs
     with tempfile.TemporaryDirectory(prefix="ptp-abl1-") as state:
-        # A copy: the trainer's batches come from the graph as the mission left it, untouched.
+        # A consistent copy (the store is in WAL mode): batches come from the graph as the mission
+        # left it, and the mission's store is not touched.
         copy = Path(state) / "mission_graph.sqlite"
-        shutil.copy(store_path, copy)
+        with closing(sqlite3.connect(store_path)) as source, closing(sqlite3.connect(copy)) as target:
+            source.backup(target)
         graph_core = supervision.build_core(
             supervision.Settings(**{**settings.get("self_supervision", {}), "store_path": copy})
         )
@@ -101,49 +117,70 @@ def run_confidence_ablation(
             trainer_module.Settings(**{**settings.get("trainer", {}), "checkpoint_path": Path(state) / "trainer.pt"})
         )
         try:
-            nodes = list(graph_core.graph.nodes.values())
-            dataset = [
-                (torch.from_numpy(n.features.astype(np.float32)), (n.camera.height, n.camera.width), truth)
-                for n in nodes
-                if (truth := _in_distribution(material_maps.get(n.frame_seq), visited)) is not None
-            ]
+            nodes, dataset, materials = _dataset(graph_core.graph, material_maps, visited)
             scored: list[tuple[int, float, float]] = []
-            for _ in range(steps):
-                request = trainer.tick()[0]
-                batch = graph_core.answer(request)
-                for out in trainer.step(Envelope(t.TRAINING_BATCH, trainer.robot, batch)):
-                    if isinstance(out.message, ModelWeights) and dataset:
-                        scored.append(_score(out.message, dataset, gmm, inference_settings.baseline_k))
+            while dataset and trainer.step_count < steps:
+                (request,) = trainer.tick()
+                batch = graph_core.answer(through_the_wire(request, request=True))
+                for out in trainer.step(through_the_wire(Envelope(t.TRAINING_BATCH, trainer.robot, batch))):
+                    if isinstance(out.message, ModelWeights):
+                        weights = through_the_wire(out).message
+                        scored.append(_score(weights, dataset, gmm, inference_settings.baseline_k))
         finally:
             trainer.close()
             graph_core.close()
+            torch.set_num_threads(threads)
     return AblationCurve(
         steps=[s for s, _, _ in scored],
         iou_gmm=[g for _, g, _ in scored],
         iou_baseline=[b for _, _, b in scored],
         images=len(dataset),
         nodes_without_truth=len(nodes) - len(dataset),
+        frames=[image.frame_seq for image in dataset],
+        materials=materials,
     )
 
 
-def _in_distribution(material: np.ndarray | None, visited: set[int]) -> np.ndarray | None:
-    if material is None:
-        return None
-    return np.isin(material, sorted(visited)) & (material >= 0)
+def _dataset(graph, material_maps: Mapping[int, np.ndarray], visited: set[int]):
+    """The graph's nodes the network can read (the newest node's feature dimension, as the
+    graph's batches), their images with truth, and the truth's materials: those stood on that
+    the dataset labels (a material seen only in evicted nodes has no label here)."""
+    if not graph.supervised_nodes():
+        return [], [], []
+    channels = graph.nodes[max(graph.nodes)].features.shape[1]
+    nodes = [n for n in graph.nodes.values() if n.features.shape[1] == channels]
+    with_truth = [n for n in nodes if n.frame_seq in material_maps]
+    labelled = set()
+    for n in with_truth:
+        labelled |= set(np.unique(material_maps[n.frame_seq].ravel()[n.labelled_pixels()]).tolist())
+    materials = sorted(labelled & set(visited))
+    dataset = [
+        _Image(
+            n.frame_seq,
+            torch.from_numpy(n.features.astype(np.float32)),
+            (n.camera.height, n.camera.width),
+            in_distribution(material_maps[n.frame_seq], materials),
+        )
+        for n in with_truth
+    ]
+    return nodes, dataset, materials
 
 
 @torch.no_grad()
-def _score(weights: ModelWeights, dataset, gmm: GmmThreshold, baseline_k: float) -> tuple[int, float, float]:
+def _score(
+    weights: ModelWeights, dataset: list[_Image], gmm: GmmThreshold, baseline_k: float
+) -> tuple[int, float, float]:
     """The step's mean IoU over the dataset, GMM and WVN, for the weights as inference loads them."""
-    net = load_weights(weights, feature_dim=dataset[0][0].shape[1]).eval()
+    net = load_weights(weights, feature_dim=dataset[0].features.shape[1]).eval()
     gmm_iou, baseline_iou = [], []
-    for x, shape, truth in dataset:
-        errors = pixel_reconstruction_error(net(x)[0], x).numpy().reshape(shape)
+    for image in dataset:
+        x = image.features
+        errors = pixel_reconstruction_error(net(x)[0], x).numpy().reshape(image.shape)
         mask, baseline = confidence_masks(
             errors, gmm, weights.supervised_error_mean, weights.supervised_error_std, baseline_k
         )
-        gmm_iou.append(iou(mask.mask, truth))
-        baseline_iou.append(iou(baseline.mask, truth))
+        gmm_iou.append(iou(mask.mask, image.truth))
+        baseline_iou.append(iou(baseline.mask, image.truth))
     return weights.step, float(np.mean(gmm_iou)), float(np.mean(baseline_iou))
 
 
@@ -172,16 +209,16 @@ def plot_ablation(curve: AblationCurve, path: Path) -> None:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m evaluation.confidence_ablation", description=__doc__)
-    parser.add_argument("run", type=Path, help="a `make demo` run folder (its var/ store and material maps)")
+    parser.add_argument("run", type=Path, help="a `make demo` run folder (its Mission Graph and material maps)")
     parser.add_argument("--steps", type=int, default=40)
     args = parser.parse_args(argv)
-    store, maps = args.run / "var" / "mission_graph.sqlite", args.run / "material_maps.npz"
-    for path in (store, maps):
-        if not path.exists():
-            raise SystemExit(f"{path} does not exist: is {args.run} a `make demo` run folder?")
-    with np.load(maps) as saved:
-        visited = set(saved["visited"].tolist())
-        material_maps = {int(k): saved[k] for k in saved.files if k != "visited"}
+    store = run_folder.graph_store(args.run)
+    if not store.exists():
+        raise SystemExit(f"{store} does not exist: is {args.run} a `make demo` run folder?")
+    try:
+        material_maps, visited = run_folder.load_material_maps(args.run)
+    except FileNotFoundError as e:
+        raise SystemExit(str(e)) from None
     curve = run_confidence_ablation(store, material_maps, visited, steps=args.steps)
     plot_ablation(curve, args.run / "confidence_ablation.png")
     print(json.dumps({**curve.summary(), "curve": asdict(curve)}, indent=1))

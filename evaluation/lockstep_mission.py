@@ -24,8 +24,7 @@ from pathlib import Path
 
 from evaluation.confidence_ablation import AblationCurve, run_confidence_ablation
 from evaluation.mission_scorer import MissionScorer
-from proto import keys
-from shared.codec import decode_envelope, encode
+from shared.codec import through_the_wire
 from shared.service_core import Envelope, ServiceCore
 from shared.service_main import load_service
 from shared.service_table import SERVICES, ServiceSpec
@@ -37,12 +36,6 @@ class LockstepService:
     core: ServiceCore
     period_ns: int  # tick period in simulation time; 0 for services that do not tick
     next_tick_ns: int = 0
-
-
-def _wire(envelope: Envelope, request: bool = False) -> Envelope:
-    """What a receiver gets: the message encoded and decoded (and so validated) as on Zenoh."""
-    key = keys.key(envelope.topic, envelope.robot)
-    return decode_envelope(key, encode(envelope.message), request=request)
 
 
 class LockstepMission:
@@ -92,12 +85,12 @@ class LockstepMission:
         while queue:
             envelope, origin = queue.popleft()
             if envelope.is_query:
-                reply = self.servers[envelope.topic].core.answer(_wire(envelope, request=True))
+                reply = self.servers[envelope.topic].core.answer(through_the_wire(envelope, request=True))
                 if reply is not None and origin is not None:
-                    answer = _wire(Envelope(envelope.topic, envelope.robot, reply))
+                    answer = through_the_wire(Envelope(envelope.topic, envelope.robot, reply))
                     queue.extend((e, origin) for e in origin.core.step(answer))
                 continue
-            received = _wire(envelope)
+            received = through_the_wire(envelope)
             self.time_ns = max(self.time_ns, received.message.header.stamp_ns)
             self.delivered += 1
             if observe is not None:

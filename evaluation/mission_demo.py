@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from evaluation import run_folder
 from evaluation.confidence_ablation import AblationCurve, run_confidence_ablation
 from evaluation.mission_scorer import MissionScorer
 from proto import keys
@@ -145,13 +146,12 @@ def run_mission(
 ) -> tuple[MissionScorer, dict]:
     """Run the stack until `duration_s` of simulated time; returns the scorer and run facts."""
     out.mkdir(parents=True, exist_ok=True)
-    state = out / "var"
     env = {
         "PTP_SIMULATOR_SCENARIO": scenario,
         "PTP_SIMULATOR_SEED": str(seed),
         # A fresh Mission Graph and trainer per run: a demo must not start from an old mission.
-        "PTP_SELF_SUPERVISION_STORE_PATH": str(state / "mission_graph.sqlite"),
-        "PTP_TRAINER_CHECKPOINT_PATH": str(state / "trainer_checkpoint.pt"),
+        "PTP_SELF_SUPERVISION_STORE_PATH": str(run_folder.graph_store(out)),
+        "PTP_TRAINER_CHECKPOINT_PATH": str(run_folder.trainer_checkpoint(out)),
     }
     scorer = MissionScorer()
     bus = ZenohBus(build_config())
@@ -203,16 +203,16 @@ def run_mission(
 
 
 def confidence_ablation(out: Path, scorer: MissionScorer) -> AblationCurve | None:
-    """Figure `abl1` on the graph the mission left; the material maps are saved beside it so
-    `python -m evaluation.confidence_ablation <run>` can repeat it."""
-    store = out / "var" / "mission_graph.sqlite"
+    """Figure `abl1` on the graph the mission left; the dataset's material maps are saved in the
+    run folder so `python -m evaluation.confidence_ablation <run>` can repeat it."""
+    store = run_folder.graph_store(out)
     if not store.exists() or not scorer.visited:
         print("no Mission Graph or no material stood on: skipping the abl1 ablation", file=sys.stderr)
         return None
-    maps = {str(seq): m for seq, m in scorer.material_maps.items()}
-    np.savez_compressed(out / "material_maps.npz", visited=np.array(sorted(scorer.visited)), **maps)
     print("abl1: a fresh visual network trained on the mission's graph, IoU per learning step", flush=True)
-    return run_confidence_ablation(store, scorer.material_maps, set(scorer.visited))
+    curve = run_confidence_ablation(store, scorer.material_maps, set(scorer.visited))
+    run_folder.save_material_maps(out, {seq: scorer.material_maps[seq] for seq in curve.frames}, scorer.visited)
+    return curve
 
 
 def main(argv=None) -> int:

@@ -31,7 +31,8 @@ def _met(op: str, target: float, value) -> bool | None:
 
 
 def _plot_iou(scorer: MissionScorer, path: Path) -> None:
-    """Figure `abl1`: confidence-mask IoU against the learning step, GMM vs Gaussian baseline."""
+    """Online confidence-mask IoU against the learning step, GMM vs Gaussian baseline (the
+    offline figure `abl1` is confidence_ablation's), and the dense error over the mission."""
     frames = scorer.trained_frames()
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
     if frames:

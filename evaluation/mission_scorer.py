@@ -31,7 +31,8 @@ from shared.service_core import Envelope
 
 KEEP = 64  # frames / stamps kept while waiting for their partner message
 # Ground-truth material maps kept for the offline `abl1` run on the mission's graph: 10 minutes
-# of frames at 5 Hz, more than the graph's nodes span (40 nodes 1 m apart).
+# of frames at 5 Hz, more than 40 nodes 1 m apart span at walking speed (older nodes are
+# reported as nodes without truth).
 MATERIAL_MAPS_KEPT = 3000
 
 
@@ -83,6 +84,11 @@ def truth_at_prediction_pixels(camera_pred: m.CameraModel, camera_full: m.Camera
     cols = np.clip(np.rint(u).astype(int), 0, shape[1] - 1)
     rows = np.clip(np.rint(v).astype(int), 0, shape[0] - 1)
     return np.ix_(rows, cols)
+
+
+def in_distribution(material: np.ndarray, known) -> np.ndarray:
+    """The truth of the confidence mask: pixels of the `known` materials (scenery never is)."""
+    return np.isin(material, sorted(known)) & (material >= 0)
 
 
 def appearance_floor(pixels: dict[tuple[int, float], int]) -> float | None:
@@ -220,8 +226,7 @@ class MissionScorer:
         idx = truth_at_prediction_pixels(pred.camera, cam.camera, material.shape)
         material = material[idx]
         _bounded_put(self.material_maps, seq, material.astype(np.int16), MATERIAL_MAPS_KEPT)
-        known = [mid for mid, first in self.visited.items() if first <= stamp]
-        truth_id = np.isin(material, known) & (material >= 0)
+        truth_id = in_distribution(material, [mid for mid, first in self.visited.items() if first <= stamp])
         confident = pred.confidence.to_numpy().astype(bool)
         baseline = pred.confidence_baseline.to_numpy().astype(bool)
         terrain = confident & (material >= 0)

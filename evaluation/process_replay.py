@@ -1,8 +1,8 @@
 """Process replay (as openpilot's): a recorded input stream through one service core, outputs kept.
 
 `python -m evaluation.process_replay record` writes, for each replayed service, what it reads
-(tests/data/replay/<service>_input.mcap) and what its core published when fed that stream
-(<service>_reference.mcap). The tests replay the input again and compare with the reference
+(tests/data/replay/<service>_input.mcap) and what its core published when fed that stream,
+with its answers to a fixed query on each topic it serves (<service>_reference.mcap). The tests replay the input again and compare with the reference
 within a tolerance, so a change in a service's behaviour shows up as a failing test, not as a
 silent drift.
 
@@ -21,9 +21,13 @@ import tempfile
 from pathlib import Path
 
 from proto import keys
+from proto import topics as t
+from proto.messages import Header, Message, TrainingBatchRequest
+from proto.topics import Topic
 from shared.bus import InMemoryBus
-from shared.codec import encode
+from shared.codec import encode, through_the_wire
 from shared.mcap_recording import McapRecorder, read_recording
+from shared.service_core import Envelope
 from shared.service_main import load_service
 from shared.service_runner import ServiceRunner
 from shared.service_table import spec
@@ -40,12 +44,22 @@ MISSION_SETTINGS = {
 }
 
 
+def replay_query(topic: Topic) -> Message:
+    """The fixed query a replay asks of a service that serves `topic`, after its input."""
+    if topic == t.TRAINING_BATCH:
+        header = Header(stamp_ns=0, seq=0, source="process_replay")
+        return TrainingBatchRequest(header=header, max_pixels=512, max_nodes=100, seed=0)
+    raise KeyError(f"no replay query for {topic.name}")
+
+
 def replay_through(service: str, recording: Path, settings_overrides: dict | None = None) -> list:
-    """Feed a recording to one service core on the in-memory bus; the (key, message) it publishes."""
+    """Feed a recording to one service core on the in-memory bus; the (key, frame) it publishes,
+    then its answer to each query it serves (replay_query), so what it serves is replayed too."""
     s, module = load_service(service)
     settings = module.Settings(**(settings_overrides or {}))
     bus = InMemoryBus()
-    runner = ServiceRunner(module.build_core(settings), s, bus, settings)
+    core = module.build_core(settings)
+    runner = ServiceRunner(core, s, bus, settings)
     runner.start()
     outputs = []
     written = {keys.key(t, settings.robot) for t in s.writes}
@@ -56,9 +70,12 @@ def replay_through(service: str, recording: Path, settings_overrides: dict | Non
             bus.put(key, encode(message), topic.qos)
             runner.process_pending()
     sub.close()
-    runner.close()
     published = [(k, f) for k, f in bus.published if k in written]
     assert len(published) == len(outputs)
+    for topic in s.serves:
+        query = through_the_wire(Envelope(topic, settings.robot, replay_query(topic)), request=True)
+        published.append((keys.key(topic, settings.robot), encode(core.answer(query))))
+    runner.close()
     return published
 
 

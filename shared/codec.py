@@ -146,3 +146,10 @@ def decode_envelope(key: str, frame: Frame | tuple[bytes, bytes | None], *, requ
     if message_type is None:
         raise DecodeError(key, "", f"topic {topic.name} takes no queries")
     return Envelope(topic, robot, decode(frame, message_type, key))
+
+
+def through_the_wire(envelope: Envelope, *, request: bool = False) -> Envelope:
+    """What a receiver gets: the message encoded and decoded (and so validated) as on Zenoh,
+    for the in-process harnesses that wire cores together without a network."""
+    key = keys.key(envelope.topic, envelope.robot)
+    return decode_envelope(key, encode(envelope.message), request=request)

@@ -29,8 +29,9 @@ def test_closed_loop_labels_graph_weights_and_iou(tmp_path):
     # Figure abl1 on the graph the stack left, and the report around it.
     ablation = confidence_ablation(tmp_path, scorer)
     assert ablation is not None and ablation.images >= 3
-    assert ablation.at_step(20) > 0.7, ablation
+    at_20 = ablation.at_step(20)
+    assert at_20 is not None and at_20 > 0.7, ablation
     report = write_report(tmp_path, scorer, facts, None, ablation)
-    assert report["targets"]["iou_gmm_at_step_20"]["measured"] == ablation.at_step(20)
+    assert report["targets"]["iou_gmm_at_step_20"]["measured"] == at_20
     for name in ("report.md", "report.json", "confidence_ablation.png", "material_maps.npz", "iou_vs_step.png"):
         assert (tmp_path / name).stat().st_size > 0, name

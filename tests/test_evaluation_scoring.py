@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from evaluation.confidence_ablation import AblationCurve
+from evaluation.confidence_ablation import AblationCurve, run_confidence_ablation
 from evaluation.mission_scorer import MissionScorer, iou
 from evaluation.range_error import friction_range_error
 from proto import messages as m
 from proto import topics as t
 from proto.arrays import NDArray
+from services.self_supervision.graph_store import GraphStore
 from shared.service_core import Envelope
 from tests.message_samples import sample
 
@@ -111,10 +112,23 @@ def test_appearance_floor_is_the_spread_of_truth_within_each_material():
 
 def test_ablation_curve_reads_the_iou_of_the_weights_served_at_a_step():
     curve = AblationCurve(
-        steps=[2, 4, 6], iou_gmm=[0.5, 0.85, 0.9], iou_baseline=[0.4, 0.5, 0.81], images=3, nodes_without_truth=0
+        steps=[2, 4, 6],
+        iou_gmm=[0.5, 0.85, 0.9],
+        iou_baseline=[0.4, 0.5, 0.81],
+        images=3,
+        nodes_without_truth=0,
+        frames=[10, 20, 30],
+        materials=[0, 7],
     )
     assert curve.at_step(1) is None  # no weights published yet
     assert curve.at_step(5) == 0.85 and curve.at_step(5, "baseline") == 0.5
     assert curve.first_step_reaching(0.8) == 4 and curve.first_step_reaching(0.8, "baseline") == 6
     assert curve.first_step_reaching(0.95) is None
     assert curve.summary()["iou_gmm_at_step_20"] == 0.9
+
+
+def test_ablation_on_a_graph_without_supervision_trains_nothing(tmp_path):
+    GraphStore(tmp_path / "graph.sqlite").close()
+    curve = run_confidence_ablation(tmp_path / "graph.sqlite", {}, {0}, steps=4)
+    assert curve.images == 0 and curve.steps == [] and curve.materials == []
+    assert curve.summary()["iou_gmm_at_step_20"] is None

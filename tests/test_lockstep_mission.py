@@ -32,4 +32,5 @@ def test_a_mission_closes_the_loop_and_replays_identically():
     # Figure abl1 on the graph the mission left: a fresh network, scored at every published version.
     assert ablation.steps == [2, 4, 6]
     assert ablation.images >= 3 and ablation.nodes_without_truth == 0
+    assert set(ablation.materials) <= set(first.visited) and ablation.materials
     assert ablation.iou_gmm[-1] > 0.7

@@ -67,6 +67,13 @@ def test_inference_replay_matches_reference(tmp_path):
 def test_self_supervision_replay_matches_reference(tmp_path):
     pairs = _replay("self_supervision", tmp_path)
     assert len(pairs) > 100
-    for out, ref in pairs:
+    *stats, (batch, batch_ref) = pairs
+    for out, ref in stats:
+        assert isinstance(ref, m.GraphStats)
         assert out.model_dump(exclude={"header"}) == ref.model_dump(exclude={"header"})
     assert ref.supervised_node_count >= 1 and ref.labelled_pixels > 0
+    # What it serves: the batch its graph answers to the replay's fixed query.
+    assert isinstance(batch_ref, m.TrainingBatch) and batch_ref.features.shape[0] > 0
+    assert (batch.node_count, batch.supervised_node_count) == (batch_ref.node_count, batch_ref.supervised_node_count)
+    for name in ("features", "labels", "context_features"):
+        np.testing.assert_allclose(getattr(batch, name).to_numpy(), getattr(batch_ref, name).to_numpy(), atol=1e-6)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from proto.messages import CameraModel
-from services.self_supervision.foothold_projector import RIM_POINTS, footprint_pixels, project_points
+from services.self_supervision.foothold_projector import RIM_POINTS, Pinhole, _fill_convex_polygon, footprint_pixels
 from services.self_supervision.synthetic_mission import forward_camera, ground_hits
 
 
@@ -47,7 +47,7 @@ def test_rotated_camera_footprint_matches_ray_casting():
 
 def test_projection_matches_pinhole_formula():
     cam = forward_camera(0.0, size=64)
-    uv, z = project_points(cam, np.array([[2.0, 0.0, 0.0]]))
+    uv, z = Pinhole.of(cam).project(np.array([[2.0, 0.0, 0.0]]))
     # On the optical axis' vertical plane: u is the principal point's column.
     assert uv[0, 0] == pytest.approx(cam.cx)
     assert z[0] > 0
@@ -73,3 +73,31 @@ def test_subpixel_footprint_labels_its_centre_pixel():
     cam = fronto_parallel_camera()
     pixels = footprint_pixels(cam, (0.205, -0.105, 2.0), 0.001)  # 0.05 px radius, between pixel centres
     assert pixels.tolist() == [45 * cam.width + 60]
+
+
+def _inside_reference(poly: np.ndarray, width: int, height: int) -> set[int]:
+    """Every pixel centre on the inner side of all edges (either orientation), by brute force."""
+    jj, ii = np.meshgrid(np.arange(width), np.arange(height))
+    u, v = jj.ravel().astype(float), ii.ravel().astype(float)
+    a, b = poly, np.roll(poly, -1, axis=0)
+    cross = (b[:, :1] - a[:, :1]) * (v - a[:, 1:2]) - (b[:, 1:2] - a[:, 1:2]) * (u - a[:, :1])
+    inside = np.all(cross >= 0, axis=0) | np.all(cross <= 0, axis=0)
+    return set((ii.ravel()[inside] * width + jj.ravel()[inside]).tolist())
+
+
+def test_the_row_fill_matches_a_brute_force_inside_test():
+    rng = np.random.default_rng(0)
+    width, height = 24, 18
+    polygons = [
+        np.array([[2.0, 2.0], [8.0, 2.0], [8.0, 6.0], [2.0, 6.0]]),  # integer corners, edges on rows
+        np.array([[5.0, 1.0], [9.0, 5.0], [5.0, 9.0], [1.0, 5.0]]),  # diamond: vertices on pixel centres
+        np.array([[-6.0, -3.0], [30.0, 4.0], [10.0, 25.0]]),  # past every border
+    ]
+    for _ in range(300):  # ellipses of either orientation, many partly outside the image
+        theta = np.linspace(0, 2 * np.pi, 16, endpoint=False) * rng.choice([-1, 1])
+        centre, axes = rng.uniform([-4, -4], [width + 4, height + 4]), rng.uniform(0.2, 9.0, 2)
+        polygons.append(centre + axes * np.column_stack((np.cos(theta), np.sin(theta))))
+    for poly in polygons:
+        filled = _fill_convex_polygon(poly, width, height)
+        assert len(set(filled.tolist())) == filled.size  # every pixel once
+        assert set(filled.tolist()) == _inside_reference(poly, width, height)

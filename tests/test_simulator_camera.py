@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from services.self_supervision.foothold_projector import project_points
+from services.self_supervision.foothold_projector import Pinhole
 from services.simulator import onboard_camera
 from services.simulator.simulation import Simulation
 from services.simulator.simulator_core import camera_model
@@ -28,7 +28,7 @@ def test_patch_corner_projects_onto_the_segmentation_edge(foam_view):
     is_board = cap.body_ids == sim.terrain.patch_bodies[board]
     corners = np.array([[p.x0, p.y0, 0.0], [p.x1, p.y0, 0.0], [p.x1, p.y1, 0.0], [p.x0, p.y1, 0.0]])
     # Through the published camera model, as the consumers of the camera frames project.
-    uv, z = project_points(camera_model(cap), corners)
+    uv, z = Pinhole.of(camera_model(cap)).project(corners)
     uvz = np.column_stack([uv, z])
     assert (uvz[:, 2] > 0).all() and (uvz[:, :2] > 2).all() and (uvz[:, :2] < 221).all(), "board must be in view"
     v, u = np.mgrid[0:224, 0:224]

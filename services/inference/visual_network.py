@@ -101,7 +101,7 @@ def visual_loss(
     prediction_weight: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The paper's w_recon * MSE(reconstruction) + w_pred * MSE(prediction), w_pred =
-    ``prediction_weight`` and w_recon = 1 - w_pred; returns (total, recon, pred).
+    ``prediction_weight`` (the paper: 0.1) and w_recon = 1 - w_pred; returns (total, recon, pred).
 
     ``labels_nan`` (N, 2) holds PHYSICAL friction and stiffness, NaN where a pixel (or one
     channel of it) has no label; the prediction term averages over labelled entries only and

@@ -26,7 +26,7 @@ RIM_POINTS = 16
 NEAR_PLANE_M = 0.05
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class Pinhole:
     """A camera's pinhole projection, parsed once from its CameraModel: a Mission Graph node
     projects every foothold walked near it, so it keeps one of these rather than re-reading
@@ -44,9 +44,9 @@ class Pinhole:
     @classmethod
     def of(cls, camera: CameraModel) -> Pinhole:
         T = camera_to_world(camera)
-        return cls(
-            T[:3, :3].copy(), T[:3, 3].copy(), camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height
-        )
+        rotation, position = T[:3, :3].copy(), T[:3, 3].copy()
+        rotation.flags.writeable = position.flags.writeable = False  # shared by whoever holds the pinhole
+        return cls(rotation, position, camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
 
     def project(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World points (N, 3) -> pixel coordinates (N, 2) as (u, v) and depth along the optical axis (N,)."""
@@ -64,11 +64,6 @@ def camera_to_world(camera: CameraModel) -> np.ndarray:
 
 def camera_position(camera: CameraModel) -> np.ndarray:
     return camera_to_world(camera)[:3, 3].copy()
-
-
-def project_points(camera: CameraModel, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World points (N, 3) -> pixel coordinates (N, 2) as (u, v) and depth along the optical axis (N,)."""
-    return Pinhole.of(camera).project(points_world)
 
 
 def footprint_rim(center_world: np.ndarray, radius: float, points: int = RIM_POINTS) -> np.ndarray:
@@ -100,8 +95,9 @@ def _fill_convex_polygon(poly_uv: np.ndarray, width: int, height: int) -> np.nda
     u_hi = np.where(flat, np.maximum(a[:, 0], b[:, 0]), u)
     left = np.where(crosses, u_lo, np.inf).min(axis=1)
     right = np.where(crosses, u_hi, -np.inf).max(axis=1)
-    j0 = np.maximum(np.ceil(left), 0).astype(np.int64)
-    j1 = np.minimum(np.floor(right), width - 1).astype(np.int64)
+    # Clipped to one column beyond the image before the cast, so far-off spans stay in range.
+    j0 = np.ceil(np.clip(left, -1, width)).astype(np.int64).clip(0, None)
+    j1 = np.floor(np.clip(right, -1, width)).astype(np.int64).clip(None, width - 1)
     counts = np.maximum(j1 - j0 + 1, 0)
     if not counts.any():
         return np.empty(0, dtype=np.int64)

@@ -39,13 +39,13 @@ class MissionNode:
     camera: CameraModel
     pose: Pose
     features: np.ndarray  # (H*W, C), pixel-major
-    pinhole: Pinhole = field(init=False)  # the camera's projection, parsed once
+    pinhole: Pinhole | None = None  # the camera's projection, parsed once (from `camera` if None)
     position: np.ndarray = field(init=False)  # camera position in the world
     label_sum: np.ndarray = field(init=False)  # (H*W, 2) float64: friction, stiffness sums
     label_count: np.ndarray = field(init=False)  # (H*W,) footprints covering each pixel
 
     def __post_init__(self) -> None:
-        self.pinhole = Pinhole.of(self.camera)
+        self.pinhole = self.pinhole or Pinhole.of(self.camera)
         self.position = self.pinhole.position
         pixels = self.camera.height * self.camera.width
         self.label_sum = np.zeros((pixels, 2))
@@ -152,7 +152,7 @@ class MissionGraph:
         )
         for victim in evicted:
             del self.nodes[victim]
-        node = MissionNode(node_id, msg.header.stamp_ns, msg.frame_seq, msg.camera, msg.pose, features)
+        node = MissionNode(node_id, msg.header.stamp_ns, msg.frame_seq, msg.camera, msg.pose, features, pinhole)
         for fp in footprints:
             node.add(fp)
         self.nodes[node_id] = node

@@ -19,10 +19,12 @@ class Settings(ServiceSettings):
 
     learning_rate: float = Field(default=1e-3, gt=0)
     weight_decay: float = Field(default=1e-3, ge=0)
-    # Measured on a 100 s outdoor graph: with 0.1 the network predicted asphalt's labels
-    # (mean 0.87) as 0.79 and grass's (0.66) as 0.71; 0.5 fits them closer without a worse mask.
+    # The paper's 0.1 balances its loss for 384-d DINOv2 features; the balance depends on the
+    # features' scale, and the paper chose it by grid search. With the filter-bank features,
+    # on a 100 s outdoor graph, 0.1 predicted asphalt's labels (mean 0.87) as 0.79 and grass's
+    # (0.66) as 0.71; 0.5 fits them (0.84, 0.67) with as good a mask (lockstep IoU 0.87 vs 0.86).
     prediction_weight: float = Field(
-        default=0.5, gt=0, lt=1, description="w_pred of the loss; the reconstruction's is 1 - w_pred"
+        default=0.5, gt=0, lt=1, description="w_pred of the loss (paper: 0.1); the reconstruction's is 1 - w_pred"
     )
     batch_nodes: int = Field(default=100, gt=0, le=1000, description="supervised nodes sampled per step (paper: 100)")
     batch_pixels: int = Field(default=2048, gt=0, le=1_000_000, description="supervised pixels per step, at most")
