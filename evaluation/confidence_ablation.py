@@ -53,7 +53,9 @@ class AblationCurve:
     materials: list[int]  # the truth's in-distribution materials: stood on and labelled in the dataset
 
     def at_step(self, step: int, which: str = "gmm") -> float | None:
-        """IoU of the last weights published at or before `step`."""
+        """IoU of the last weights published at or before `step`; None if the run stopped before it."""
+        if not self.steps or self.steps[-1] < step:
+            return None
         values = self.iou_gmm if which == "gmm" else self.iou_baseline
         before = [v for s, v in zip(self.steps, values, strict=True) if s <= step]
         return before[-1] if before else None
@@ -66,6 +68,7 @@ class AblationCurve:
         return {
             "images": self.images,
             "nodes_without_truth": self.nodes_without_truth,
+            "materials": self.materials,
             "iou_gmm_at_step_20": self.at_step(20),
             "iou_baseline_at_step_20": self.at_step(20, "baseline"),
             "first_step_gmm_iou_0.8": self.first_step_reaching(0.8),

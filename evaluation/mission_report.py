@@ -255,8 +255,9 @@ def _ablation_markdown(ablation: dict) -> list[str]:
         "",
         f"A fresh visual network trained by the trainer's core on the Mission Graph the mission left "
         f"({ablation['images']} images), every published weights version scored on all of them against the "
-        "materials stood on during the mission. Online (above) the IoU by step also waits for the robot "
-        "to reach each material; here every material is labelled from step 0, as in the paper's dataset.",
+        "materials stood on during the mission that the dataset labels. Online (above) the IoU by step also "
+        "waits for the robot to reach each material; here every one is labelled from step 0, as in the "
+        "paper's dataset.",
         "",
         "| metric | value |",
         "|---|---|",

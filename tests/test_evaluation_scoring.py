@@ -124,7 +124,8 @@ def test_ablation_curve_reads_the_iou_of_the_weights_served_at_a_step():
     assert curve.at_step(5) == 0.85 and curve.at_step(5, "baseline") == 0.5
     assert curve.first_step_reaching(0.8) == 4 and curve.first_step_reaching(0.8, "baseline") == 6
     assert curve.first_step_reaching(0.95) is None
-    assert curve.summary()["iou_gmm_at_step_20"] == 0.9
+    assert curve.at_step(20) is None  # the run stopped at step 6
+    assert curve.at_step(6) == 0.9 and curve.summary()["iou_gmm_final"] == 0.9
 
 
 def test_ablation_on_a_graph_without_supervision_trains_nothing(tmp_path):
