@@ -82,8 +82,12 @@ def test_training_lowers_the_loss_and_resumes(dataset, tmp_path):
     assert (tmp_path / "friction" / "last.pt").exists() and (tmp_path / "friction" / "curve.png").exists()
     card = (tmp_path / "models" / "friction.md").read_text()
     assert "python -m services.decoder.train" in card and "train_seeds" in card
-    resumed = _train(dataset, tmp_path, "friction", 5)
+    resumed = _train(dataset, tmp_path, "friction", 5, ("--lr", "3e-4"))
     assert [h["epoch"] for h in resumed["state"]["history"]] == [1, 2, 3, 4, 5]
+    # The resumed run went on at its own learning rate, and its run record says so.
+    saved = torch.load(tmp_path / "friction" / "last.pt", weights_only=False)
+    assert [g["lr"] for g in saved["optimizer"]["param_groups"]] == [3e-4]
+    assert [r["lr"] for r in resumed["state"]["runs"]] == [1e-3, 3e-4]
     assert resumed["state"]["history"][:4] == result["state"]["history"]
     # The card lists both runs, so the shipped checkpoint says how it was reached.
     assert [r["from_epoch"] for r in resumed["state"]["runs"]] == [0, 4]

@@ -129,6 +129,9 @@ def train(args: argparse.Namespace) -> dict:
         saved = torch.load(last, map_location="cpu", weights_only=False)
         model.load_state_dict(saved["model"])
         optimizer.load_state_dict(saved["optimizer"])
+        # The learning rate is this run's: a resumed run may go on at a lower one (--lr).
+        for group in optimizer.param_groups:
+            group["lr"] = args.lr
         rng.bit_generator.state = saved["rng"]
         torch.set_rng_state(saved["torch_rng"])
         state = saved["state"]
@@ -136,7 +139,7 @@ def train(args: argparse.Namespace) -> dict:
     if "runs" not in state:  # a checkpoint from before runs were recorded: its run is on the card
         state["runs"] = _earlier_run(args) if state["epoch"] else []
     state["runs"].append(
-        {"command": _command(), "train_hours": round(train_set.hours, 3), "from_epoch": state["epoch"]}
+        {"command": _command(), "train_hours": round(train_set.hours, 3), "from_epoch": state["epoch"], "lr": args.lr}
     )
     val_ends = val_set.ends(args.val_stride)
     started = time.monotonic()
