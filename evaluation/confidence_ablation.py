@@ -6,7 +6,8 @@ Graph a mission leaves behind: its nodes' dense features and supervision masks. 
 network is trained from step 0 by the trainer's own core, its batches served by the
 self-supervision core from a copy of the store, and every weights message the trainer publishes
 is scored as inference would serve it: each node's image, its GMM and WVN masks (inference's own
-thresholds) against the truth, the pixels of materials the robot stood on during the mission.
+thresholds) against the truth: the pixels of materials the robot stood on during the mission
+that the dataset labels (one seen only in evicted nodes has no label here).
 
 Online, the mission's IoU by learning step mixes two things: how fast the thresholds converge,
 and how fast the robot reaches new materials (which the camera sees seconds before a foot
