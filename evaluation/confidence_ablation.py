@@ -2,12 +2,12 @@
 
 The paper trains on a recorded outdoor dataset (82 images) and plots, as training proceeds, the
 mask IoU of its GMM threshold and of WVN's Gaussian threshold. Here the dataset is the Mission
-Graph a mission leaves behind: its nodes' dense features and supervision masks. A fresh visual
-network is trained from step 0 by the trainer's own core, its batches served by the
-self-supervision core from a copy of the store, and every weights message the trainer publishes
-is scored as inference would serve it: each node's image, its GMM and WVN masks (inference's own
-thresholds) against the truth: the pixels of materials the robot stood on during the mission
-that the dataset labels (one seen only in evicted nodes has no label here).
+Graph a mission leaves behind: its nodes' dense features and supervision masks. Every second
+node is held out; a fresh visual network is trained from step 0 on the others by the trainer's
+own core, its batches served by the self-supervision core from a copy of the store, and every
+weights message the trainer publishes is scored as inference would serve it: each held-out
+node's image, its GMM and WVN masks (inference's own thresholds) against the truth, the pixels
+of materials the robot stood on that the training nodes label.
 
 Online, the mission's IoU by learning step mixes two things: how fast the thresholds converge,
 and how fast the robot reaches new materials (which the camera sees seconds before a foot
@@ -46,12 +46,13 @@ from shared.service_main import load_service
 @dataclass(frozen=True)
 class AblationCurve:
     steps: list[int]  # learning step of each scored weights message
-    iou_gmm: list[float]  # mean over the dataset's images
+    iou_gmm: list[float]  # mean over the held-out images
     iou_baseline: list[float]
-    images: int  # nodes scored (those with a ground-truth material map)
+    images: int  # held-out nodes scored (every second node with a ground-truth material map)
+    training_images: int  # supervised nodes the network trained on
     nodes_without_truth: int
     frames: list[int]  # frame seq of each scored image
-    materials: list[int]  # the truth's in-distribution materials: stood on and labelled in the dataset
+    materials: list[int]  # the truth's in-distribution materials: stood on and labelled in training
 
     def at_step(self, step: int, which: str = "gmm") -> float | None:
         """IoU of the last weights published at or before `step`; None if the run stopped before it."""
@@ -68,6 +69,7 @@ class AblationCurve:
     def summary(self) -> dict[str, float | int | None]:
         return {
             "images": self.images,
+            "training_images": self.training_images,
             "nodes_without_truth": self.nodes_without_truth,
             "materials": self.materials,
             "iou_gmm_at_step_20": self.at_step(20),
@@ -122,6 +124,7 @@ def run_confidence_ablation(
         )
         try:
             nodes, dataset, materials = _dataset(graph_core.graph, material_maps, visited)
+            training = len(graph_core.graph.supervised_nodes())
             scored: list[tuple[int, float, float]] = []
             while dataset and trainer.step_count < steps:
                 (request,) = trainer.tick()
@@ -139,42 +142,52 @@ def run_confidence_ablation(
         iou_gmm=[g for _, g, _ in scored],
         iou_baseline=[b for _, _, b in scored],
         images=len(dataset),
-        nodes_without_truth=len(nodes) - len(dataset),
+        training_images=training,
+        nodes_without_truth=sum(n.frame_seq not in material_maps for n in nodes),
         frames=[image.frame_seq for image in dataset],
         materials=materials,
     )
 
 
 def _dataset(graph, material_maps: Mapping[int, np.ndarray], visited: set[int]):
-    """The graph's nodes the network can read (the newest node's feature dimension, as the
-    graph's batches), their images with truth, and the truth's materials: those stood on that
-    the dataset labels (a material seen only in evicted nodes has no label here)."""
+    """Split the graph's nodes the network can read (the newest node's feature dimension, as the
+    graph's batches) into training and held-out images, every second one held out (never the
+    newest, which the graph's batches key on). Held-out nodes leave the graph's memory, so the
+    network never trains on them; they are scored. The truth's materials: those stood on that
+    the training nodes label (a material seen only in evicted nodes has no label here).
+    Returns (the readable nodes, the held-out images, the materials)."""
     if not graph.supervised_nodes():
         return [], [], []
     channels = graph.nodes[max(graph.nodes)].features.shape[1]
     nodes = [n for n in graph.nodes.values() if n.features.shape[1] == channels]
     with_truth = [n for n in nodes if n.frame_seq in material_maps]
+    held_out = [n for n in with_truth[1::2] if n.id != max(graph.nodes)]
+    for n in held_out:
+        del graph.nodes[n.id]  # memory only: the copied store keeps it
     labelled = set()
-    for n in with_truth:
-        labelled |= set(np.unique(material_maps[n.frame_seq].ravel()[n.labelled_pixels()]).tolist())
+    for n in graph.supervised_nodes():
+        if n.frame_seq in material_maps:
+            labelled |= set(np.unique(material_maps[n.frame_seq].ravel()[n.labelled_pixels()]).tolist())
     materials = sorted(labelled & set(visited))
-    dataset = [
+    images = [
         _Image(
             n.frame_seq,
             torch.from_numpy(n.features.astype(np.float32)),
             (n.camera.height, n.camera.width),
             in_distribution(material_maps[n.frame_seq], materials),
         )
-        for n in with_truth
+        for n in held_out
     ]
-    return nodes, dataset, materials
+    if not graph.supervised_nodes():  # everything labelled was held out: nothing to train on
+        return nodes, [], materials
+    return nodes, images, materials
 
 
 @torch.no_grad()
 def _score(
     weights: ModelWeights, dataset: list[_Image], gmm: GmmThreshold, baseline_k: float
 ) -> tuple[int, float, float]:
-    """The step's mean IoU over the dataset, GMM and WVN, for the weights as inference loads them."""
+    """The step's mean IoU over the held-out images, GMM and WVN, for the weights as inference loads them."""
     net = load_weights(weights, feature_dim=dataset[0].features.shape[1]).eval()
     gmm_iou, baseline_iou = [], []
     for image in dataset:
@@ -203,7 +216,7 @@ def plot_ablation(curve: AblationCurve, path: Path) -> None:
         xlabel="learning step",
         ylabel="confidence-mask IoU",
         ylim=(0, 1.02),
-        title=f"abl1: fresh network on the mission's {curve.images} graph images",
+        title=f"abl1: fresh network, {curve.training_images} graph images; IoU on {curve.images} held out",
     )
     ax.legend(loc="lower right")
     fig.tight_layout()

@@ -253,11 +253,11 @@ def _ablation_markdown(ablation: dict) -> list[str]:
     lines = [
         "## Confidence mask against the learning step, on a fixed dataset (paper `abl1`)",
         "",
-        f"A fresh visual network trained by the trainer's core on the Mission Graph the mission left "
-        f"({ablation['images']} images), every published weights version scored on all of them against the "
-        "materials stood on during the mission that the dataset labels. Online (above) the IoU by step also "
-        "waits for the robot to reach each material; here every one is labelled from step 0, as in the "
-        "paper's dataset.",
+        "A fresh visual network trained by the trainer's core on every second node of the Mission Graph "
+        f"the mission left ({ablation['training_images']} images), every published weights version scored on "
+        f"the {ablation['images']} held-out ones against the materials stood on that the training nodes "
+        "label. Online (above) the IoU by step also waits for the robot to reach each material; here every "
+        "one is labelled from step 0, as in the paper's dataset.",
         "",
         "| metric | value |",
         "|---|---|",

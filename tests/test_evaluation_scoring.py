@@ -116,6 +116,7 @@ def test_ablation_curve_reads_the_iou_of_the_weights_served_at_a_step():
         iou_gmm=[0.5, 0.85, 0.9],
         iou_baseline=[0.4, 0.5, 0.81],
         images=3,
+        training_images=3,
         nodes_without_truth=0,
         frames=[10, 20, 30],
         materials=[0, 7],

@@ -21,7 +21,7 @@ def test_an_unknown_service_is_refused_before_anything_is_built():
 
 
 def test_a_mission_closes_the_loop_and_replays_identically():
-    first, ablation = run_lockstep(8.0, ablation_steps=6)
+    first, _ = run_lockstep(8.0)
     second, _ = run_lockstep(8.0)
     assert first.footholds > 50
     assert max(first.weights_step) > 5  # the trainer published weights and inference served them
@@ -29,8 +29,12 @@ def test_a_mission_closes_the_loop_and_replays_identically():
     # Time comes from message headers only: the same mission, frame by frame.
     np.testing.assert_equal([f.__dict__ for f in first.frames], [f.__dict__ for f in second.frames])  # NaN == NaN
     assert first.visited == second.visited
-    # Figure abl1 on the graph the mission left: a fresh network, scored at every published version.
-    assert ablation.steps == [2, 4, 6]
-    assert ablation.images >= 3 and ablation.nodes_without_truth == 0
-    assert set(ablation.materials) <= set(first.visited) and ablation.materials
+
+
+def test_abl1_on_the_graph_a_mission_left_scores_held_out_images():
+    scorer, ablation = run_lockstep(20.0, ablation_steps=10)
+    # A fresh network, scored at every published version on the nodes it did not train on.
+    assert ablation.steps == [2, 4, 6, 8, 10]
+    assert ablation.images >= 3 and ablation.training_images >= 3 and ablation.nodes_without_truth == 0
+    assert set(ablation.materials) <= set(scorer.visited) and ablation.materials
     assert ablation.iou_gmm[-1] > 0.7
