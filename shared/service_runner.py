@@ -35,7 +35,7 @@ class Inbox:
         self._cv = threading.Condition()
         self._fifo: deque[tuple[str, Frame]] = deque()
         self._latest: OrderedDict[str, Frame] = OrderedDict()
-        self._capacity = capacity
+        self.capacity = capacity
         self._closing = False
         self.superseded = 0  # latest-only samples replaced before they were processed
 
@@ -46,7 +46,7 @@ class Inbox:
                     self.superseded += 1
                 self._latest[key] = payload
             else:
-                while len(self._fifo) >= self._capacity and not self._closing:
+                while len(self._fifo) >= self.capacity and not self._closing:
                     self._cv.wait(0.05)
                 if self._closing:
                     return False
@@ -298,6 +298,10 @@ class ServiceRunner:
             item = self.inbox.pop(max(0.0, min(wait, 0.1)))
             if item is not None:
                 self._handle(item)
+                # With a tick always due, one message per tick would let the queue grow: serve
+                # what has already arrived (bounded by the inbox) before the next tick.
+                if period is not None and self._clock() >= next_tick:
+                    self.process_pending(limit=self.inbox.capacity)
 
     def close(self) -> None:
         self._state = "stopping"

@@ -198,9 +198,11 @@ class _SlowTickProbe(ProbeCore):
 
 
 @pytest.mark.parametrize(
-    "tick_hz, tick_s", [(0.0, 0.0), (100.0, 0.03)], ids=["as-fast-as-possible", "tick-slower-than-its-period"]
+    "tick_hz, tick_s, max_ticks",
+    [(0.0, 0.0, None), (100.0, 0.03, 10)],
+    ids=["as-fast-as-possible", "tick-slower-than-its-period"],
 )
-def test_a_ticking_core_that_is_always_due_still_gets_its_messages(tick_hz, tick_s):
+def test_a_ticking_core_that_is_always_due_still_gets_its_messages(tick_hz, tick_s, max_ticks):
     bus, core, runner = _runner(_SlowTickProbe(tick_s), tick_hz=tick_hz)
     assert runner.tick_period_s() == (0.0 if tick_hz == 0 else 1.0 / tick_hz)
     stop = threading.Event()
@@ -208,13 +210,17 @@ def test_a_ticking_core_that_is_always_due_still_gets_its_messages(tick_hz, tick
     th.start()
     try:
         key = keys.key(t.FOOTHOLD, "r1")
-        for seq in range(3):
+        sent = 40
+        for seq in range(sent):
             bus.put(key, encode(_foothold(seq)), QoS.RELIABLE)
         end = time.monotonic() + 5.0
-        while len(core.footholds) < 3 and time.monotonic() < end:
-            time.sleep(0.01)
-        assert [f.header.seq for f in core.footholds] == [0, 1, 2]
+        while len(core.footholds) < sent and time.monotonic() < end:
+            time.sleep(0.001)
+        ticks_when_served = core.ticks
+        assert [f.header.seq for f in core.footholds] == list(range(sent))
         assert len(runner.inbox) == 0 and core.ticks >= 1
+        if max_ticks is not None:  # what had arrived was served together, not one message per tick
+            assert ticks_when_served <= max_ticks
     finally:
         stop.set()
         th.join(2.0)
