@@ -23,7 +23,7 @@ import torch
 
 from proto import topics as t
 from proto.arrays import NDArray
-from proto.messages import CameraFrame, CameraModel, Header, Pose
+from proto.messages import CameraFrame, CameraModel, Header, ModelWeights, Pose, TrainingBatch
 from services.inference.dinov2_backbone import CHECKPOINT_NAME, Dinov2Backbone
 from services.inference.service import Settings, build_core
 from services.inference.visual_network import VisualNetwork, weights_message
@@ -112,23 +112,54 @@ def _rows(label: str, settings: Settings, frames: int, target_hz: str) -> list[t
     ]
 
 
-PROXY_FRAMES, PROXY_STEPS_BETWEEN, PROXY_TRAIN_STEPS = 60, 100, 400
+PROXY_FRAMES, PROXY_STEPS_BETWEEN, PROXY_TRAIN_STEPS = 60, 100, 50
 NEAR_ROWS = 40  # of 56: supervision only where footholds land, the ground close to the robot
+
+
+def _train_like_the_trainer(x: np.ndarray, y: np.ndarray, context: np.ndarray) -> ModelWeights:
+    """The weights the trainer core, on its defaults, publishes after PROXY_TRAIN_STEPS steps, each on
+    a batch of its size drawn from the supervised pixels ``x`` (labels ``y``)."""
+    from services.trainer.service import Settings as TrainerSettings
+    from services.trainer.service import build_core as build_trainer
+
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory(prefix="ptp-bench-proxy-") as state:
+        settings = TrainerSettings(
+            robot="bench",
+            checkpoint_path=Path(state) / "trainer.pt",
+            publish_every=PROXY_TRAIN_STEPS,
+            checkpoint_every=10**9,
+        )
+        trainer = build_trainer(settings)
+        try:
+            for step in range(PROXY_TRAIN_STEPS):
+                pick = rng.integers(0, len(x), settings.batch_pixels)
+                batch = TrainingBatch(
+                    header=Header(stamp_ns=step, seq=step, source="bench"),
+                    features=NDArray.from_numpy(x[pick]),
+                    labels=NDArray.from_numpy(y[pick]),
+                    context_features=NDArray.from_numpy(context[rng.integers(0, len(context), settings.batch_pixels)]),
+                    node_count=PROXY_FRAMES // 2,
+                    supervised_node_count=PROXY_FRAMES // 2,
+                )
+                published = [o.message for o in trainer.step(Envelope(t.TRAINING_BATCH, "bench", batch))]
+        finally:
+            trainer.close()
+    (weights,) = [m for m in published if isinstance(m, ModelWeights)]
+    return weights
 
 
 def _vision_proxy_rows() -> list[tuple[str, str, str]]:
     from evaluation.mission_scorer import iou
-    from services.inference.confidence import GmmThreshold, gaussian_threshold
+    from services.inference.confidence import GmmThreshold, confidence_masks
     from services.inference.features import FilterBankExtractor
-    from services.inference.visual_network import visual_loss
+    from services.inference.visual_network import load_weights, pixel_reconstruction_error
     from services.simulator.materials import BY_NAME
     from services.simulator.scenarios import OUTDOOR_WALKED
     from services.simulator.simulation import Simulation
-    from services.trainer.service import Settings as TrainerSettings
 
     print(f"inference bench: rendering {PROXY_FRAMES} outdoor frames ...", file=sys.stderr)
     sim = Simulation("outdoor", seed=0, visual=True)
-    sim.robot.set_visible(False)  # what the onboard camera sees, as the simulator service renders it
     ext = FilterBankExtractor()
     feats, labels, walked, materials = [], [], [], []
     walked_ids = [BY_NAME[n].id for n in OUTDOOR_WALKED]
@@ -154,25 +185,12 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
         (f[(w & near).ravel()], y[(w & near).ravel()])
         for f, y, w in zip(feats[:half], labels[:half], walked[:half], strict=True)
     ]
-    x = torch.from_numpy(np.concatenate([a for a, _ in sup]))
-    y = torch.from_numpy(np.concatenate([b for _, b in sup]))
-    torch.manual_seed(0)
-    net = VisualNetwork(ext.feature_dim)
-    # The trainer's defaults for what it shares with this proxy.
-    trainer = {
-        k: TrainerSettings.model_fields[k].default for k in ("learning_rate", "weight_decay", "prediction_weight")
-    }
-    opt = torch.optim.Adam(net.parameters(), lr=trainer["learning_rate"], weight_decay=trainer["weight_decay"])
-    for _ in range(PROXY_TRAIN_STEPS):
-        idx = torch.randint(0, len(x), (1000,))
-        loss = visual_loss(net(x[idx]), x[idx], y[idx], prediction_weight=trainer["prediction_weight"])[0]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    with torch.no_grad():
-        err = ((net(x)[0] - x) ** 2).mean(dim=1)
-    wvn = gaussian_threshold(float(err.mean()), float(err.std()), 2.0)
-    gmm = GmmThreshold()
+    x = np.concatenate([a for a, _ in sup])
+    y = np.concatenate([b for _, b in sup])
+    context = np.concatenate(feats[:half])
+    weights = _train_like_the_trainer(x, y, context)
+    net = load_weights(weights, feature_dim=ext.feature_dim).eval()
+    gmm, baseline_k = GmmThreshold(), Settings.model_fields["baseline_k"].default
     # Patches of one material draw their friction from a range, and look alike. For comparison with
     # the network's error: the error of predicting each material's mean friction over the training
     # half, on the same held-out pixels (not evaluation.mission_scorer.appearance_floor, which uses
@@ -182,11 +200,15 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
     iou_gmm, iou_wvn, fric_err, floor_err = [], [], [], []
     for f, lab, truth, mat in zip(feats[half:], labels[half:], walked[half:], materials[half:], strict=True):
         xt = torch.from_numpy(f)
-        recon, friction, _ = net.predict_physical(xt)
-        e = ((recon - xt) ** 2).mean(dim=1).numpy().reshape(56, 56)
-        mask = gmm(e, wvn).mask
+        with torch.no_grad():
+            recon, friction, _ = net.predict_physical(xt)
+        e = pixel_reconstruction_error(recon, xt).numpy().reshape(56, 56)
+        gmm_mask, wvn_mask = confidence_masks(
+            e, gmm, weights.supervised_error_mean, weights.supervised_error_std, baseline_k
+        )
+        mask = gmm_mask.mask
         iou_gmm.append(iou(mask, truth))
-        iou_wvn.append(iou(e <= wvn, truth))
+        iou_wvn.append(iou(wvn_mask.mask, truth))
         ok = mask.ravel() & np.isfinite(lab[:, 0])
         fric_err.extend(np.abs(friction.numpy()[ok] - lab[ok, 0]))
         known = ok & np.isin(mat, list(material_mean))

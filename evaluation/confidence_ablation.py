@@ -109,7 +109,6 @@ def run_confidence_ablation(
     _, inference = load_service("inference")
     inference_settings = inference.Settings(**settings.get("inference", {}))
     gmm = GmmThreshold(inference_settings.gmm_samples, inference_settings.seed)
-    threads = torch.get_num_threads()  # building the trainer sets its own; the caller keeps theirs
     with tempfile.TemporaryDirectory(prefix="ptp-abl1-") as state:
         # A consistent copy (the store is in WAL mode): batches come from the graph as the mission
         # left it, and the mission's store is not touched.
@@ -136,7 +135,6 @@ def run_confidence_ablation(
         finally:
             trainer.close()
             graph_core.close()
-            torch.set_num_threads(threads)
     return AblationCurve(
         steps=[s for s, _, _ in scored],
         iou_gmm=[g for _, g, _ in scored],

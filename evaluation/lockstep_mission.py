@@ -49,7 +49,10 @@ class LockstepMission:
         self.services: list[LockstepService] = []
         for spec in SERVICES:
             _, module = load_service(spec.name)
-            core = module.build_core(module.Settings(**settings.get(spec.name, {})))
+            service_settings = module.Settings(**settings.get(spec.name, {}))
+            # One process stands in for all of them; every service's default is one torch thread.
+            service_settings.configure_process()
+            core = module.build_core(service_settings)
             period = round(1e9 / spec.rate_hz) if spec.ticks else 0
             self.services.append(LockstepService(spec, core, period))
         self.readers = defaultdict(list)

@@ -57,6 +57,7 @@ def replay_through(service: str, recording: Path, settings_overrides: dict | Non
     then its answer to each query it serves (replay_query), so what it serves is replayed too."""
     s, module = load_service(service)
     settings = module.Settings(**(settings_overrides or {}))
+    settings.configure_process()
     bus = InMemoryBus()
     core = module.build_core(settings)
     runner = ServiceRunner(core, s, bus, settings)

@@ -17,14 +17,9 @@ from pathlib import Path
 from proto import keys
 from proto.messages import ALL_MESSAGES, SCHEMA_VERSION
 from proto.topics import ALL_TOPICS, status_topic
+from shared.codec import FRAME_LAYOUT
 
 SCHEMA_DIR = Path(__file__).resolve().parent / "schema"
-# The layout shared/codec.py writes, in one line.
-FRAME = (
-    "Zenoh payload: the bytes of the message's largest array alone (empty without arrays); "
-    "Zenoh attachment: b'PTP\\x01' | u32 LE body length | msgpack [type name, fields] | the other arrays' bytes; "
-    "each array is {'__nd__': [dtype, shape, offset, size]}, offset -1 = the payload, else into the bytes after the body"
-)
 
 
 def rendered() -> dict[str, str]:
@@ -36,7 +31,7 @@ def rendered() -> dict[str, str]:
     status = status_topic("*")
     index = {
         "schema_version": SCHEMA_VERSION,
-        "frame": FRAME,
+        "frame": FRAME_LAYOUT,
         "topics": [
             {
                 "key": keys.pattern(t),

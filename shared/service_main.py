@@ -36,6 +36,7 @@ def main(name: str, argv: Sequence[str] | None = None) -> None:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    settings.configure_process()
     core = module.build_core(settings)
     bus = ZenohBus(build_config(spec.port))
     runner = ServiceRunner(core, spec, bus, settings)

@@ -18,6 +18,22 @@ class ServiceSettings(BaseSettings):
         default=None, ge=0, description="override the table's tick rate; 0 = as fast as possible"
     )
 
+    def configure_process(self) -> None:
+        """Process-wide settings. Whatever runs a core as its process applies them (the service
+        entry point, the lockstep mission, process replay); ``build_core`` never does, so building
+        a core inside another program leaves that program as it was."""
+
+
+class TorchServiceSettings(ServiceSettings):
+    """Settings of a service whose core runs torch."""
+
+    torch_threads: int = Field(default=1, ge=1, description="torch intra-op threads; the stack shares few cores")
+
+    def configure_process(self) -> None:
+        import torch  # here, so that services without torch do not load it
+
+        torch.set_num_threads(self.torch_threads)
+
 
 def service_config(service: str) -> SettingsConfigDict:
     return SettingsConfigDict(env_prefix=f"PTP_{service.upper()}_", extra="forbid", cli_kebab_case=True)

@@ -117,3 +117,24 @@ def test_exported_json_schemas_are_current():
     status = status_topic("simulator")
     assert index["status"] == {"key": keys.status_pattern(), "message": "ServiceStatus", "qos": status.qos.value}
     assert "largest array" in index["frame"] and "offset -1" in index["frame"]
+
+
+def test_building_a_core_leaves_process_settings_to_the_process(tmp_path):
+    import torch
+
+    from shared.settings import TorchServiceSettings
+
+    before = torch.get_num_threads()
+    other = before + 1
+    try:
+        for name, extra in (("decoder", {}), ("inference", {}), ("trainer", {"checkpoint_path": tmp_path / "t.pt"})):
+            module = importlib.import_module(f"services.{name}.service")
+            settings = module.Settings(torch_threads=other, **extra)
+            assert isinstance(settings, TorchServiceSettings), name
+            module.build_core(settings).close()
+            assert torch.get_num_threads() == before, f"building the {name} core changed torch's threads"
+            settings.configure_process()
+            assert torch.get_num_threads() == other
+            torch.set_num_threads(before)
+    finally:
+        torch.set_num_threads(before)

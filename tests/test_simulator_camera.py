@@ -13,7 +13,6 @@ from services.simulator.simulator_core import camera_model
 def foam_view():
     # The robot stands on concrete facing +x with the foam board (x 0.5..2.5, y +-0.75) ahead.
     sim = Simulation("foam", 0, visual=True)
-    sim.robot.set_visible(False)
     for _ in range(20):
         sim.step()
     cap = sim.capture(224, 224)
@@ -70,9 +69,8 @@ def test_robot_body_is_hidden_from_the_onboard_camera(foam_view):
     sim, cap, _ = foam_view
     assert not (cap.body_ids == sim.robot.body).any()
     sim.robot.set_visible(True)
-    try:
-        eye = sim.state.position + np.array([-1.0, -1.0, 0.8])
-        behind = onboard_camera.capture(sim.client, cap.intrinsics, onboard_camera.look_at(eye, sim.state.position))
-        assert (behind.body_ids == sim.robot.body).any(), "a visible robot must show from outside"
-    finally:
-        sim.robot.set_visible(False)
+    eye = sim.state.position + np.array([-1.0, -1.0, 0.8])
+    behind = onboard_camera.capture(sim.client, cap.intrinsics, onboard_camera.look_at(eye, sim.state.position))
+    assert (behind.body_ids == sim.robot.body).any(), "a visible robot must show from outside"
+    # The onboard camera hides it again itself.
+    assert not (sim.capture(64, 64).body_ids == sim.robot.body).any()

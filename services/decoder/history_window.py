@@ -10,6 +10,7 @@ from __future__ import annotations
 import enum
 from collections import deque
 from dataclasses import dataclass
+from itertools import islice
 
 import numpy as np
 
@@ -58,7 +59,8 @@ class HistoryWindow:
 
     def contacts(self, last: int) -> np.ndarray:
         """(n <= last, 4) contact flags of the newest steps."""
-        return np.stack([s.contact for s in list(self.steps)[-last:]])
+        newest_first = [s.contact for s in islice(reversed(self.steps), last)]
+        return np.stack(newest_first[::-1])
 
     def __len__(self) -> int:
         return len(self.steps)

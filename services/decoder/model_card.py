@@ -7,7 +7,7 @@ from pathlib import Path
 
 
 def _reproduce(card: dict) -> list[str]:
-    runs = card.get("runs") or [{"command": card["command"]}]
+    runs = card["runs"]
     if len(runs) == 1:
         return [f"    {runs[0]['command']}"]
     lines = ["Runs in order, each resuming the one before (from its `last.pt`):", ""]

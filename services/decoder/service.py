@@ -3,24 +3,22 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import fields
 from pathlib import Path
 from typing import Literal
 
-import torch
 from pydantic import Field
 
 from services.decoder.decoder_core import CoreParams, DecoderCore
 from services.decoder.streaming_twin import StreamingTwin
 from services.decoder.twin_estimator import TwinEstimator
-from shared.settings import ServiceSettings, service_config
+from shared.settings import TorchServiceSettings, service_config
 
 log = logging.getLogger(__name__)
 
 SHIPPED_MODELS = Path(__file__).resolve().parents[2] / "models" / "decoder"
 
 
-class Settings(ServiceSettings):
+class Settings(TorchServiceSettings):
     model_config = service_config("decoder")
 
     friction_checkpoint: Path = SHIPPED_MODELS / "friction.pt"
@@ -41,7 +39,6 @@ class Settings(ServiceSettings):
         description="while stable, one foothold label per foot every N steps",
     )
     foot_radius_m: float = Field(default=CoreParams.foot_radius_m, gt=0, le=0.5, description="A1 toe radius")
-    torch_threads: int = Field(default=1, ge=1)
     runtime: Literal["compiled", "torch"] = Field(
         default="compiled",
         description="compiled: the numba streaming twin; torch: the batch model on every window (the reference)",
@@ -49,9 +46,15 @@ class Settings(ServiceSettings):
 
 
 def build_core(settings: Settings) -> DecoderCore:
-    torch.set_num_threads(settings.torch_threads)
-    shared = {f.name: getattr(settings, f.name) for f in fields(CoreParams) if f.name in Settings.model_fields}
-    params = CoreParams(period_ns=round(settings.control_period_s * 1e9), **shared)
+    params = CoreParams(
+        period_ns=round(settings.control_period_s * 1e9),
+        gap_factor=settings.gap_factor,
+        min_valid_steps=settings.min_valid_steps,
+        contact_window=settings.contact_window,
+        contact_min=settings.contact_min,
+        label_period_steps=settings.label_period_steps,
+        foot_radius_m=settings.foot_radius_m,
+    )
     twin = TwinEstimator.load(settings.friction_checkpoint, settings.stiffness_checkpoint)
     estimator: StreamingTwin | TwinEstimator = twin
     if settings.runtime == "compiled":

@@ -123,7 +123,7 @@ def train(args: argparse.Namespace) -> dict:
     optimizer = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     loss_fn = WeightedLoss(args.model, train_set.labels, args.huber_beta)
     rng = np.random.default_rng(args.seed)
-    state = {"epoch": 0, "history": [], "best_val": float("inf"), "best_epoch": -1, "best_state": None}
+    state = {"epoch": 0, "history": [], "best_val": float("inf"), "best_epoch": -1, "best_state": None, "runs": []}
     last = args.out / "last.pt"
     if last.exists() and not args.fresh:
         saved = torch.load(last, map_location="cpu", weights_only=False)
@@ -136,8 +136,6 @@ def train(args: argparse.Namespace) -> dict:
         torch.set_rng_state(saved["torch_rng"])
         state = saved["state"]
         print(f"[{args.model}] resumed after epoch {state['epoch']}", file=sys.stderr)
-    if "runs" not in state:  # a checkpoint from before runs were recorded: its run is on the card
-        state["runs"] = _earlier_run(args) if state["epoch"] else []
     state["runs"].append(
         {"command": _command(), "train_hours": round(train_set.hours, 3), "from_epoch": state["epoch"], "lr": args.lr}
     )
@@ -226,19 +224,11 @@ def _command() -> str:
     return "python -m services.decoder.train " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
-def _earlier_run(args: argparse.Namespace) -> list[dict]:
-    if not args.export.exists():
-        return []
-    card = Checkpoint.load(args.export).card
-    return [{"command": card["command"], "train_hours": card["data"]["train_hours"], "from_epoch": 0}]
-
-
 def export(args: argparse.Namespace, result: dict) -> None:
     state = result["state"]
     best = state["history"][state["best_epoch"] - 1]
     card = {
         "model": args.model,
-        "command": _command(),
         # Every run that led here, in order; a resumed run continues the one before it.
         "runs": state["runs"],
         "data": {

@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-import torch
 from pydantic import Field
 
 from services.inference.confidence import GmmThreshold
@@ -13,10 +12,10 @@ from services.inference.dinov2_backbone import load_dinov2
 from services.inference.features import Dinov2Extractor, FeatureExtractor, FilterBankExtractor
 from services.inference.inference_core import InferenceCore
 from shared.service_core import ServiceCore
-from shared.settings import ServiceSettings, service_config
+from shared.settings import TorchServiceSettings, service_config
 
 
-class Settings(ServiceSettings):
+class Settings(TorchServiceSettings):
     model_config = service_config("inference")
 
     backend: Literal["filterbank", "dinov2"] = Field(
@@ -33,7 +32,6 @@ class Settings(ServiceSettings):
     baseline_k: float = Field(default=2.0, gt=0, description="WVN baseline threshold: mean + k * std")
     features_dtype: Literal["float16", "float32"] = "float16"
     seed: int = Field(default=0, ge=0)
-    torch_threads: int = Field(default=1, ge=1, description="CPU threads for torch (the stack shares 2 cores)")
 
 
 def build_extractor(settings: Settings) -> FeatureExtractor:
@@ -44,7 +42,6 @@ def build_extractor(settings: Settings) -> FeatureExtractor:
 
 
 def build_core(settings: Settings) -> ServiceCore:
-    torch.set_num_threads(settings.torch_threads)
     return InferenceCore(
         build_extractor(settings),
         robot=settings.robot,

@@ -57,12 +57,16 @@ class A1Robot:
             # Own collision group, so height rays (terrain mask only) never hit the robot.
             pb.setCollisionFilterGroupMask(self.body, link, ROBOT_GROUP, TERRAIN_GROUP, physicsClientId=client)
         self._colors = {v[1]: v[7] for v in pb.getVisualShapeData(self.body, physicsClientId=client)}
+        self.visible = True
         self.standing_joints = kin.inverse(NOMINAL_FOOT_HIP + np.array([0.0, 0.0, -GaitParams().body_height])).reshape(
             12
         )
 
     def set_visible(self, visible: bool) -> None:
         """Show or hide the robot in rendered images (zero alpha is skipped by the renderer)."""
+        if visible == self.visible:
+            return
+        self.visible = visible
         for link, rgba in self._colors.items():
             colour = rgba if visible else (*rgba[:3], 0.0)
             pb.changeVisualShape(self.body, link, rgbaColor=colour, physicsClientId=self.client)

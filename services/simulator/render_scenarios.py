@@ -29,9 +29,8 @@ def render(scenario: str, seed: int, walk_s: float, out: str, size: int) -> list
     sim = Simulation(scenario, seed, visual=True)
     for _ in range(int(walk_s / CONTROL_DT)):
         sim.step()
-    sim.robot.set_visible(False)
     cap = sim.capture(size, size)
-    sim.robot.set_visible(True)
+    sim.robot.set_visible(True)  # the views from outside show the robot
     x0, y0, x1, y1 = sim.scenario.layout.bounds
     centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])
     extent = max(x1 - x0, y1 - y0)

@@ -150,8 +150,9 @@ class Simulation:
             self._restart_somewhere()
 
     def capture(self, width: int, height: int) -> onboard_camera.Capture:
-        """Onboard camera image at the current state. The robot is rendered unless the caller hides it
-        first (``self.robot.set_visible(False)``, as SimulatorCore and render_scenarios do)."""
+        """Onboard camera image at the current state. The camera does not see the robot's own body;
+        a render from outside shows it after ``self.robot.set_visible(True)``."""
+        self.robot.set_visible(False)
         T = onboard_camera.camera_pose(self.state.position, self.state.rotation)
         return onboard_camera.capture(self.client, onboard_camera.Intrinsics.from_fov(width, height), T)
 

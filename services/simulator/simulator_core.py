@@ -58,8 +58,6 @@ class SimulatorCore(ServiceCore):
         self.commands_rejected = 0
         self.frames = 0
         self._camera_every = max(1, round(1.0 / (camera.rate_hz * CONTROL_DT))) if camera.enabled else 0
-        if camera.enabled:
-            self.sim.robot.set_visible(False)
 
     def step(self, envelope: Envelope) -> list[Envelope]:
         msg = envelope.message

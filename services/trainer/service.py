@@ -5,16 +5,15 @@ from __future__ import annotations
 from dataclasses import fields
 from pathlib import Path
 
-import torch
 from pydantic import Field
 
 from services.inference.visual_network import HIDDEN
 from services.trainer.trainer_core import TrainerConfig, TrainerCore
 from shared.service_core import ServiceCore
-from shared.settings import ServiceSettings, service_config
+from shared.settings import TorchServiceSettings, service_config
 
 
-class Settings(ServiceSettings):
+class Settings(TorchServiceSettings):
     model_config = service_config("trainer")
 
     learning_rate: float = Field(default=1e-3, gt=0)
@@ -38,12 +37,10 @@ class Settings(ServiceSettings):
     checkpoint_every: int = Field(default=10, ge=1, description="checkpoint every N steps (and on close)")
     error_momentum: float = Field(default=0.1, gt=0, le=1, description="running supervised-error statistics")
     seed: int = Field(default=0, ge=0)
-    torch_threads: int = Field(default=1, ge=1, description="intra-op threads; the stack shares few cores")
     checkpoint_path: Path = Path("var/trainer/checkpoint.pt")
 
 
 def build_core(settings: Settings) -> ServiceCore:
-    torch.set_num_threads(settings.torch_threads)
     # Every TrainerConfig field is a setting of the same name.
     config = TrainerConfig(**{f.name: getattr(settings, f.name) for f in fields(TrainerConfig)})
     return TrainerCore(config, robot=settings.robot)
