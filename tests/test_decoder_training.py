@@ -135,7 +135,33 @@ def test_evaluation_report_has_every_part(dataset, tmp_path):
     assert len(report["scenarios"]["whiteboard"]["transitions"]) == 4
     assert [p["source"].split(",")[0] for p in report["data_curve"]] == ["retrained", "shipped models"]
     assert report["data_curve"][0]["train_hours"] < report["data_curve"][1]["train_hours"]
-    for fig in ("histboth.png", "phy_sim.png", "data_curve.png", "report.json"):
+    for point in report["data_curve"]:  # each point compares ours with the baseline
+        assert {"mae_friction", "mae_baseline_friction", "mae_stiffness", "mae_baseline_stiffness"} <= point.keys()
+    observability = report["friction_observability"]
+    assert len(observability["slip_by_friction"]) == 10
+    assert sum(r["stance_steps"] for r in observability["slip_by_friction"]) > 0
+    assert abs(sum(r["share"] for r in observability["error_by_contact"]) - 1.0) < 1e-9
+    for fig in ("histboth.png", "phy_sim.png", "data_curve.png", "friction_observability.png", "report.json"):
         assert (tmp_path / "report" / fig).stat().st_size > 0
     assert json.loads((tmp_path / "report" / "report.json").read_text())["checks"].keys() == report["checks"].keys()
     assert "Test split" in (tmp_path / "models" / "friction.md").read_text()
+
+
+def test_stance_steps_count_contact_on_the_labelled_terrain_only():
+    from services.decoder.dataset import Episode
+    from services.decoder.friction_observability import stance_steps_on_label
+    from services.decoder.observation import CONTACT_COLUMNS
+
+    steps = 30
+    proprio = np.zeros((steps, proprio_dim()), np.float32)
+    contact = np.ones((steps, 4), np.float32)
+    contact[10:13, 0] = 0.0  # foot 0 swings over a patch border at step 10
+    proprio[:, CONTACT_COLUMNS] = contact
+    friction = np.full((steps, 4), 0.2, np.float32)
+    friction[10:, 0] = 0.8
+    first = np.where(np.arange(steps) >= 25, 25, 0)  # a reset at step 25
+    episode = Episode("e", "test", 0, 0.02, proprio, np.zeros((steps, 1), np.float32), friction, friction, first)
+    stood = stance_steps_on_label(WindowSet([episode], 50, "friction"), np.array([5, 11, 20, 27]))
+    # Foot 0: 6 steps on 0.2; none yet on 0.8; steps 13-20 on 0.8; after the reset, 25-27.
+    np.testing.assert_array_equal(stood[:, 0], [6, 0, 8, 3])
+    np.testing.assert_array_equal(stood[:, 1], [6, 12, 21, 3])

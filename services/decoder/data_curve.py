@@ -1,8 +1,9 @@
 """Test MAE against the amount of training data: ``python -m services.decoder.data_curve``.
 
-Retrains friction and stiffness networks on the first N sim-hours of the train split (same
-hyper-parameters, a bounded wall time each) and writes ``models/decoder/data_curve.json``;
-the evaluation report adds the shipped models as the full-data point.
+Retrains the friction and stiffness networks and the baseline on the first N sim-hours of the
+train split (same hyper-parameters, a bounded wall time each, the same for all three) and writes
+``models/decoder/data_curve.json``; the evaluation report adds the shipped models as the
+full-data point.
 """
 
 from __future__ import annotations
@@ -22,9 +23,14 @@ from services.decoder.physical_decoder import Checkpoint
 
 
 def split_mae(checkpoints: dict[str, Checkpoint], test: WindowSet, ends: np.ndarray) -> dict[str, float]:
+    """mae_friction, mae_stiffness (ours) and mae_baseline_friction, mae_baseline_stiffness."""
     pred = predict(checkpoints, test, ends)
     truth = {"friction": test.labels[ends, :4], "stiffness": test.labels[ends, 4:]}
-    return {f"mae_{n}": float(np.abs(pred[n] - truth[n]).mean()) for n in checkpoints if n in truth}
+    return {
+        f"mae_{name}": float(np.abs(pred[name] - truth[name.removeprefix("baseline_")]).mean())
+        for name in ("friction", "stiffness", "baseline_friction", "baseline_stiffness")
+        if name in pred
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -44,7 +50,7 @@ def main(argv: list[str] | None = None) -> None:
     points = []
     for hours in args.hours:
         checkpoints = {}
-        for model in ("friction", "stiffness"):
+        for model in ("friction", "stiffness", "baseline"):
             out = args.runs / f"{model}_{hours:g}h"
             result = train.train(
                 train.parse_args(

@@ -115,11 +115,16 @@ class WindowSet:
     def ends(self, stride: int = 1, offset: int = 0) -> np.ndarray:
         return np.arange(offset % stride, len(self), stride)
 
-    def batch(self, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """proprio (B, T, Dp), extero (B, T, Dg), valid (B, T), labels (B, L)."""
+    def steps(self, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(B, T) global step indices of the windows and their validity; a padded step points at
+        the window's last step."""
         idx = ends[:, None] - self._back[None, :]
         valid = idx >= self.segment_first[ends][:, None]
-        idx = np.where(valid, idx, ends[:, None])
+        return np.where(valid, idx, ends[:, None]), valid
+
+    def batch(self, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """proprio (B, T, Dp), extero (B, T, Dg), valid (B, T), labels (B, L)."""
+        idx, valid = self.steps(ends)
         return self.proprio[idx], self.extero[idx], valid, self.labels[ends]
 
 

@@ -17,10 +17,16 @@ import numpy as np
 import torch
 
 from proto.messages import FRICTION_MAX, FRICTION_MIN, STIFFNESS_MAX, STIFFNESS_MIN
-from services.decoder.dataset import FRICTION_EDGES, STIFFNESS_EDGES, WindowSet, load_split
+from services.decoder.dataset import FRICTION_EDGES, STIFFNESS_EDGES, WindowSet, load_split, split_files
+from services.decoder.friction_observability import error_by_contact, slip_by_friction, stance_steps_on_label
 from services.decoder.model_card import write_card
 from services.decoder.physical_decoder import Checkpoint
-from services.decoder.report_figures import plot_data_curve, plot_histboth, plot_phy_sim
+from services.decoder.report_figures import (
+    plot_data_curve,
+    plot_friction_observability,
+    plot_histboth,
+    plot_phy_sim,
+)
 
 NAMES = ("friction", "stiffness", "baseline")
 TARGETS = {"friction_mae": 0.15, "friction_vs_baseline": 0.75, "stiffness_mae": 0.46}
@@ -153,6 +159,15 @@ def evaluate(args: argparse.Namespace) -> dict:
         "stiffness_mae_le_0.46": s["ours"] is not None and s["ours"] <= TARGETS["stiffness_mae"],
     }
     plot_histboth(report["intervals"], args.out / "histboth.png")
+    if "friction" in pred:
+        stood = stance_steps_on_label(test, ends)
+        report["friction_observability"] = {
+            "slip_by_friction": slip_by_friction(split_files(args.data, "test"), FRICTION_EDGES),
+            "error_by_contact": error_by_contact(
+                stood, truth["friction"], pred["friction"], pred.get("baseline_friction")
+            ),
+        }
+        plot_friction_observability(report["friction_observability"], args.out / "friction_observability.png")
     report["scenarios"] = scenario_series(checkpoints, args, history)
     curve = args.models / "data_curve.json"
     if curve.exists() and "friction" in checkpoints and "stiffness" in checkpoints:
@@ -161,6 +176,8 @@ def evaluate(args: argparse.Namespace) -> dict:
             "source": "shipped models",
             "mae_friction": f["ours"],
             "mae_stiffness": s["ours"],
+            "mae_baseline_friction": f["baseline"],
+            "mae_baseline_stiffness": s["baseline"],
             "test_stride": args.stride,
         }
         points = [*json.loads(curve.read_text()), shipped]

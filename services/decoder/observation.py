@@ -40,6 +40,9 @@ def proprio_dim() -> int:
     return 12 + 36 + 8 + 4
 
 
+CONTACT_COLUMNS = slice(-4, None)  # o^p ends with the four feet's contact flags
+
+
 def observation(fields: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """o^p (..., proprio_dim()) and o^g (..., 4 * N) as float32 from Proprioception-named arrays
     plus ``heights`` (..., 4, N)."""

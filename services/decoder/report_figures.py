@@ -48,6 +48,33 @@ def plot_histboth(intervals: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def plot_friction_observability(tables: dict, path: Path) -> None:
+    """Stance-foot slip speed per friction interval, and the friction MAE by time stood on the label."""
+    fig, (slip, error) = plt.subplots(1, 2, figsize=(11, 3.6))
+    rows = tables["slip_by_friction"]
+    x = np.arange(len(rows))
+    for key, label in (("slip_median_m_s", "median"), ("slip_p90_m_s", "90th percentile")):
+        slip.plot(x, [r[key] if r[key] is not None else np.nan for r in rows], "o-", label=label)
+    slip.set_xticks(x, [r["interval"] for r in rows], rotation=45, fontsize=7)
+    slip.set(xlabel="true friction", ylabel="stance foot speed (m/s)", title="slip: what makes friction visible")
+    slip.legend()
+    rows = tables["error_by_contact"]
+    x = np.arange(len(rows))
+    w = 0.4
+    for offset, key, label in ((-w / 2, "mae_ours", "ours"), (w / 2, "mae_baseline", "baseline")):
+        error.bar(x + offset, [r[key] if r[key] is not None else 0 for r in rows], w, label=label)
+    error.set_xticks(x, [f"{r['stance_steps']}\n{100 * r['share']:.0f}% of windows" for r in rows], fontsize=7)
+    error.set(
+        xlabel="steps of the window stood on the label's terrain",
+        ylabel="friction MAE",
+        title="before and after contact",
+    )
+    error.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
 def plot_phy_sim(series: dict, path: Path) -> None:
     """Paper figure `phy_sim`: per-foot prediction vs truth in the whiteboard and foam episodes."""
     names = list(series)
@@ -72,12 +99,18 @@ def plot_phy_sim(series: dict, path: Path) -> None:
 
 
 def plot_data_curve(points: list[dict], path: Path) -> None:
-    """Test MAE against the amount of training data."""
-    fig, ax = plt.subplots(figsize=(5, 3.4))
-    for key in [k for k in points[0] if k.startswith("mae_")]:
-        ax.plot([p["train_hours"] for p in points], [p[key] for p in points], "o-", label=key.removeprefix("mae_"))
-    ax.set(xlabel="training data (sim-hours)", ylabel="MAE", title="learning curve vs data")
-    ax.legend()
+    """Test MAE against the amount of training data, ours against the baseline, one panel per parameter."""
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    hours = [p["train_hours"] for p in points]
+    for ax, parameter in zip(axes, ("friction", "stiffness"), strict=True):
+        for key, label, style in ((f"mae_{parameter}", "ours", "o-"), (f"mae_baseline_{parameter}", "baseline", "s--")):
+            # None where no baseline checkpoint was evaluated.
+            have = [(h, p[key]) for h, p in zip(hours, points, strict=True) if p.get(key) is not None]
+            if have:
+                ax.plot(*zip(*have, strict=True), style, label=label)
+        ax.set(xlabel="training data (sim-hours)", ylabel="test MAE", title=parameter)
+        ax.legend()
+    fig.suptitle("learning curve against the amount of data")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

@@ -1,0 +1,92 @@
+"""How much of the friction error the data allows, measured on the test split itself.
+
+Two tables for the evaluation report (``make eval-decoder``):
+- :func:`slip_by_friction`: how fast a stance foot slides, per true-friction interval. Slip is what
+  makes friction observable; where it no longer changes with friction, the motion does not tell
+  frictions apart (paper Sec. IV-A: on high friction "no foot slippage occurs, which renders the
+  exact friction value unobservable").
+- :func:`error_by_contact`: test MAE of ours and the baseline by how many steps of its window the
+  foot has stood on terrain of its label. Before it has stood there the label cannot be read from
+  the window at all (the paper's delay of ~20 steps after entering a patch).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from services.decoder.dataset import WindowSet
+from services.decoder.observation import CONTACT_COLUMNS
+
+# Steps of the window in stance on the label's terrain: never, a first touch, one stance, longer.
+CONTACT_BINS = ((0, 1), (1, 5), (5, 15), (15, None))
+
+
+def _interval_labels(edges: np.ndarray) -> list[str]:
+    return [f"{a:.1f}-{b:.1f}" for a, b in zip(edges[:-1], edges[1:], strict=True)]
+
+
+def _interval_index(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    return np.clip(np.searchsorted(edges, values, side="right") - 1, 0, len(edges) - 2)
+
+
+def stance_slip(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal speed (m/s) of each foot between two steps it is in contact at, and the true
+    friction there, from one recorded episode (world foot positions are in the recording, not in
+    the decoder's observation)."""
+    with h5py.File(path, "r") as f:
+        position = f["foot_position_world"][()]  # (T, 4, 3)
+        contact = f["foot_contact"][()].astype(bool)
+        friction = f["gt_friction"][()]
+        segment_start = f["segment_start"][()].astype(bool)
+        dt = float(f.attrs.get("dt", 0.02))
+    speed = np.linalg.norm(np.diff(position[..., :2], axis=0), axis=-1) / dt
+    stance = contact[1:] & contact[:-1] & ~segment_start[1:, None]
+    return speed[stance], friction[1:][stance]
+
+
+def slip_by_friction(paths: list[Path], edges: np.ndarray) -> list[dict]:
+    pairs = [stance_slip(p) for p in paths]
+    speed = np.concatenate([s for s, _ in pairs])
+    friction = np.concatenate([f for _, f in pairs])
+    which = _interval_index(friction, edges)
+    rows = []
+    for i, label in enumerate(_interval_labels(edges)):
+        s = speed[which == i]
+        rows.append(
+            {
+                "interval": label,
+                "stance_steps": int(s.size),
+                "slip_median_m_s": float(np.median(s)) if s.size else None,
+                "slip_p90_m_s": float(np.quantile(s, 0.9)) if s.size else None,
+            }
+        )
+    return rows
+
+
+def stance_steps_on_label(windows: WindowSet, ends: np.ndarray) -> np.ndarray:
+    """(N, 4): steps of each window at which the foot was in contact on terrain with the label the
+    window ends on (labels are per patch, so an equal label means the same terrain)."""
+    idx, valid = windows.steps(ends)
+    contact = windows.proprio[:, CONTACT_COLUMNS][idx] > 0.5
+    labels = windows.labels[:, :4]
+    same = np.abs(labels[idx] - labels[ends][:, None, :]) < 1e-6
+    return (same & contact & valid[..., None]).sum(axis=1)
+
+
+def error_by_contact(stood: np.ndarray, truth: np.ndarray, ours: np.ndarray, baseline: np.ndarray | None) -> list[dict]:
+    rows = []
+    for lo, hi in CONTACT_BINS:
+        sel = (stood >= lo) & (stood < (hi if hi is not None else np.inf))
+        n = int(sel.sum())
+        rows.append(
+            {
+                "stance_steps": f"{lo}-{hi - 1}" if hi is not None else f">={lo}",
+                "share": n / stood.size,
+                "mae_ours": float(np.abs(ours - truth)[sel].mean()) if n else None,
+                "mae_baseline": float(np.abs(baseline - truth)[sel].mean()) if n and baseline is not None else None,
+            }
+        )
+    return rows
