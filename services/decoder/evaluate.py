@@ -1,8 +1,9 @@
 """Decoder report on the held-out test split: ``python -m services.decoder.evaluate``.
 
 Writes ``report.json`` and the figures ``histboth.png`` (MAE per label interval, ours against
-the baseline), ``phy_sim.png`` (per-foot estimates in the whiteboard and foam scenarios) and,
-when ``data_curve.json`` exists (``python -m services.decoder.data_curve``), ``data_curve.png``.
+the baseline), ``phy_sim.png`` (per-foot estimates in the whiteboard and foam scenarios),
+``friction_observability.png`` (stance-foot slip per friction interval, friction error by steps
+stood on the label's terrain) and, when ``data_curve.json`` exists (``python -m services.decoder.data_curve``), ``data_curve.png``.
 It also refreshes each model card's test-metrics section.
 """
 
