@@ -50,10 +50,15 @@ class NDArray(BaseModel):
         """A read-only view on the payload bytes (no copy)."""
         return np.frombuffer(self.data, dtype=self.dtype).reshape(self.shape)
 
-    def expect(self, *, ndim: int | None = None, dtypes: tuple[str, ...] | None = None) -> NDArray:
-        """Check the array's rank and dtype; raises ValueError for the model validator calling it."""
+    def expect(
+        self, *, ndim: int | None = None, dtypes: tuple[str, ...] | None = None, finite: bool = False
+    ) -> NDArray:
+        """Check the array's rank, dtype and, with ``finite``, that it holds no NaN or inf; raises
+        ValueError for the model validator calling it."""
         if ndim is not None and len(self.shape) != ndim:
             raise ValueError(f"expected a {ndim}-d array, got shape {self.shape}")
         if dtypes is not None and self.dtype not in dtypes:
             raise ValueError(f"expected dtype in {dtypes}, got {self.dtype}")
+        if finite and not np.isfinite(self.to_numpy()).all():
+            raise ValueError("the array holds NaN or inf")
         return self

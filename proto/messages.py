@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 from proto.arrays import NDArray
@@ -43,12 +44,15 @@ StiffnessPerFoot = Annotated[list[Stiffness], Field(min_length=NUM_FEET, max_len
 Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-]+$")]
 
 
+INT64_MAX = 2**63 - 1  # stamps and counters fit a signed 64-bit integer (SQLite, MCAP, numpy)
+
+
 class Header(BaseModel):
-    model_config = ConfigDict(frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True)
 
     schema_version: Literal[SCHEMA_VERSION] = SCHEMA_VERSION
-    stamp_ns: int = Field(ge=0, description="simulation/robot time in ns")
-    seq: int = Field(ge=0)
+    stamp_ns: int = Field(ge=0, le=INT64_MAX, description="simulation/robot time in ns")
+    seq: int = Field(ge=0, le=INT64_MAX)
     source: Name
     frame_id: str = Field(default="world", max_length=64)
 
@@ -122,6 +126,9 @@ class HeightSamples(Message):
         return self
 
 
+MAX_ASPECT = 8  # of a camera image's long side to its short side
+
+
 class CameraModel(BaseModel):
     """Pinhole intrinsics and the camera-to-world transform (OpenCV convention: x right,
     y down, z forward) at capture time."""
@@ -130,11 +137,27 @@ class CameraModel(BaseModel):
 
     width: Annotated[int, Field(gt=0, le=8192)]
     height: Annotated[int, Field(gt=0, le=8192)]
-    fx: Annotated[float, Field(gt=0)]
-    fy: Annotated[float, Field(gt=0)]
+    # Bounded so that scaling to another resolution stays finite: a 0.5 degree view of 8192 px is 1e6 px.
+    fx: Annotated[float, Field(gt=0, le=1e7)]
+    fy: Annotated[float, Field(gt=0, le=1e7)]
     cx: Finite
     cy: Finite
     T_world_camera: Annotated[list[Finite], Field(min_length=16, max_length=16, description="row-major 4x4")]
+
+    @model_validator(mode="after")
+    def _proper(self) -> CameraModel:
+        if max(self.width, self.height) > MAX_ASPECT * min(self.width, self.height):
+            raise ValueError(f"image sides {self.width} x {self.height}: aspect ratio above {MAX_ASPECT}")
+        t = self.T_world_camera
+        rotation = [t[0:3], t[4:7], t[8:11]]
+        for i in range(3):
+            for j in range(3):
+                dot = sum(a * b for a, b in zip(rotation[i], rotation[j], strict=True))
+                if abs(dot - (i == j)) > 1e-3:
+                    raise ValueError("T_world_camera's rotation must be orthonormal")
+        if t[12:16] != [0.0, 0.0, 0.0, 1.0]:
+            raise ValueError("T_world_camera's last row must be 0 0 0 1")
+        return self
 
 
 class CameraFrame(Message):
@@ -217,7 +240,7 @@ class DenseFeatures(Message):
 
     @model_validator(mode="after")
     def _shapes(self) -> DenseFeatures:
-        self.features.expect(ndim=3, dtypes=("float16", "float32"))
+        self.features.expect(ndim=3, dtypes=("float16", "float32"), finite=True)
         if self.features.shape[1:] != (self.camera.height, self.camera.width):
             raise ValueError("features must be (C, camera.height, camera.width)")
         return self
@@ -252,7 +275,7 @@ class ModelWeights(Message):
     supervised_error_mean: Finite = Field(
         description="running mean of reconstruction error on supervised pixels (WVN baseline)"
     )
-    supervised_error_std: Annotated[float, Field(ge=0)] = Field(description="running std of the same")
+    supervised_error_std: Annotated[Finite, Field(ge=0)] = Field(description="running std of the same")
     architecture: dict[str, int] = Field(description="feature_dim and hidden sizes")
     state: bytes = Field(description="torch state_dict serialised with torch.save", max_length=64 * 1024 * 1024)
     sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
@@ -287,9 +310,11 @@ class TrainingBatch(Message):
 
     @model_validator(mode="after")
     def _shapes(self) -> TrainingBatch:
-        self.features.expect(ndim=2, dtypes=("float32",))
+        self.features.expect(ndim=2, dtypes=("float32",), finite=True)
         self.labels.expect(ndim=2, dtypes=("float32",))
-        self.context_features.expect(ndim=2, dtypes=("float32",))
+        if np.isinf(self.labels.to_numpy()).any():
+            raise ValueError("labels hold inf (NaN marks an unlabelled channel)")
+        self.context_features.expect(ndim=2, dtypes=("float32",), finite=True)
         n, c = self.features.shape
         if self.labels.shape != (n, 2) or self.context_features.shape[1] != c:
             raise ValueError("labels must be (N, 2) and context features (M, C)")

@@ -13,6 +13,10 @@ from dataclasses import dataclass
 from proto.messages import Header, Message
 from proto.topics import Topic
 
+# Data time only moves forward, except when its source starts over (a relaunched simulator, a
+# recording replayed again): a stamp this far behind the newest one seen means that, not lateness.
+STREAM_RESTART_NS = 2_000_000_000
+
 
 @dataclass(frozen=True)
 class Envelope:

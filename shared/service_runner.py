@@ -85,11 +85,18 @@ class RateLimitedLog:
         self._last: dict[str, tuple[float, int]] = {}
 
     def warning(self, reason: str, message: str) -> None:
+        self._log(logging.WARNING, reason, message, exc_info=False)
+
+    def exception(self, reason: str, message: str) -> None:
+        """An error line with the traceback being handled."""
+        self._log(logging.ERROR, reason, message, exc_info=True)
+
+    def _log(self, level: int, reason: str, message: str, exc_info: bool) -> None:
         now = self._clock()
         last, suppressed = self._last.get(reason, (-1e18, 0))
         if now - last >= self._period:
             extra = f" ({suppressed} more suppressed)" if suppressed else ""
-            self._logger.warning("%s%s", message, extra)
+            self._logger.log(level, "%s%s", message, extra, exc_info=exc_info)
             self._last[reason] = (now, 0)
         else:
             self._last[reason] = (last, suppressed + 1)
@@ -103,6 +110,7 @@ class RunnerStats:
     errors: int = 0
     last_error: str = ""
     window_steps: int = 0
+    window_errors: int = 0
     window_seconds: float = 0.0
     window_start: float = field(default_factory=time.monotonic)
     last_stamp_ns: int = 0
@@ -177,8 +185,11 @@ class ServiceRunner:
                 return fn(*args)
             except Exception as exc:  # a core bug must not take the service down
                 self.stats.errors += 1
+                self.stats.window_errors += 1
                 self.stats.last_error = f"{type(exc).__name__}: {exc}"[:500]
-                log.exception("%s core raised; input dropped, service carries on", self.spec.name)
+                self._log.exception(
+                    f"core:{type(exc).__name__}", f"{self.spec.name} core raised; input dropped, service carries on"
+                )
                 return None
             finally:
                 self.stats.window_steps += 1
@@ -190,7 +201,8 @@ class ServiceRunner:
         except DecodeError as exc:
             self._reject(key, str(exc))
             return None
-        self.stats.last_stamp_ns = max(self.stats.last_stamp_ns, envelope.message.header.stamp_ns)
+        # The newest input's stamp, not the largest seen: a source that starts over moves it back.
+        self.stats.last_stamp_ns = envelope.message.header.stamp_ns
         return envelope
 
     def _handle(self, item: tuple[str, Frame]) -> None:
@@ -245,8 +257,10 @@ class ServiceRunner:
         elapsed = max(now - s.window_start, 1e-9)
         rate = s.window_steps / elapsed
         latency = 1000.0 * s.window_seconds / s.window_steps if s.window_steps else 0.0
-        s.window_steps, s.window_seconds, s.window_start = 0, 0.0, now
-        state = self._state if self._state != "running" else self.core.state()
+        # A core that fails on most of what it handles is broken, even though the service runs on.
+        failing = s.window_errors > 0 and 2 * s.window_errors >= s.window_steps
+        s.window_steps, s.window_seconds, s.window_start, s.window_errors = 0, 0.0, now, 0
+        state = self._state if self._state != "running" else ("error" if failing else self.core.state())
         detail = {"errors": s.errors, "superseded": self.inbox.superseded, "queued": len(self.inbox)}
         detail.update(self.core.status_detail())
         return ServiceStatus(

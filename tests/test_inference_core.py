@@ -224,3 +224,11 @@ def test_runs_in_the_service_runner_over_a_bus():
         runner.close()
     assert len(got) == 1 and core.status_detail()["model_version"] == 1
     assert core.last_stamp_ns == 12
+
+
+def test_a_camera_that_starts_over_is_served_again(core):
+    restarts = core.status_detail()["restarts"]
+    assert _step(core, _frame(60, 50_000_000_000))
+    assert _step(core, _frame(0, 0)), "stamps from 0 again: a relaunched source, not stale frames"
+    assert _step(core, _frame(1, 200_000_000))
+    assert core.status_detail()["restarts"] == restarts + 1

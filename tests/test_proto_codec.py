@@ -173,3 +173,42 @@ def test_a_key_is_its_one_robot_pattern_and_both_validate_the_robot():
     for build in (keys.key, keys.pattern):
         with pytest.raises(keys.KeyError_):
             build(t.FOOTHOLD, "r/1")
+
+
+def test_header_rejects_unknown_fields_and_stamps_beyond_int64():
+    with pytest.raises(ValueError):
+        m.Header(stamp_ns=0, seq=0, source="t", colour="red")
+    with pytest.raises(ValueError):
+        m.Header(stamp_ns=m.INT64_MAX + 1, seq=0, source="t")
+    assert m.Header(stamp_ns=m.INT64_MAX, seq=0, source="t").stamp_ns == m.INT64_MAX
+
+
+def test_camera_models_that_cannot_project_are_rejected():
+    good = sample(m.CameraFrame).camera.model_dump()
+    rotated = np.eye(4)
+    rotated[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    m.CameraModel(**{**good, "T_world_camera": rotated.ravel().tolist()})  # a rotation is fine
+    sheared = np.eye(4)
+    sheared[0, 1] = 0.5
+    projective = np.eye(4)
+    projective[3, 0] = 1.0
+    for bad in (
+        {"fx": float("inf")},
+        {"fy": 1e308},
+        {"width": 4096, "height": 1},
+        {"T_world_camera": sheared.ravel().tolist()},
+        {"T_world_camera": projective.ravel().tolist()},
+    ):
+        with pytest.raises(ValueError):
+            m.CameraModel(**{**good, **bad})
+
+
+def test_non_finite_features_and_error_statistics_are_rejected():
+    features = sample(m.DenseFeatures)
+    values = features.features.to_numpy().copy()
+    values.flat[3] = np.nan
+    with pytest.raises(ValueError, match="NaN or inf"):
+        m.DenseFeatures(**{**dict(features), "features": NDArray.from_numpy(values)})
+    weights = sample(m.ModelWeights)
+    with pytest.raises(ValueError):
+        m.ModelWeights(**{**dict(weights), "supervised_error_std": float("inf")})

@@ -157,3 +157,36 @@ def test_kill_9_of_the_service_process_loses_no_acknowledged_write(tmp_path):
         assert any(matches)
     finally:
         survivor.close()
+
+
+def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
+    import sqlite3
+
+    import pytest
+
+    from services.self_supervision.graph_store import STORE_VERSION, StoreError
+
+    corrupt = tmp_path / "corrupt.sqlite"
+    corrupt.write_bytes(b"not a database at all" * 100)
+    newer = tmp_path / "newer.sqlite"
+    GraphStore(newer).close()
+    with sqlite3.connect(newer) as db:
+        db.execute(f"PRAGMA user_version = {STORE_VERSION + 1}")
+    other = tmp_path / "other.sqlite"
+    with sqlite3.connect(other) as db:
+        db.execute("CREATE TABLE nodes (id INTEGER PRIMARY KEY, stamp_ns INTEGER)")
+    for path in (corrupt, newer, other):
+        before = path.read_bytes()
+        with pytest.raises(StoreError, match=str(path)):
+            GraphStore(path)
+        assert path.read_bytes() == before, f"{path.name} was changed"
+    # A store of this version opens again, with what it held.
+    good = tmp_path / "good.sqlite"
+    graph = MissionGraph(GraphStore(good), **GRAPH)
+    for msg in SyntheticMission(**MISSION).messages(3.0):
+        (graph.add_features if isinstance(msg, DenseFeatures) else graph.add_foothold)(msg)
+    nodes = len(graph.nodes)
+    graph.close()
+    reopened = MissionGraph(GraphStore(good), **GRAPH)
+    assert len(reopened.nodes) == nodes > 0
+    reopened.close()

@@ -80,6 +80,21 @@ def test_a_core_exception_is_contained():
     assert len(core.footholds) == 1
 
 
+def test_a_core_failing_on_most_input_says_error_and_logs_each_failure_once_a_period(caplog):
+    bus, core, runner = _runner(ProbeCore(fail_on_foot=2))
+    key = keys.key(t.FOOTHOLD, "r1")
+    with caplog.at_level("ERROR"):
+        for seq in range(10):
+            bus.put(key, encode(_foothold(seq, foot=2 if seq % 5 else 1)), QoS.RELIABLE)
+        runner.process_pending()
+    assert runner.stats.errors == 8 and len(core.footholds) == 2
+    assert caplog.text.count("core raised") == 1 and "probe told to fail" in caplog.text  # with its traceback
+    assert runner.status().state == "error"
+    bus.put(key, encode(_foothold(20, foot=1)), QoS.RELIABLE)
+    runner.process_pending()
+    assert runner.status().state == "running", "a window without failures is healthy again"
+
+
 def test_latest_only_topics_never_process_a_stale_frame():
     bus, core, runner = _runner()
     key = keys.key(t.CAMERA, "r1")

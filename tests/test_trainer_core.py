@@ -136,3 +136,44 @@ def test_rate_is_steps_per_second_of_data_time(tmp_path, graph_core):
         msg = batch.model_copy(update={"header": Header(stamp_ns=k * 250_000_000, seq=k, source="self_supervision")})
         rates.append(core.step(Envelope(t.TRAINING_BATCH, "r1", msg))[0].message.rate_hz)
     assert rates[0] == 0.0 and rates[-1] == pytest.approx(4.0)
+
+
+@pytest.mark.parametrize("content", ["garbage", "nan_weights", "missing_keys"])
+def test_an_unusable_checkpoint_is_kept_aside_and_training_starts_anew(tmp_path, graph_core, content):
+    path = tmp_path / "ckpt.pt"
+    if content == "garbage":
+        path.write_bytes(b"this is not a checkpoint")
+    else:
+        core = trainer(tmp_path, checkpoint_every=2)
+        train(core, graph_core, 2)
+        core.close()
+        state = torch.load(path, weights_only=True)
+        if content == "nan_weights":
+            next(iter(state["model"].values())).fill_(float("nan"))
+        else:
+            del state["optimizer"]
+        torch.save(state, path)
+    before = path.read_bytes()
+    fresh = trainer(tmp_path)
+    assert fresh.step_count == 0 and fresh.net is None
+    assert (tmp_path / "ckpt.pt.unusable").read_bytes() == before
+    assert train(fresh, graph_core, 1), "trains from scratch"
+    fresh.close()
+
+
+def test_non_finite_training_input_is_refused_at_the_wire():
+    x = np.zeros((4, 3), np.float32)
+    y = np.zeros((4, 2), np.float32)
+    header = Header(stamp_ns=0, seq=0, source="test")
+    bad_x, bad_y = x.copy(), y.copy()
+    bad_x[1, 2], bad_y[0, 0] = np.nan, np.inf
+    for features, labels in ((bad_x, y), (x, bad_y)):
+        with pytest.raises(ValueError, match="NaN or inf|inf"):
+            TrainingBatch(
+                header=header,
+                features=NDArray.from_numpy(features),
+                labels=NDArray.from_numpy(labels),
+                context_features=NDArray.from_numpy(x),
+                node_count=1,
+                supervised_node_count=1,
+            )

@@ -25,7 +25,7 @@ from services.decoder.observation import live_fields, observation
 from services.decoder.stable_contact import StableContactFilter
 from services.decoder.streaming_twin import StreamingTwin, TwinStream
 from services.decoder.twin_estimator import TwinEstimate, TwinEstimator
-from shared.service_core import Envelope, HeaderFactory, ServiceCore
+from shared.service_core import STREAM_RESTART_NS, Envelope, HeaderFactory, ServiceCore
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +40,7 @@ class CoreParams:
     label_period_steps: int = 5
     foot_radius_m: float = 0.02
     max_pending: int = 8  # unpaired stamps kept per robot and kind
+    restart_after_ns: int = STREAM_RESTART_NS  # this far behind the window, the robot's state starts over
 
 
 @dataclass
@@ -59,7 +60,15 @@ class DecoderCore(ServiceCore):
         self.params = params
         self.headers = HeaderFactory(self.name)
         self.robots: dict[str, _Robot] = {}
-        self.counts = {"steps": 0, "resets": 0, "stale": 0, "unpaired_dropped": 0, "bad_input": 0, "labels": 0}
+        self.counts = {
+            "steps": 0,
+            "resets": 0,
+            "restarts": 0,
+            "stale": 0,
+            "unpaired_dropped": 0,
+            "bad_input": 0,
+            "labels": 0,
+        }
 
     def _robot(self, robot: str) -> _Robot:
         if robot not in self.robots:
@@ -76,6 +85,17 @@ class DecoderCore(ServiceCore):
         r = self._robot(envelope.robot)
         stamp = msg.header.stamp_ns
         newest = r.window.newest_stamp_ns
+        if newest is not None and newest - stamp > self.params.restart_after_ns:
+            self.counts["restarts"] += 1
+            log.warning(
+                "%s: %s at %d ns is %.1f s behind the window: the stream started over, so does the robot's state",
+                envelope.robot,
+                envelope.topic.name,
+                stamp,
+                (newest - stamp) / 1e9,
+            )
+            del self.robots[envelope.robot]
+            r, newest = self._robot(envelope.robot), None
         if newest is not None and stamp <= newest:
             self.counts["stale"] += 1
             log.warning(
@@ -89,7 +109,7 @@ class DecoderCore(ServiceCore):
         pending = r.proprio if isinstance(msg, Proprioception) else r.heights
         pending[stamp] = msg
         if stamp not in r.proprio or stamp not in r.heights:
-            self._bound_pending(envelope.robot, r)
+            self._bound_pending(envelope.robot, r, stamp)
             return []
         proprio, heights = r.proprio.pop(stamp), r.heights.pop(stamp)
         # A completed pair makes every older unpaired message late for good.
@@ -99,10 +119,12 @@ class DecoderCore(ServiceCore):
                 self.counts["unpaired_dropped"] += 1
         return self._process(envelope.robot, r, proprio, heights)
 
-    def _bound_pending(self, robot: str, r: _Robot) -> None:
+    def _bound_pending(self, robot: str, r: _Robot, stamp: int) -> None:
         for d in (r.proprio, r.heights):
             while len(d) > self.params.max_pending:
-                del d[min(d)]
+                # The one farthest from now: the oldest in a stream that lost a partner, but a stray
+                # far-future stamp rather than the stream's own messages.
+                del d[max(d, key=lambda s: abs(s - stamp))]
                 self.counts["unpaired_dropped"] += 1
                 log.warning("%s: message without its pair dropped (pending > %d)", robot, self.params.max_pending)
 

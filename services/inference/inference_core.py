@@ -16,7 +16,7 @@ from proto.messages import CameraFrame, DenseFeatures, DensePrediction, ModelWei
 from services.inference.confidence import GmmThreshold, apply_threshold, confidence_masks
 from services.inference.features import FeatureExtractor
 from services.inference.visual_network import VisualNetwork, WeightsRejected, load_weights, pixel_reconstruction_error
-from shared.service_core import Envelope, HeaderFactory, ServiceCore
+from shared.service_core import STREAM_RESTART_NS, Envelope, HeaderFactory, ServiceCore
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +59,7 @@ class InferenceCore(ServiceCore):
         self.headers = HeaderFactory(self.name)
         self.frames = 0
         self.stale_frames = 0
+        self.restarts = 0
         self.gmm_fallbacks = 0
         self.weights_accepted = 0
         self.weights_rejected = 0
@@ -93,6 +94,14 @@ class InferenceCore(ServiceCore):
 
     def _infer(self, frame: CameraFrame) -> list[Envelope]:
         stamp = frame.header.stamp_ns
+        if self.last_stamp_ns - stamp > STREAM_RESTART_NS:
+            self.restarts += 1
+            log.warning(
+                "frame at %d ns is %.1f s behind the last: the stream started over",
+                stamp,
+                (self.last_stamp_ns - stamp) / 1e9,
+            )
+            self.last_stamp_ns = -1
         if stamp <= self.last_stamp_ns:  # an out-of-order frame: a newer one was already served
             self.stale_frames += 1
             return []
@@ -155,6 +164,7 @@ class InferenceCore(ServiceCore):
             "model_version": self.model.version,
             "frames": self.frames,
             "stale_frames": self.stale_frames,
+            "restarts": self.restarts,
             "gmm_fallbacks": self.gmm_fallbacks,
             "weights_accepted": self.weights_accepted,
             "weights_rejected": self.weights_rejected,

@@ -117,7 +117,8 @@ def footprint_pixels(
     center = np.asarray(center_world, dtype=np.float64)
     rim = footprint_rim(center, radius) if rim_world is None else rim_world
     rim_uv, rim_z = pinhole.project(rim)
-    if not np.all(rim_z > NEAR_PLANE_M):
+    # Behind the camera, or so far off that the projection overflows: nothing of it is in view.
+    if not np.all(rim_z > NEAR_PLANE_M) or not np.isfinite(rim_uv).all():
         return np.empty(0, dtype=np.int64)
     pixels = _fill_convex_polygon(rim_uv, pinhole.width, pinhole.height)
     if pixels.size:

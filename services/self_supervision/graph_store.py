@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import sqlite3
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,6 +58,8 @@ CREATE TABLE IF NOT EXISTS footholds (
     radius REAL NOT NULL
 );
 """
+
+STORE_VERSION = 1  # PRAGMA user_version of a store with SCHEMA; 0 is a new file
 
 _UPSERT_LABEL = """
 INSERT INTO labels (node_id, pixel, friction_sum, stiffness_sum, count) VALUES (?, ?, ?, ?, 1)
@@ -98,16 +100,58 @@ class Footprint:
     stiffness: float
 
 
+class StoreError(RuntimeError):
+    """A store file this code cannot use as it is; the file is left untouched."""
+
+
+def _columns(db: sqlite3.Connection) -> dict[str, list[tuple]]:
+    tables = [r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name")]
+    return {t: [tuple(c[1:]) for c in db.execute(f"PRAGMA table_info({t})")] for t in tables}
+
+
+def _expected_columns() -> dict[str, list[tuple]]:
+    with closing(sqlite3.connect(":memory:")) as db:
+        db.executescript(SCHEMA)
+        return _columns(db)
+
+
 class GraphStore:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # isolation_level=None: transactions are explicit (BEGIN IMMEDIATE ... COMMIT).
         self._db = sqlite3.connect(self.path, isolation_level=None)
+        try:
+            self._open()
+        except sqlite3.DatabaseError as exc:
+            self._db.close()
+            raise StoreError(
+                f"{self.path}: not a usable Mission Graph store ({exc}); move it aside to start anew"
+            ) from exc
+        except StoreError:
+            self._db.close()
+            raise
+
+    def _open(self) -> None:
+        version = self._db.execute("PRAGMA user_version").fetchone()[0]
+        if version not in (0, STORE_VERSION):
+            raise StoreError(
+                f"{self.path}: store version {version}, this ptp reads version {STORE_VERSION}; "
+                "move it aside or point store_path elsewhere"
+            )
+        # CREATE TABLE IF NOT EXISTS would keep a table of another layout: check before writing
+        # anything. Missing tables are fine (a new file, or one killed while being created).
+        found, expected = _columns(self._db), _expected_columns()
+        if any(table not in expected or columns != expected[table] for table, columns in found.items()):
+            raise StoreError(
+                f"{self.path}: its tables are not the layout this ptp writes; move it aside or point store_path elsewhere"
+            )
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.execute("PRAGMA foreign_keys=ON")
         self._db.executescript(SCHEMA)
+        if version == 0:
+            self._db.execute(f"PRAGMA user_version = {STORE_VERSION}")
 
     def close(self) -> None:
         self._db.close()

@@ -26,6 +26,16 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
         os.close(dir_fd)
 
 
+def set_aside(path: Path) -> Path:
+    """Rename an unusable checkpoint out of the way (never delete it); returns its new path."""
+    for n in range(1000):
+        aside = path.with_name(f"{path.name}.unusable{n if n else ''}")
+        if not aside.exists():
+            os.replace(path, aside)
+            return aside
+    raise FileExistsError(f"{path}: 1000 unusable checkpoints are already set aside")
+
+
 def load_checkpoint(path: Path) -> dict[str, Any] | None:
     if not path.exists():
         return None

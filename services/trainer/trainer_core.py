@@ -25,7 +25,7 @@ import torch
 from proto import topics as t
 from proto.messages import TrainingBatch, TrainingBatchRequest, TrainingStats
 from services.inference.visual_network import VisualNetwork, pixel_reconstruction_error, visual_loss, weights_message
-from services.trainer.checkpoint import load_checkpoint, save_checkpoint
+from services.trainer.checkpoint import load_checkpoint, save_checkpoint, set_aside
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
 log = logging.getLogger(__name__)
@@ -82,6 +82,7 @@ class TrainerCore(ServiceCore):
         self.step_count = 0
         self.version = 0
         self.requests = 0
+        self.skipped_updates = 0
         self.errors = RunningError(config.error_momentum)
         self._stamp_ns = 0
         self._stamps: deque[int] = deque(maxlen=RATE_WINDOW_STEPS)
@@ -94,17 +95,29 @@ class TrainerCore(ServiceCore):
     # --- checkpoint ------------------------------------------------------------------------
 
     def _resume(self) -> None:
-        state = load_checkpoint(self.config.checkpoint_path)
-        if state is None:
+        path = self.config.checkpoint_path
+        try:
+            state = load_checkpoint(path)
+            if state is None:
+                return
+            net = VisualNetwork.from_architecture(state["architecture"])
+            net.load_state_dict(state["model"])
+            if not all(torch.isfinite(p).all() for p in net.parameters()):
+                raise ValueError("its weights hold NaN or inf")
+            errors = RunningError(self.config.error_momentum, state["error_mean"], state["error_second_moment"], True)
+            self._build(net)
+            self.optimizer.load_state_dict(state["optimizer"])
+            counters = state["step"], state["version"], state["requests"]
+        except Exception as exc:  # whatever the file holds, the trainer starts and the file is kept
+            self.net = self.optimizer = None
+            aside = set_aside(path)
+            log.error(
+                "cannot resume from %s (%s: %s): kept as %s, training starts anew", path, type(exc).__name__, exc, aside
+            )
             return
-        self._build(VisualNetwork.from_architecture(state["architecture"]))
-        self.net.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.step_count, self.version, self.requests = state["step"], state["version"], state["requests"]
-        self.errors = RunningError(self.config.error_momentum, state["error_mean"], state["error_second_moment"], True)
-        log.info(
-            "resumed from %s at step %d, weights version %d", self.config.checkpoint_path, self.step_count, self.version
-        )
+        self.errors = errors
+        self.step_count, self.version, self.requests = counters
+        log.info("resumed from %s at step %d, weights version %d", path, self.step_count, self.version)
 
     def checkpoint(self) -> None:
         if self.net is None:
@@ -185,6 +198,10 @@ class TrainerCore(ServiceCore):
             terms = visual_loss(
                 net(features[chunk]), features[chunk], labels[chunk], prediction_weight=self.config.prediction_weight
             )
+            if not torch.isfinite(terms[0]):  # one such update would poison the weights for good
+                self.skipped_updates += 1
+                log.warning("non-finite loss on a minibatch of step %d: update skipped", self.step_count + 1)
+                continue
             self.optimizer.zero_grad(set_to_none=True)
             terms[0].backward()
             self.optimizer.step()
@@ -255,6 +272,7 @@ class TrainerCore(ServiceCore):
         detail: dict[str, float | int | str] = {
             "step": self.step_count,
             "model_version": self.version,
+            "skipped_updates": self.skipped_updates,
             "supervised_error_mean": self.errors.mean,
             "supervised_error_std": self.errors.std,
         }
