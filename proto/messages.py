@@ -270,6 +270,12 @@ class DensePrediction(Message):
 
 
 class ModelWeights(Message):
+    run_id: int = Field(
+        default=0,
+        ge=0,
+        le=INT64_MAX,
+        description="the training run (the data stamp it started at): versions count up within a run",
+    )
     version: int = Field(ge=0)
     step: int = Field(ge=0, description="training step that produced these weights")
     supervised_error_mean: Finite = Field(

@@ -232,3 +232,14 @@ def test_a_camera_that_starts_over_is_served_again(core):
     assert _step(core, _frame(0, 0)), "stamps from 0 again: a relaunched source, not stale frames"
     assert _step(core, _frame(1, 200_000_000))
     assert core.status_detail()["restarts"] == restarts + 1
+
+
+def test_versions_count_within_a_training_run_and_a_new_run_is_taken():
+    core = build_core(Settings(robot=ROBOT))
+    first, _ = _weights(core, version=5, seed=1)
+    _step(core, first.model_copy(update={"run_id": 100}))
+    _step(core, first.model_copy(update={"run_id": 100, "version": 4}))  # stale within its run
+    assert core.status_detail()["model_version"] == 5 and core.weights_rejected == 1
+    # The trainer started anew (its checkpoint was set aside): version 1 of a new run is served.
+    _step(core, first.model_copy(update={"run_id": 900, "version": 1}))
+    assert core.status_detail()["model_version"] == 1 and core.weights_accepted == 2

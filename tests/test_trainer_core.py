@@ -118,6 +118,7 @@ def test_resumes_from_the_last_checkpoint(tmp_path, graph_core):
     train(core, graph_core, 2)  # after the checkpoint: lost by a crash
     resumed = trainer(tmp_path, checkpoint_every=4, publish_every=4)
     assert resumed.step_count == 8 and resumed.version == 2 and resumed.requests == seed_next
+    assert resumed.run_id == core.run_id, "a resumed run is the same run"
     assert all(torch.equal(resumed.net.state_dict()[k], v) for k, v in state.items())
     out = train(resumed, graph_core, 4)
     assert [e.message.version for e in out if e.topic == t.WEIGHTS] == [3]
@@ -154,10 +155,16 @@ def test_an_unusable_checkpoint_is_kept_aside_and_training_starts_anew(tmp_path,
             del state["optimizer"]
         torch.save(state, path)
     before = path.read_bytes()
-    fresh = trainer(tmp_path)
+    fresh = trainer(tmp_path, publish_every=1)
     assert fresh.step_count == 0 and fresh.net is None
     assert (tmp_path / "ckpt.pt.unusable").read_bytes() == before
-    assert train(fresh, graph_core, 1), "trains from scratch"
+    (query,) = fresh.tick()
+    batch = serve(graph_core, query).message
+    later = batch.model_copy(update={"header": batch.header.model_copy(update={"stamp_ns": batch.header.stamp_ns + 1})})
+    (weights,) = [e.message for e in fresh.step(Envelope(t.TRAINING_BATCH, "r1", later)) if e.topic == t.WEIGHTS]
+    assert weights.version == 1, "trains from scratch"
+    if content != "garbage":  # inference takes version 1 of a new run over the old run's versions
+        assert weights.run_id != state["run_id"]
     fresh.close()
 
 

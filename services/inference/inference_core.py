@@ -24,8 +24,8 @@ log = logging.getLogger(__name__)
 class ServedModel:
     """The network in service and what came with it."""
 
-    def __init__(self, net: VisualNetwork, version: int, error_mean: float, error_std: float):
-        self.net, self.version = net.eval(), version
+    def __init__(self, net: VisualNetwork, run_id: int | None, version: int, error_mean: float, error_std: float):
+        self.net, self.run_id, self.version = net.eval(), run_id, version
         self.error_mean, self.error_std = error_mean, error_std
 
     @classmethod
@@ -34,7 +34,7 @@ class ServedModel:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             net = VisualNetwork(feature_dim)
-        return cls(net, 0, 0.0, 0.0)
+        return cls(net, None, 0, 0.0, 0.0)
 
 
 class InferenceCore(ServiceCore):
@@ -78,7 +78,8 @@ class InferenceCore(ServiceCore):
 
     def _swap(self, msg: ModelWeights) -> None:
         try:
-            if msg.version <= self.model.version:
+            # Versions count within a training run; a trainer that started anew counts from 1 again.
+            if msg.run_id == self.model.run_id and msg.version <= self.model.version:
                 raise WeightsRejected(f"stale version {msg.version} (serving {self.model.version})")
             net = load_weights(msg, feature_dim=self.extractor.feature_dim)
         except WeightsRejected as e:
@@ -88,7 +89,9 @@ class InferenceCore(ServiceCore):
                 "rejected weights version %d, keeping version %d: %s", msg.version, self.model.version, e.reason
             )
             return
-        self.model = ServedModel(net, msg.version, msg.supervised_error_mean, msg.supervised_error_std)
+        if self.model.run_id is not None and msg.run_id != self.model.run_id:
+            log.info("weights of a new training run (%d, was %d)", msg.run_id, self.model.run_id)
+        self.model = ServedModel(net, msg.run_id, msg.version, msg.supervised_error_mean, msg.supervised_error_std)
         self.weights_accepted += 1
         log.info("serving weights version %d (training step %d)", msg.version, msg.step)
 

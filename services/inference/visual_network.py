@@ -125,12 +125,14 @@ def weights_message(
     supervised_error_mean: float,
     supervised_error_std: float,
     header: Header,
+    run_id: int = 0,
 ) -> ModelWeights:
     buf = io.BytesIO()
     torch.save({k: v.detach().cpu() for k, v in net.state_dict().items()}, buf)
     state = buf.getvalue()
     return ModelWeights(
         header=header,
+        run_id=run_id,
         version=version,
         step=step,
         supervised_error_mean=float(supervised_error_mean),

@@ -81,6 +81,7 @@ class TrainerCore(ServiceCore):
         self.optimizer: torch.optim.Optimizer | None = None
         self.step_count = 0
         self.version = 0
+        self.run_id = 0  # the stamp of the batch a fresh network was first built on
         self.requests = 0
         self.skipped_updates = 0
         self.errors = RunningError(config.error_momentum)
@@ -107,7 +108,7 @@ class TrainerCore(ServiceCore):
             errors = RunningError(self.config.error_momentum, state["error_mean"], state["error_second_moment"], True)
             self._build(net)
             self.optimizer.load_state_dict(state["optimizer"])
-            counters = state["step"], state["version"], state["requests"]
+            counters = state["run_id"], state["step"], state["version"], state["requests"]
         except Exception as exc:  # whatever the file holds, the trainer starts and the file is kept
             self.net = self.optimizer = None
             aside = set_aside(path)
@@ -116,7 +117,7 @@ class TrainerCore(ServiceCore):
             )
             return
         self.errors = errors
-        self.step_count, self.version, self.requests = counters
+        self.run_id, self.step_count, self.version, self.requests = counters
         log.info("resumed from %s at step %d, weights version %d", path, self.step_count, self.version)
 
     def checkpoint(self) -> None:
@@ -129,6 +130,7 @@ class TrainerCore(ServiceCore):
                 "model": self.net.state_dict(),
                 "optimizer": self.optimizer.state_dict(),
                 "step": self.step_count,
+                "run_id": self.run_id,
                 "version": self.version,
                 "requests": self.requests,
                 "error_mean": self.errors.mean,
@@ -153,6 +155,8 @@ class TrainerCore(ServiceCore):
                 feature_dim,
                 self.net.feature_dim,
             )
+        else:
+            self.run_id = self._stamp_ns  # a run of its own; a new backbone mid-run keeps counting in it
         with torch.random.fork_rng():
             torch.manual_seed(self.config.seed)
             self._build(VisualNetwork(feature_dim, self.config.hidden))
@@ -237,6 +241,7 @@ class TrainerCore(ServiceCore):
                     self.robot,
                     weights_message(
                         net,
+                        run_id=self.run_id,
                         version=self.version,
                         step=self.step_count,
                         supervised_error_mean=self.errors.mean,
