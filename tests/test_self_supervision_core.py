@@ -47,3 +47,11 @@ def test_core_fills_the_graph_and_serves_batches(tmp_path):
     assert again.features == batch.features  # a seed gives one batch
     assert core.status_detail()["batches_served"] == 3
     core.close()
+
+
+def test_feature_maps_above_the_pixel_bound_are_refused(tmp_path):
+    core = build_core(Settings(robot="r1", store_path=tmp_path / "g.sqlite", max_node_pixels=24 * 24 - 1))
+    frames = [m for m in SyntheticMission(feature_dim=8, size=24).messages(2.0) if isinstance(m, DenseFeatures)]
+    for msg in frames:
+        assert core.step(Envelope(t.DENSE_FEATURES, "r1", msg)) == []
+    assert not core.graph.nodes and core.status_detail()["refused_frames"] == len(frames) > 0

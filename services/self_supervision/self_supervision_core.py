@@ -6,6 +6,8 @@ Outputs are stamped with the newest input stamp the core has seen (the graph's d
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from proto import topics as t
@@ -14,13 +16,17 @@ from proto.messages import DenseFeatures, FootholdLabel, GraphStats, Message, Tr
 from services.self_supervision.mission_graph import MissionGraph
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
+log = logging.getLogger(__name__)
+
 
 class SelfSupervisionCore(ServiceCore):
     name = "self_supervision"
 
-    def __init__(self, graph: MissionGraph, robot: str):
+    def __init__(self, graph: MissionGraph, robot: str, max_node_pixels: int = 512 * 512):
         self.graph = graph
         self.robot = robot
+        self.max_node_pixels = max_node_pixels
+        self.refused_frames = 0
         self._headers = HeaderFactory(self.name)
         self._stamp_ns = max((n.stamp_ns for n in graph.nodes.values()), default=0)
         self._served = 0
@@ -29,6 +35,17 @@ class SelfSupervisionCore(ServiceCore):
         msg = envelope.message
         self._stamp_ns = max(self._stamp_ns, msg.header.stamp_ns)
         if isinstance(msg, DenseFeatures):
+            pixels = msg.camera.width * msg.camera.height
+            if pixels > self.max_node_pixels:
+                if not self.refused_frames:  # once: a misconfigured inference sends every frame so
+                    log.warning(
+                        "feature map of %d x %d pixels is above max_node_pixels (%d): refused, and later ones too",
+                        msg.camera.width,
+                        msg.camera.height,
+                        self.max_node_pixels,
+                    )
+                self.refused_frames += 1
+                return []
             if self.graph.add_features(msg) is None:
                 return []
         elif isinstance(msg, FootholdLabel):
@@ -71,6 +88,7 @@ class SelfSupervisionCore(ServiceCore):
             "footholds": len(self.graph.footholds),
             "labelled_pixels": self.graph.labelled_pixel_count(),
             "batches_served": self._served,
+            "refused_frames": self.refused_frames,
         }
 
     def close(self) -> None:

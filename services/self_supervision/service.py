@@ -23,6 +23,10 @@ class Settings(ServiceSettings):
     max_nodes: int = Field(default=40, ge=1, description="nodes kept; one more evicts by `eviction`")
     eviction: Eviction = "oldest"
     max_footholds: int = Field(default=20_000, ge=1, description="footholds kept for nodes added later; oldest evicted")
+    # A node's labels cost 24 bytes a pixel in memory (and its features are kept too), max_nodes times.
+    max_node_pixels: int = Field(
+        default=512 * 512, ge=1, description="feature maps with more pixels than this are refused, not stored"
+    )
     store_path: Path = Path("var/self_supervision/mission_graph.sqlite")
 
 
@@ -35,4 +39,4 @@ def build_core(settings: Settings) -> ServiceCore:
         eviction=settings.eviction,
         max_footholds=settings.max_footholds,
     )
-    return SelfSupervisionCore(graph, robot=settings.robot)
+    return SelfSupervisionCore(graph, robot=settings.robot, max_node_pixels=settings.max_node_pixels)
