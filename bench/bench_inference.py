@@ -67,27 +67,28 @@ def _frame(seq: int) -> bytes:
 
 
 def _measure(settings: Settings, frames: int) -> tuple[list[float], dict, int]:
-    core = build_core(settings)
-    torch.manual_seed(1)
-    weights = weights_message(
-        VisualNetwork(core.extractor.feature_dim),
-        version=1,
-        step=1,
-        supervised_error_mean=0.05,
-        supervised_error_std=0.02,
-        header=Header(stamp_ns=0, seq=0, source="trainer"),
-    )
-    core.step(Envelope(t.WEIGHTS, settings.robot, weights))  # trained-model path: GMM and baseline both run
-    payloads = [_frame(i) for i in range(frames + 2)]
-    times = []
-    for i, payload in enumerate(payloads):
-        t0 = time.perf_counter()
-        frame = decode(payload, CameraFrame, "bench")
-        outputs = core.step(Envelope(t.CAMERA, settings.robot, frame))
-        sizes = [sum(len(part) for part in encode(e.message)) for e in outputs]
-        if i >= 2:  # the first frames warm up allocators and kernels
-            times.append(time.perf_counter() - t0)
-    return times, core.status_detail(), sizes[0]
+    with settings.process_configured():  # its torch threads, as the service runs
+        core = build_core(settings)
+        torch.manual_seed(1)
+        weights = weights_message(
+            VisualNetwork(core.extractor.feature_dim),
+            version=1,
+            step=1,
+            supervised_error_mean=0.05,
+            supervised_error_std=0.02,
+            header=Header(stamp_ns=0, seq=0, source="trainer"),
+        )
+        core.step(Envelope(t.WEIGHTS, settings.robot, weights))  # trained-model path: GMM and baseline both run
+        payloads = [_frame(i) for i in range(frames + 2)]
+        times = []
+        for i, payload in enumerate(payloads):
+            t0 = time.perf_counter()
+            frame = decode(payload, CameraFrame, "bench")
+            outputs = core.step(Envelope(t.CAMERA, settings.robot, frame))
+            sizes = [sum(len(part) for part in encode(e.message)) for e in outputs]
+            if i >= 2:  # the first frames warm up allocators and kernels
+                times.append(time.perf_counter() - t0)
+        return times, core.status_detail(), sizes[0]
 
 
 def _rows(label: str, settings: Settings, frames: int, target_hz: str) -> list[tuple[str, str, str]]:
@@ -252,7 +253,6 @@ def run() -> list[tuple[str, str, str]]:
             FRAMES["dinov2"],
             "(report)",
         )
-    torch.set_num_threads(1)  # the two-thread run changed it for the rest of `make bench`
     return rows
 
 

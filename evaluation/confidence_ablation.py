@@ -118,23 +118,26 @@ def run_confidence_ablation(
         graph_core = supervision.build_core(
             supervision.Settings(**{**settings.get("self_supervision", {}), "store_path": copy})
         )
-        trainer = trainer_module.build_core(
-            trainer_module.Settings(**{**settings.get("trainer", {}), "checkpoint_path": Path(state) / "trainer.pt"})
+        trainer_settings = trainer_module.Settings(
+            **{**settings.get("trainer", {}), "checkpoint_path": Path(state) / "trainer.pt"}
         )
-        try:
-            nodes, dataset, materials = _dataset(graph_core.graph, material_maps, visited)
-            training = len(graph_core.graph.supervised_nodes())
-            scored: list[tuple[int, float, float]] = []
-            while dataset and trainer.step_count < steps:
-                (request,) = trainer.tick()
-                batch = graph_core.answer(through_the_wire(request, request=True))
-                for out in trainer.step(through_the_wire(Envelope(t.TRAINING_BATCH, trainer.robot, batch))):
-                    if isinstance(out.message, ModelWeights):
-                        weights = through_the_wire(out).message
-                        scored.append(_score(weights, dataset, gmm, inference_settings.baseline_k))
-        finally:
-            trainer.close()
-            graph_core.close()
+        trainer = trainer_module.build_core(trainer_settings)
+        # The trainer trains as its own process would (its torch threads), the caller keeps theirs.
+        with trainer_settings.process_configured():
+            try:
+                nodes, dataset, materials = _dataset(graph_core.graph, material_maps, visited)
+                training = len(graph_core.graph.supervised_nodes())
+                scored: list[tuple[int, float, float]] = []
+                while dataset and trainer.step_count < steps:
+                    (request,) = trainer.tick()
+                    batch = graph_core.answer(through_the_wire(request, request=True))
+                    for out in trainer.step(through_the_wire(Envelope(t.TRAINING_BATCH, trainer.robot, batch))):
+                        if isinstance(out.message, ModelWeights):
+                            weights = through_the_wire(out).message
+                            scored.append(_score(weights, dataset, gmm, inference_settings.baseline_k))
+            finally:
+                trainer.close()
+                graph_core.close()
     return AblationCurve(
         steps=[s for s, _, _ in scored],
         iou_gmm=[g for _, g, _ in scored],

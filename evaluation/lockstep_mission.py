@@ -28,6 +28,7 @@ from shared.codec import through_the_wire
 from shared.service_core import Envelope, ServiceCore
 from shared.service_main import load_service
 from shared.service_table import SERVICES, ServiceSpec
+from shared.settings import TorchServiceSettings
 
 
 @dataclass
@@ -46,13 +47,14 @@ class LockstepMission:
         unknown = set(settings) - {s.name for s in SERVICES}
         if unknown:
             raise ValueError(f"no such service: {', '.join(sorted(unknown))}")
+        modules = {spec.name: load_service(spec.name)[1] for spec in SERVICES}
+        service_settings = {name: m.Settings(**settings.get(name, {})) for name, m in modules.items()}
+        # One process stands in for all of them: it gives torch the most threads any of them asks for.
+        torch_services = [s for s in service_settings.values() if isinstance(s, TorchServiceSettings)]
+        max(torch_services, key=lambda s: s.torch_threads).configure_process()
         self.services: list[LockstepService] = []
         for spec in SERVICES:
-            _, module = load_service(spec.name)
-            service_settings = module.Settings(**settings.get(spec.name, {}))
-            # One process stands in for all of them; every service's default is one torch thread.
-            service_settings.configure_process()
-            core = module.build_core(service_settings)
+            core = modules[spec.name].build_core(service_settings[spec.name])
             period = round(1e9 / spec.rate_hz) if spec.ticks else 0
             self.services.append(LockstepService(spec, core, period))
         self.readers = defaultdict(list)

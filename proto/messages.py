@@ -157,6 +157,14 @@ class CameraModel(BaseModel):
                     raise ValueError("T_world_camera's rotation must be orthonormal")
         if t[12:16] != [0.0, 0.0, 0.0, 1.0]:
             raise ValueError("T_world_camera's last row must be 0 0 0 1")
+        r = rotation
+        det = (
+            r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
+            - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+            + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0])
+        )
+        if det < 0:
+            raise ValueError("T_world_camera's rotation must not be a reflection")
         return self
 
 
@@ -281,7 +289,9 @@ class ModelWeights(Message):
     supervised_error_mean: Finite = Field(
         description="running mean of reconstruction error on supervised pixels (WVN baseline)"
     )
-    supervised_error_std: Annotated[Finite, Field(ge=0)] = Field(description="running std of the same")
+    supervised_error_std: Annotated[float, Field(ge=0, allow_inf_nan=False)] = Field(
+        description="running std of the same"
+    )
     architecture: dict[str, int] = Field(description="feature_dim and hidden sizes")
     state: bytes = Field(description="torch state_dict serialised with torch.save", max_length=64 * 1024 * 1024)
     sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]

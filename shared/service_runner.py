@@ -19,7 +19,7 @@ from proto.messages import ServiceStatus
 from proto.topics import QoS
 from shared.bus import Bus, Closeable
 from shared.codec import DecodeError, Frame, decode_envelope, encode
-from shared.service_core import Envelope, HeaderFactory, ServiceCore
+from shared.service_core import STREAM_RESTART_NS, Envelope, HeaderFactory, ServiceCore
 from shared.service_table import ServiceSpec
 from shared.settings import ServiceSettings
 
@@ -201,9 +201,15 @@ class ServiceRunner:
         except DecodeError as exc:
             self._reject(key, str(exc))
             return None
-        # The newest input's stamp, not the largest seen: a source that starts over moves it back.
-        self.stats.last_stamp_ns = envelope.message.header.stamp_ns
+        self._note_stamp(envelope.message.header.stamp_ns)
         return envelope
+
+    def _note_stamp(self, stamp_ns: int) -> None:
+        """The newest data time handled, which status is stamped with; a stamp far behind it means
+        the source started over, and data time with it."""
+        if self.stats.last_stamp_ns - stamp_ns > STREAM_RESTART_NS:
+            self.stats.last_stamp_ns = stamp_ns
+        self.stats.last_stamp_ns = max(self.stats.last_stamp_ns, stamp_ns)
 
     def _handle(self, item: tuple[str, Frame]) -> None:
         key, payload = item
@@ -228,7 +234,7 @@ class ServiceRunner:
                 continue
             self.bus.put(key, encode(env.message), env.topic.qos)
             self.stats.published += 1
-            self.stats.last_stamp_ns = max(self.stats.last_stamp_ns, env.message.header.stamp_ns)
+            self._note_stamp(env.message.header.stamp_ns)
 
     def process_pending(self, limit: int | None = None) -> int:
         """Process what is queued now, in this thread (deterministic unit tests, replay)."""

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
@@ -23,6 +26,23 @@ class ServiceSettings(BaseSettings):
         entry point, the lockstep mission, process replay); ``build_core`` never does, so building
         a core inside another program leaves that program as it was."""
 
+    @contextmanager
+    def process_configured(self) -> Iterator[None]:
+        """These process-wide settings for the length of a block, then the caller's again: for a
+        program that runs a core as that service would run (a benchmark, an evaluation)."""
+        saved = self._process_state()
+        self.configure_process()
+        try:
+            yield
+        finally:
+            self._restore_process_state(saved)
+
+    def _process_state(self) -> object:
+        return None
+
+    def _restore_process_state(self, state: object) -> None:
+        pass
+
 
 class TorchServiceSettings(ServiceSettings):
     """Settings of a service whose core runs torch."""
@@ -33,6 +53,16 @@ class TorchServiceSettings(ServiceSettings):
         import torch  # here, so that services without torch do not load it
 
         torch.set_num_threads(self.torch_threads)
+
+    def _process_state(self) -> object:
+        import torch
+
+        return torch.get_num_threads()
+
+    def _restore_process_state(self, state: object) -> None:
+        import torch
+
+        torch.set_num_threads(state)
 
 
 def service_config(service: str) -> SettingsConfigDict:

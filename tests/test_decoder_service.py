@@ -147,10 +147,10 @@ def test_robots_have_separate_windows(setup):
     for robot, steps in (("robot0", 5), ("robot1", 2)):
         estimates = outputs(bus, topics.DECODER_ESTIMATE, robot)
         assert [e.header.stamp_ns for e in estimates] == [p.header.stamp_ns for p, _ in pairs[:steps]]
-    # Windows are bounded by the number of robots one decoder keeps.
+    # Windows are bounded by the number of robots one decoder keeps: the least recent goes.
     runner.core.params = dataclasses.replace(runner.core.params, max_robots=2)
     feed(bus, runner, pairs[:2], robot="robot2")
-    assert "robot2" not in runner.core.robots and runner.core.counts["robots_refused"] == 4
+    assert set(runner.core.robots) == {"robot1", "robot2"} and runner.core.counts["robots_evicted"] == 1
 
 
 def _restamped(pair, stamp_ns):

@@ -243,3 +243,13 @@ def test_versions_count_within_a_training_run_and_a_new_run_is_taken():
     # The trainer started anew (its checkpoint was set aside): version 1 of a new run is served.
     _step(core, first.model_copy(update={"run_id": 900, "version": 1}))
     assert core.status_detail()["model_version"] == 1 and core.weights_accepted == 2
+
+
+def test_after_a_restart_the_next_weights_are_taken_whatever_their_version():
+    core = build_core(Settings(robot=ROBOT))
+    weights, _ = _weights(core, version=7, seed=1)
+    _step(core, weights)
+    assert _step(core, _frame(5, 60_000_000_000))
+    assert _step(core, _frame(0, 0))  # the mission is replayed from the start: so is its training run
+    _step(core, weights.model_copy(update={"version": 1}))
+    assert core.status_detail()["model_version"] == 1

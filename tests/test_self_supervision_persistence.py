@@ -187,6 +187,8 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
         (graph.add_features if isinstance(msg, DenseFeatures) else graph.add_foothold)(msg)
     nodes = len(graph.nodes)
     graph.close()
+    with sqlite3.connect(good) as db:
+        db.execute("ANALYZE")  # SQLite's own statistics tables are not a layout mismatch
     reopened = MissionGraph(GraphStore(good), **GRAPH)
     assert len(reopened.nodes) == nodes > 0
     reopened.close()

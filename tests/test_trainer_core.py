@@ -168,6 +168,19 @@ def test_an_unusable_checkpoint_is_kept_aside_and_training_starts_anew(tmp_path,
     fresh.close()
 
 
+def test_an_update_whose_loss_is_not_finite_is_skipped_and_no_step_is_counted(tmp_path, graph_core):
+    core = trainer(tmp_path)
+    train(core, graph_core, 1)
+    with torch.no_grad():
+        for p in core.net.parameters():
+            p.fill_(1e30)  # the forward pass overflows
+    before = {k: v.clone() for k, v in core.net.state_dict().items()}
+    assert train(core, graph_core, 1) == [] and core.step_count == 1
+    assert core.skipped_updates == core.config.updates_per_step
+    assert all(torch.equal(core.net.state_dict()[k], v) for k, v in before.items()), "no update applied"
+    core.close()
+
+
 def test_non_finite_training_input_is_refused_at_the_wire():
     x = np.zeros((4, 3), np.float32)
     y = np.zeros((4, 2), np.float32)

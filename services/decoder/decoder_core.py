@@ -40,7 +40,7 @@ class CoreParams:
     label_period_steps: int = 5
     foot_radius_m: float = 0.02
     max_pending: int = 8  # unpaired stamps kept per robot and kind
-    max_robots: int = 64  # robots with a window; messages of further robots are dropped
+    max_robots: int = 64  # robots with a window; one more evicts the one heard from least recently
     restart_after_ns: int = STREAM_RESTART_NS  # this far behind the window, the robot's state starts over
 
 
@@ -69,11 +69,19 @@ class DecoderCore(ServiceCore):
             "unpaired_dropped": 0,
             "bad_input": 0,
             "labels": 0,
-            "robots_refused": 0,
+            "robots_evicted": 0,
         }
 
     def _robot(self, robot: str) -> _Robot:
-        if robot not in self.robots:
+        """The robot's state, kept in order of last use, so the least recent is first to evict."""
+        if robot in self.robots:
+            self.robots[robot] = self.robots.pop(robot)
+        else:
+            if len(self.robots) >= self.params.max_robots:
+                idle = next(iter(self.robots))
+                del self.robots[idle]
+                self.counts["robots_evicted"] += 1
+                log.warning("%s: %d robots, the most one decoder keeps: %s evicted", robot, len(self.robots) + 1, idle)
             p = self.params
             self.robots[robot] = _Robot(
                 HistoryWindow(self.estimator.history, p.period_ns, p.gap_factor),
@@ -84,13 +92,6 @@ class DecoderCore(ServiceCore):
 
     def step(self, envelope: Envelope) -> list[Envelope]:
         msg = envelope.message
-        if envelope.robot not in self.robots and len(self.robots) >= self.params.max_robots:
-            if not self.counts["robots_refused"]:
-                log.warning(
-                    "%s: already %d robots, the most one decoder keeps: dropped", envelope.robot, len(self.robots)
-                )
-            self.counts["robots_refused"] += 1
-            return []
         r = self._robot(envelope.robot)
         stamp = msg.header.stamp_ns
         newest = r.window.newest_stamp_ns

@@ -84,7 +84,7 @@ def error_by_contact(stood: np.ndarray, truth: np.ndarray, ours: np.ndarray, bas
         rows.append(
             {
                 "stance_steps": f"{lo}-{hi - 1}" if hi is not None else f">={lo}",
-                "share": n / stood.size,
+                "share": n / stood.size,  # of (window, foot) pairs
                 "mae_ours": float(np.abs(ours - truth)[sel].mean()) if n else None,
                 "mae_baseline": float(np.abs(baseline - truth)[sel].mean()) if n and baseline is not None else None,
             }

@@ -62,8 +62,9 @@ def plot_friction_observability(tables: dict, path: Path) -> None:
     x = np.arange(len(rows))
     w = 0.4
     for offset, key, label in ((-w / 2, "mae_ours", "ours"), (w / 2, "mae_baseline", "baseline")):
-        error.bar(x + offset, [r[key] if r[key] is not None else 0 for r in rows], w, label=label)
-    error.set_xticks(x, [f"{r['stance_steps']}\n{100 * r['share']:.0f}% of windows" for r in rows], fontsize=7)
+        if any(r[key] is not None for r in rows):
+            error.bar(x + offset, [r[key] if r[key] is not None else np.nan for r in rows], w, label=label)
+    error.set_xticks(x, [f"{r['stance_steps']}\n{100 * r['share']:.0f}% of foot-windows" for r in rows], fontsize=7)
     error.set(
         xlabel="steps of the window stood on the label's terrain",
         ylabel="friction MAE",

@@ -105,6 +105,8 @@ class InferenceCore(ServiceCore):
                 (self.last_stamp_ns - stamp) / 1e9,
             )
             self.last_stamp_ns = -1
+            # A replayed or relaunched mission trains a new run that may repeat the old one's id.
+            self.model.run_id = None
         if stamp <= self.last_stamp_ns:  # an out-of-order frame: a newer one was already served
             self.stale_frames += 1
             return []

@@ -105,7 +105,13 @@ class StoreError(RuntimeError):
 
 
 def _columns(db: sqlite3.Connection) -> dict[str, list[tuple]]:
-    tables = [r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name")]
+    # sqlite_* tables are SQLite's own (ANALYZE statistics, for one), not the store's layout.
+    tables = [
+        r[0]
+        for r in db.execute(
+            "SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite_%' ORDER BY name"
+        )
+    ]
     return {t: [tuple(c[1:]) for c in db.execute(f"PRAGMA table_info({t})")] for t in tables}
 
 

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
+from proto.messages import MAX_ASPECT
 from services.simulator.simulation import Simulation
 from services.simulator.simulator_core import CameraSettings, SimulatorCore
 from shared.service_core import ServiceCore
@@ -24,6 +25,14 @@ class Settings(ServiceSettings):
     camera_width: int = Field(default=224, ge=16, le=1024, description="px")
     camera_height: int = Field(default=224, ge=16, le=1024, description="px")
     camera_depth: bool = Field(default=True, description="publish the depth image with each frame")
+
+    @model_validator(mode="after")
+    def _publishable_camera(self) -> Settings:
+        # What CameraModel accepts: refused here, at start, rather than on every frame.
+        long, short = max(self.camera_width, self.camera_height), min(self.camera_width, self.camera_height)
+        if long > MAX_ASPECT * short:
+            raise ValueError(f"camera {self.camera_width} x {self.camera_height}: aspect ratio above {MAX_ASPECT}")
+        return self
 
 
 def build_core(settings: Settings) -> ServiceCore:

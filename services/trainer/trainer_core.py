@@ -197,7 +197,7 @@ class TrainerCore(ServiceCore):
         net.train()
         generator = torch.Generator().manual_seed(self.config.seed + self.step_count)
         order = torch.randperm(features.shape[0], generator=generator)
-        losses = torch.zeros(3)
+        losses, applied = torch.zeros(3), 0
         for chunk in order.chunk(min(self.config.updates_per_step, features.shape[0])):
             terms = visual_loss(
                 net(features[chunk]), features[chunk], labels[chunk], prediction_weight=self.config.prediction_weight
@@ -209,10 +209,13 @@ class TrainerCore(ServiceCore):
             self.optimizer.zero_grad(set_to_none=True)
             terms[0].backward()
             self.optimizer.step()
-            losses += torch.stack([term.detach() for term in terms]) * (chunk.numel() / features.shape[0])
+            losses += torch.stack([term.detach() for term in terms]) * chunk.numel()
+            applied += chunk.numel()
+        if not applied:
+            return []  # no update: not a step
         self.step_count += 1
-        # The step's losses: each minibatch's, weighted by its share of the batch, as it was updated on.
-        self._last_losses = tuple(losses.tolist())
+        # The step's losses: each applied minibatch's, weighted by its pixels, as it was updated on.
+        self._last_losses = tuple((losses / applied).tolist())
         self._measure_errors(features, context)
 
         stamp = batch.header.stamp_ns
