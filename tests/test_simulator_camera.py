@@ -57,11 +57,16 @@ def test_ground_truth_maps_agree_with_patch_ids(foam_view):
     # Unprojected terrain pixels lie on the ground and inside the patch the map names.
     on_ground = np.abs(points[..., 2][terrain]) < 0.02
     assert on_ground.mean() > 0.99
-    # (each patch has its own friction and stiffness, so these name the patch itself, not just its material)
-    patch = sim.terrain.patch_at(points[..., :2][terrain])
-    assert (sim.terrain.material[patch] == material[terrain]).mean() > 0.99
-    assert (sim.terrain.friction[patch].astype(np.float32) == friction[terrain]).mean() > 0.99
-    assert (sim.terrain.stiffness[patch].astype(np.float32) == stiffness[terrain]).mean() > 0.99
+    # (each patch has its own friction and stiffness, so these name the patch itself, not just its material).
+    # Exactly, away from patch borders: there a depth rounded to float32 may land across the border.
+    xy = points[..., :2][terrain]
+    patch = sim.terrain.patch_at(xy)
+    steps = 0.03 * np.array([[1, 0], [-1, 0], [0, 1], [0, -1]])  # 3 cm each way: still the same patch
+    interior = np.all([sim.terrain.patch_at(xy + d) == patch for d in steps], axis=0)
+    assert interior.mean() > 0.9
+    assert (sim.terrain.material[patch] == material[terrain])[interior].all()
+    assert (sim.terrain.friction[patch].astype(np.float32) == friction[terrain])[interior].all()
+    assert (sim.terrain.stiffness[patch].astype(np.float32) == stiffness[terrain])[interior].all()
     assert np.isnan(friction[~terrain]).all() and np.isnan(stiffness[~terrain]).all()
 
 
