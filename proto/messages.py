@@ -149,21 +149,21 @@ class CameraModel(BaseModel):
         if max(self.width, self.height) > MAX_ASPECT * min(self.width, self.height):
             raise ValueError(f"image sides {self.width} x {self.height}: aspect ratio above {MAX_ASPECT}")
         t = self.T_world_camera
-        rotation = [t[0:3], t[4:7], t[8:11]]
-        for i in range(3):
-            for j in range(3):
-                dot = sum(a * b for a, b in zip(rotation[i], rotation[j], strict=True))
-                if abs(dot - (i == j)) > 1e-3:
-                    raise ValueError("T_world_camera's rotation must be orthonormal")
         if t[12:16] != [0.0, 0.0, 0.0, 1.0]:
             raise ValueError("T_world_camera's last row must be 0 0 0 1")
-        r = rotation
-        det = (
-            r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1])
-            - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
-            + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0])
+        # Written out: this runs on every camera frame and feature map decoded.
+        a, b, c, d, e, f, g, h, i = t[0], t[1], t[2], t[4], t[5], t[6], t[8], t[9], t[10]
+        gram = (
+            a * a + b * b + c * c - 1.0,
+            d * d + e * e + f * f - 1.0,
+            g * g + h * h + i * i - 1.0,
+            a * d + b * e + c * f,
+            a * g + b * h + c * i,
+            d * g + e * h + f * i,
         )
-        if det < 0:
+        if max(abs(x) for x in gram) > 1e-3:
+            raise ValueError("T_world_camera's rotation must be orthonormal")
+        if a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) < 0:
             raise ValueError("T_world_camera's rotation must not be a reflection")
         return self
 

@@ -192,12 +192,14 @@ def test_camera_models_that_cannot_project_are_rejected():
     sheared[0, 1] = 0.5
     projective = np.eye(4)
     projective[3, 0] = 1.0
+    mirrored = np.diag([1.0, 1.0, -1.0, 1.0])
     for bad in (
         {"fx": float("inf")},
         {"fy": 1e308},
         {"width": 4096, "height": 1},
         {"T_world_camera": sheared.ravel().tolist()},
         {"T_world_camera": projective.ravel().tolist()},
+        {"T_world_camera": mirrored.ravel().tolist()},
     ):
         with pytest.raises(ValueError):
             m.CameraModel(**{**good, **bad})
