@@ -128,7 +128,8 @@ def run_confidence_ablation(
                 nodes, dataset, materials = _dataset(graph_core.graph, material_maps, visited)
                 training = len(graph_core.graph.supervised_nodes())
                 scored: list[tuple[int, float, float]] = []
-                while dataset and trainer.step_count < steps:
+                # A batch whose every update is skipped is no step: bound the queries too.
+                while dataset and trainer.step_count < steps and trainer.requests < 2 * steps:
                     (request,) = trainer.tick()
                     batch = graph_core.answer(through_the_wire(request, request=True))
                     for out in trainer.step(through_the_wire(Envelope(t.TRAINING_BATCH, trainer.robot, batch))):

@@ -49,9 +49,11 @@ class LockstepMission:
             raise ValueError(f"no such service: {', '.join(sorted(unknown))}")
         modules = {spec.name: load_service(spec.name)[1] for spec in SERVICES}
         service_settings = {name: m.Settings(**settings.get(name, {})) for name, m in modules.items()}
-        # One process stands in for all of them: it gives torch the most threads any of them asks for.
+        # One process stands in for all of them: it gives torch the most threads any of them asks
+        # for, until close() gives the caller theirs back.
         torch_services = [s for s in service_settings.values() if isinstance(s, TorchServiceSettings)]
-        max(torch_services, key=lambda s: s.torch_threads).configure_process()
+        self._process = max(torch_services, key=lambda s: s.torch_threads).process_configured()
+        self._process.__enter__()
         self.services: list[LockstepService] = []
         for spec in SERVICES:
             core = modules[spec.name].build_core(service_settings[spec.name])
@@ -104,8 +106,11 @@ class LockstepMission:
                 queue.extend((e, reader) for e in reader.core.step(received))
 
     def close(self) -> None:
-        for s in self.services:
-            s.core.close()
+        try:
+            for s in self.services:
+                s.core.close()
+        finally:
+            self._process.__exit__(None, None, None)
 
 
 def _parse_overrides(pairs: list[str]) -> dict[str, dict]:

@@ -205,8 +205,9 @@ class ServiceRunner:
         return envelope
 
     def _note_stamp(self, stamp_ns: int) -> None:
-        """The newest data time handled, which status is stamped with; a stamp far behind it means
-        the source started over, and data time with it."""
+        """The newest data time handled, which status is stamped with. A stamp far behind it is
+        taken as data time starting over (a relaunched source); a service hearing several robots
+        whose clocks differ by more than that follows whichever it heard last."""
         if self.stats.last_stamp_ns - stamp_ns > STREAM_RESTART_NS:
             self.stats.last_stamp_ns = stamp_ns
         self.stats.last_stamp_ns = max(self.stats.last_stamp_ns, stamp_ns)

@@ -149,8 +149,9 @@ def test_robots_have_separate_windows(setup):
         assert [e.header.stamp_ns for e in estimates] == [p.header.stamp_ns for p, _ in pairs[:steps]]
     # Windows are bounded by the number of robots one decoder keeps: the least recent goes.
     runner.core.params = dataclasses.replace(runner.core.params, max_robots=2)
+    feed(bus, runner, [next(episode_messages(setup["episode"], 5, 6))], robot="robot0")  # first, yet heard last
     feed(bus, runner, pairs[:2], robot="robot2")
-    assert set(runner.core.robots) == {"robot1", "robot2"} and runner.core.counts["robots_evicted"] == 1
+    assert set(runner.core.robots) == {"robot0", "robot2"} and runner.core.counts["robots_evicted"] == 1
 
 
 def _restamped(pair, stamp_ns):

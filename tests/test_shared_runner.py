@@ -240,3 +240,20 @@ def test_a_ticking_core_that_is_always_due_still_gets_its_messages(tick_hz, tick
         stop.set()
         th.join(2.0)
     assert not th.is_alive()
+
+
+def test_status_stamp_is_the_newest_data_time_and_follows_a_source_that_starts_over():
+    bus, core, runner = _runner()
+    key = keys.key(t.FOOTHOLD, "r1")
+
+    def stamped(seq, stamp_ns):
+        msg = _foothold(seq)
+        return msg.model_copy(update={"header": msg.header.model_copy(update={"stamp_ns": stamp_ns})})
+
+    for seq, stamp in enumerate((10_000_000_000, 9_500_000_000)):  # a late message does not move it back
+        bus.put(key, encode(stamped(seq, stamp)), QoS.RELIABLE)
+    runner.process_pending()
+    assert runner.status().header.stamp_ns == 10_000_000_000
+    bus.put(key, encode(stamped(5, 1_000)), QoS.RELIABLE)  # 10 s behind: the source started over
+    runner.process_pending()
+    assert runner.status().header.stamp_ns == 1_000

@@ -138,3 +138,16 @@ def test_building_a_core_leaves_process_settings_to_the_process(tmp_path):
             torch.set_num_threads(before)
     finally:
         torch.set_num_threads(before)
+
+
+def test_process_configured_restores_the_callers_setting_even_on_error():
+    import pytest
+    import torch
+
+    from services.trainer.service import Settings
+
+    before = torch.get_num_threads()
+    with pytest.raises(RuntimeError), Settings(torch_threads=before + 1).process_configured():
+        assert torch.get_num_threads() == before + 1
+        raise RuntimeError("inside")
+    assert torch.get_num_threads() == before

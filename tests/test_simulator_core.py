@@ -95,3 +95,9 @@ def test_operator_command_overrides_and_invalid_commands_are_rejected():
     assert status.detail["sim_time_s"] == pytest.approx(66 * 0.02) and status.detail["falls"] == 0
     runner.close()
     runner.core.close()
+
+
+def test_camera_sizes_a_camera_model_refuses_are_refused_at_start():
+    with pytest.raises(ValueError, match="aspect ratio"):
+        service.Settings(camera_width=1024, camera_height=64)
+    assert service.Settings(camera_width=512, camera_height=64).camera_width == 512  # 8:1 is the bound

@@ -181,6 +181,21 @@ def test_an_update_whose_loss_is_not_finite_is_skipped_and_no_step_is_counted(tm
     core.close()
 
 
+def test_a_pixel_that_overflows_skips_its_minibatch_and_spares_the_statistics(tmp_path, graph_core):
+    core = trainer(tmp_path, publish_every=1, updates_per_step=4)
+    (query,) = core.tick()
+    batch = serve(graph_core, query).message
+    features = batch.features.to_numpy().copy()
+    features[0] = 1e20  # finite, so it passes the wire, but its loss overflows
+    poisoned = batch.model_copy(update={"features": NDArray.from_numpy(features)})
+    out = core.step(Envelope(t.TRAINING_BATCH, "r1", poisoned))
+    assert core.skipped_updates == 1 and core.step_count == 1
+    (weights,) = [e.message for e in out if e.topic == t.WEIGHTS]
+    assert np.isfinite([weights.supervised_error_mean, weights.supervised_error_std]).all()
+    assert [e.topic for e in train(core, graph_core, 1)] == [t.TRAINING_STATS, t.WEIGHTS], "and trains on"
+    core.close()
+
+
 def test_non_finite_training_input_is_refused_at_the_wire():
     x = np.zeros((4, 3), np.float32)
     y = np.zeros((4, 2), np.float32)

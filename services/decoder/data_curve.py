@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> None:
         points.append(
             {
                 "train_hours": round(train_hours, 3),
-                "source": f"retrained, <= {args.max_minutes:g} min",
+                "source": f"retrained, {args.max_minutes:g}-min budget",
                 **split_mae(checkpoints, test, ends),
             }
         )

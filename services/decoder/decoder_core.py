@@ -80,8 +80,11 @@ class DecoderCore(ServiceCore):
             if len(self.robots) >= self.params.max_robots:
                 idle = next(iter(self.robots))
                 del self.robots[idle]
+                if not self.counts["robots_evicted"]:  # once: a fleet that keeps changing names does so often
+                    log.warning(
+                        "%s: %d robots, the most one decoder keeps: %s evicted", robot, len(self.robots) + 1, idle
+                    )
                 self.counts["robots_evicted"] += 1
-                log.warning("%s: %d robots, the most one decoder keeps: %s evicted", robot, len(self.robots) + 1, idle)
             p = self.params
             self.robots[robot] = _Robot(
                 HistoryWindow(self.estimator.history, p.period_ns, p.gap_factor),

@@ -59,7 +59,12 @@ class RunningError:
         self.momentum, self.mean, self.second_moment, self.seen = momentum, mean, second_moment, seen
 
     def update(self, errors: torch.Tensor) -> None:
-        m, m2 = float(errors.mean()), float((errors**2).mean())
+        # Pixels whose error overflows say nothing of the distribution, and would end it for good.
+        e = errors.double()
+        e = e[torch.isfinite(e)]
+        m, m2 = (float(e.mean()), float((e**2).mean())) if e.numel() else (math.nan, math.nan)
+        if not (math.isfinite(m) and math.isfinite(m2)):
+            return
         a = self.momentum if self.seen else 1.0
         self.mean += a * (m - self.mean)
         self.second_moment += a * (m2 - self.second_moment)
@@ -212,6 +217,7 @@ class TrainerCore(ServiceCore):
             losses += torch.stack([term.detach() for term in terms]) * chunk.numel()
             applied += chunk.numel()
         if not applied:
+            self._waiting_for = "minibatches with a finite loss"
             return []  # no update: not a step
         self.step_count += 1
         # The step's losses: each applied minibatch's, weighted by its pixels, as it was updated on.
