@@ -67,18 +67,25 @@ def twins(request) -> tuple[StreamingTwin, TwinEstimator]:
     return StreamingTwin(friction, stiffness), TwinEstimator(friction, stiffness)
 
 
-def _deviation(compiled, reference) -> float:
-    """Largest difference over the four estimate fields (arrays or message lists)."""
-    return max(float(np.abs(np.subtract(getattr(compiled, f), getattr(reference, f))).max()) for f in FIELDS)
+def _assert_equal_estimates(compiled, reference) -> None:
+    """The four estimate fields (arrays or message lists) agree within ATOL; NaN never does."""
+    for f in FIELDS:
+        np.testing.assert_allclose(
+            np.asarray(getattr(compiled, f), dtype=np.float64),
+            np.asarray(getattr(reference, f), dtype=np.float64),
+            rtol=0,
+            atol=ATOL,
+            err_msg=f,
+        )
 
 
-def _stream_against_torch(twins, steps: int, resets: tuple[int, ...] = (), seed: int = 0) -> float:
+def _stream_against_torch(twins, steps: int, resets: tuple[int, ...] = (), seed: int = 0) -> None:
     """Streams ``steps`` observations (the window restarting at each step in ``resets``) and
-    compares every estimate with torch on the padded window; the largest deviation."""
+    checks every estimate against torch on the padded window."""
     compiled, reference = twins
     proprio, extero = _observations(steps, seed)
     stream = compiled.stream()
-    start, worst = 0, 0.0
+    start = 0
     for t in range(steps):
         if t in resets:
             stream.reset()
@@ -88,22 +95,21 @@ def _stream_against_torch(twins, steps: int, resets: tuple[int, ...] = (), seed:
         window_g, _ = pad_window(extero[start : t + 1], compiled.history)
         estimate = stream.estimate()
         assert len(stream) == valid.sum()
-        worst = max(worst, _deviation(estimate, reference.estimate(window_p[None], window_g[None], valid[None])))
-    return worst
+        _assert_equal_estimates(estimate, reference.estimate(window_p[None], window_g[None], valid[None]))
 
 
 def test_partly_filled_window_equals_torch(twins):
-    assert _stream_against_torch(twins, twins[0].history - 1) < ATOL
+    _stream_against_torch(twins, twins[0].history - 1)
 
 
 def test_full_window_and_ring_wrap_around_equal_torch(twins):
-    assert _stream_against_torch(twins, 3 * twins[0].history + 2, seed=1) < ATOL
+    _stream_against_torch(twins, 3 * twins[0].history + 2, seed=1)
 
 
 def test_window_restarted_by_a_reset_equals_torch(twins):
     history = twins[0].history
     # One reset inside a full window (the ring mid-way), one while the window is still filling.
-    assert _stream_against_torch(twins, 3 * history, resets=(history + 3, history + 6), seed=2) < ATOL
+    _stream_against_torch(twins, 3 * history, resets=(history + 3, history + 6), seed=2)
 
 
 def test_shipped_checkpoints_stream_as_torch():
@@ -120,7 +126,7 @@ def test_shipped_checkpoints_stream_as_torch():
         stream.push(proprio[t], extero[t])
     window_p, valid = pad_window(proprio, compiled.history)
     window_g, _ = pad_window(extero, compiled.history)
-    assert _deviation(stream.estimate(), torch_twin.estimate(window_p[None], window_g[None], valid[None])) < ATOL
+    _assert_equal_estimates(stream.estimate(), torch_twin.estimate(window_p[None], window_g[None], valid[None]))
 
 
 def test_unsupported_networks_fall_back_to_torch(tmp_path, caplog):
@@ -156,13 +162,11 @@ def test_decoder_core_compiled_and_torch_runtimes_publish_the_same():
     assert [(e.topic, e.message.header.stamp_ns) for e in compiled] == [
         (e.topic, e.message.header.stamp_ns) for e in reference
     ]
-    worst = 0.0
     for ours, theirs in zip(compiled, reference, strict=True):
         a, b = ours.message, theirs.message
         if isinstance(a, DecoderEstimate):
             assert a.valid == b.valid
-            worst = max(worst, _deviation(a, b))
+            _assert_equal_estimates(a, b)
         else:
             assert a.foot == b.foot and a.position_world == b.position_world
-            worst = max(worst, abs(a.friction - b.friction), abs(a.stiffness - b.stiffness))
-    assert worst < ATOL
+            np.testing.assert_allclose([a.friction, a.stiffness], [b.friction, b.stiffness], rtol=0, atol=ATOL)

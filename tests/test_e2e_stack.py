@@ -23,8 +23,8 @@ def test_closed_loop_labels_graph_weights_and_iou(tmp_path):
     untrained = [f.iou_gmm for f in scorer.frames if f.model_version == 0]
     late = [f.iou_gmm for f in trained[len(trained) // 2 :]]
     assert np.mean(late) > 0.5, f"IoU rose above the floor: {np.mean(late):.2f}"
-    if untrained:
-        assert np.mean(late) > np.mean(untrained)
+    assert untrained, "frames before the first weights are scored too"
+    assert np.mean(late) > np.mean(untrained)
     assert all(n == 0 for n in facts["restarts"].values()), facts["restarts"]
     # Figure abl1 on the graph the stack left, and the report around it.
     ablation = confidence_ablation(tmp_path, scorer)

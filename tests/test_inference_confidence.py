@@ -61,9 +61,23 @@ def test_unimodal_errors_fall_back_as_defined(draw):
     assert np.array_equal(with_stats.mask, errors <= fallback)
 
 
-def test_gmm_is_deterministic_and_subsamples():
+def test_gmm_is_deterministic_and_subsamples(monkeypatch):
+    from sklearn.mixture import GaussianMixture
+
+    from services.inference import confidence
+
+    fitted_sizes = []
+
+    class Recording(GaussianMixture):
+        def fit(self, X, y=None):
+            fitted_sizes.append(len(X))
+            return super().fit(X, y)
+
+    monkeypatch.setattr(confidence, "GaussianMixture", Recording)
     errors, _ = _bimodal(seed=4)
+    assert errors.size > 256
     a = GmmThreshold(samples=256, seed=5)(errors, None)
+    assert fitted_sizes == [256], "the mixture is fitted to the subsample"
     b = GmmThreshold(samples=256, seed=5)(errors, None)
     assert a.value == b.value
     assert abs(a.value - GmmThreshold()(errors, None).value) / a.value < 0.2

@@ -65,7 +65,7 @@ def _step(core, msg):
     return core.step(Envelope(topic, ROBOT, msg))
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def core():
     return build_core(Settings(robot=ROBOT))
 
@@ -107,17 +107,16 @@ def test_untrained_model_is_seeded():
 
 
 def test_hot_swap_takes_effect_on_the_next_frame(core):
-    before = _step(core, _frame(1, 10))[1].message
+    assert _step(core, _frame(1, 10))[1].message.model_version == 0
     msg, net = _weights(core, version=1, seed=11)
     assert _step(core, msg) == []
-    after = _step(core, _frame(2, 20))[1].message
-    assert after.model_version == 1 and after.friction != before.friction
-    # The served network is the one sent: its prediction on the frame's features matches.
-    frame = _frame(3, 30)
+    # The very next frame is served by the network sent: its prediction on the frame's features.
+    frame = _frame(2, 20)
+    after = _step(core, frame)[1].message
     x = torch.from_numpy(core.extractor(frame.image.to_numpy()).reshape(core.extractor.feature_dim, -1).T.copy())
     _, friction, _ = net.predict_physical(x)
-    served = _step(core, frame)[1].message.friction.to_numpy().ravel()
-    assert np.allclose(served, friction.numpy(), atol=1e-6)
+    assert after.model_version == 1
+    assert np.allclose(after.friction.to_numpy().ravel(), friction.numpy(), atol=1e-6)
     assert core.status_detail()["model_version"] == 1 and core.status_detail()["weights_accepted"] == 1
 
 

@@ -51,6 +51,13 @@ def test_projection_matches_pinhole_formula():
     # On the optical axis' vertical plane: u is the principal point's column.
     assert uv[0, 0] == pytest.approx(cam.cx)
     assert z[0] > 0
+    # Off axis, with fx != fy and cx != cy (camera frame = world frame): worked out by hand.
+    skewed = CameraModel(
+        width=80, height=60, fx=100.0, fy=150.0, cx=40.0, cy=30.0, T_world_camera=np.eye(4).ravel().tolist()
+    )
+    uv, z = Pinhole.of(skewed).project(np.array([[0.5, -0.25, 2.0]]))
+    np.testing.assert_allclose(uv[0], [100.0 * 0.5 / 2.0 + 40.0, 150.0 * -0.25 / 2.0 + 30.0])
+    assert z[0] == pytest.approx(2.0)
 
 
 def test_behind_camera_is_skipped():

@@ -15,7 +15,7 @@ from shared.mcap_recording import McapRecorder, read_recording, replay
 from tests.message_samples import sample
 
 
-def _record(path, n_rounds=2):
+def _record(path, n_rounds=2, spacing_s=0.0):
     bus = InMemoryBus()
     recorder = McapRecorder(bus, path)
     sent = []
@@ -25,6 +25,7 @@ def _record(path, n_rounds=2):
             key = keys.key(topic, "robot0")
             bus.put(key, encode(msg), topic.qos)
             sent.append((key, msg))
+            time.sleep(spacing_s)
     bus.put("ptp/robot0/decoder/foothold/v1", encode(sample(m.GraphStats)), ALL_TOPICS[0].qos)  # wrong type
     recorder.close()
     return sent, recorder
@@ -45,17 +46,21 @@ def test_record_and_read_back_every_topic_in_order(tmp_path):
 
 def test_replay_publishes_in_time_order_at_speed_or_as_fast_as_possible(tmp_path):
     path = tmp_path / "mission.mcap"
-    sent, _ = _record(path, n_rounds=1)
+    sent, _ = _record(path, n_rounds=1, spacing_s=0.04)
+    times = [t for t, _k, _m in read_recording(path)]
+    span = (times[-1] - times[0]) / 1e9
+    assert span > 0.5
     bus = InMemoryBus()
     got = []
     bus.subscribe(keys.everything(), lambda k, f: got.append((k, decode_envelope(k, f).message)))
-    t0 = time.monotonic()
-    assert replay(bus, path, speed=None) == len(sent)
-    fast = time.monotonic() - t0
-    assert got == sent
-    got.clear()
-    t0 = time.monotonic()
-    replay(bus, path, speed=1.0)
-    recorded_span = (list(read_recording(path))[-1][0] - list(read_recording(path))[0][0]) / 1e9
-    assert time.monotonic() - t0 >= recorded_span * 0.9
-    assert fast < 5.0
+
+    def timed(speed):
+        got.clear()
+        t0 = time.monotonic()
+        assert replay(bus, path, speed=speed) == len(sent)
+        assert got == sent
+        return time.monotonic() - t0
+
+    assert timed(None) < 0.2 * span  # as fast as possible: no pacing
+    assert 0.9 * span <= timed(1.0) <= 1.5 * span
+    assert 0.45 * span <= timed(2.0) <= 0.8 * span

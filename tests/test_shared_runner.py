@@ -21,10 +21,10 @@ from tests.message_samples import sample
 from tests.probe_core import PROBE_SPEC, ProbeCore
 
 
-def _runner(core=None, spec=PROBE_SPEC, **settings):
+def _runner(core=None, spec=PROBE_SPEC, clock=time.monotonic, **settings):
     bus = InMemoryBus()
     core = core or ProbeCore()
-    runner = ServiceRunner(core, spec, bus, ServiceSettings(robot="r1", **settings))
+    runner = ServiceRunner(core, spec, bus, ServiceSettings(robot="r1", **settings), clock=clock)
     runner.start()
     return bus, core, runner
 
@@ -146,8 +146,12 @@ def test_a_query_must_be_listed_in_the_table_too():
     assert query.is_query
     with pytest.raises(RuntimeError, match="queried batch, which the service table does not list"):
         runner._emit([query])
-    _, _, asker = _runner(spec=dataclasses.replace(PROBE_SPEC, serves=(), queries=(t.TRAINING_BATCH,)))
+    asking_bus, _, asker = _runner(spec=dataclasses.replace(PROBE_SPEC, serves=(), queries=(t.TRAINING_BATCH,)))
+    sent = []
+    query_bus = asking_bus.query
+    asking_bus.query = lambda key, frame, timeout: (sent.append(key), query_bus(key, frame, timeout))[1]
     asker._emit([query])  # listed: sent (no queryable on this bus answers it)
+    assert sent == [keys.key(t.TRAINING_BATCH, "r1")]
 
 
 def test_a_single_robot_service_hears_its_own_robot_only():
@@ -179,11 +183,13 @@ def test_status_goes_out_with_the_status_topics_qos():
 
 
 def test_status_reports_rate_and_liveliness():
-    bus, core, runner = _runner()
+    now = [100.0]
+    bus, core, runner = _runner(clock=lambda: now[0])
     assert bus.alive(keys.liveliness_pattern()) == [keys.liveliness("r1", "self_supervision")]
     runner.run_ticks(4)
+    now[0] += 2.0
     status = runner.publish_status()
-    assert status.service == "self_supervision" and status.rate_hz > 0
+    assert status.service == "self_supervision" and status.rate_hz == pytest.approx(4 / 2.0)
     assert decode(bus.published[-1][1], m.ServiceStatus) == status
     runner.close()
     assert bus.alive(keys.liveliness_pattern()) == []

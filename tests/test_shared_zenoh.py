@@ -90,8 +90,11 @@ def test_runner_over_zenoh_answers_queries_and_reports_liveliness(two_peers):
 
 
 def test_publisher_carries_on_when_a_subscriber_process_is_killed():
-    pa, pb = free_port(), free_port()
-    publisher = peer(pa, [pb])
+    pa, pb, pc = free_port(), free_port(), free_port()
+    publisher = peer(pa, [pb, pc])
+    live = peer(pc, [pa])  # a subscriber that stays: it must get everything, before and after
+    got: list[int] = []
+    live.subscribe(keys.key(t.FOOTHOLD, "r1"), lambda k, f: got.append(decode(f, m.FootholdLabel, k).header.seq))
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
         [sys.executable, "-m", "tests.zenoh_subscriber_process", str(pb), str(pa)],
@@ -104,25 +107,25 @@ def test_publisher_carries_on_when_a_subscriber_process_is_killed():
         assert proc.stdout.readline().strip() == "ready"
         time.sleep(0.5)
         key = keys.key(t.FOOTHOLD, "r1")
+
+        def numbered(seq):
+            header = m.Header(stamp_ns=seq, seq=seq, source="t")
+            return encode(sample(m.FootholdLabel, seq).model_copy(update={"header": header}))
+
         for seq in range(50):
-            publisher.put(
-                key,
-                encode(
-                    sample(m.FootholdLabel, seq).model_copy(
-                        update={"header": m.Header(stamp_ns=seq, seq=seq, source="t")}
-                    )
-                ),
-                QoS.RELIABLE,
-            )
+            publisher.put(key, numbered(seq), QoS.RELIABLE)
             time.sleep(0.005)
         assert proc.stdout.readline().strip().isdigit()  # it was receiving
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(5)
         t0 = time.monotonic()
         for seq in range(50, 250):
-            publisher.put(key, encode(sample(m.FootholdLabel, seq)), QoS.RELIABLE)
+            publisher.put(key, numbered(seq), QoS.RELIABLE)
         assert time.monotonic() - t0 < 5.0  # no blocking on the dead peer
+        assert wait_for(lambda: len(got) == 250, 10.0), f"the live subscriber got {len(got)} of 250"
+        assert got == list(range(250))
     finally:
         if proc.poll() is None:
             proc.kill()
         publisher.close()
+        live.close()

@@ -1,6 +1,8 @@
 """The dataset recorder writes the agreed decoder format, and the scripted scenarios do their job."""
 
 import json
+import tomllib
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -11,6 +13,8 @@ from services.simulator import dataset_recorder
 from services.simulator.materials import BY_NAME
 from services.simulator.scenarios import OUTDOOR_UNVISITED, OUTDOOR_WALKED
 from services.simulator.simulation import Simulation
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_recorder_writes_the_agreed_format_with_disjoint_split_seeds(tmp_path):
@@ -35,9 +39,15 @@ def test_recorder_writes_the_agreed_format_with_disjoint_split_seeds(tmp_path):
     manifest = dataset_recorder.run(args)
     on_disk = json.loads((tmp_path / "manifest.json").read_text())
     assert on_disk["splits"].keys() == {"train", "val", "test", "scenarios"}
-    assert manifest["versions"]["ptp"] and "dataset_recorder" in on_disk["command"]
+    assert manifest["versions"]["ptp"] == tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    assert "dataset_recorder" in on_disk["command"]
     seeds = {split: set(s["seeds"]) for split, s in on_disk["splits"].items() if split != "scenarios"}
-    assert len(seeds["train"]) == 2 and not (seeds["train"] & seeds["val"]) and not (seeds["train"] & seeds["test"])
+    assert len(seeds["train"]) == 2
+    assert (
+        not (seeds["train"] & seeds["val"])
+        and not (seeds["train"] & seeds["test"])
+        and not (seeds["val"] & seeds["test"])
+    )
     assert sorted(on_disk["splits"]["scenarios"]["files"]) == [
         "scenarios/foam_3000000.h5",
         "scenarios/whiteboard_3000000.h5",

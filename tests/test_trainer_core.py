@@ -88,7 +88,9 @@ def test_a_step_lowers_the_loss_on_a_synthetic_graph(tmp_path, graph_core):
     assert isinstance(stats, TrainingStats) and stats.step == 1 and stats.batch_pixels == x.shape[0]
     with torch.no_grad():
         after = float(visual_loss(core.net(x), x, y, prediction_weight=core.config.prediction_weight)[0])
-    assert after < stats.loss_total  # the batch's loss after its updates, below their mean loss during them
+    # The batch's loss after its updates, well below their mean loss during them (without the
+    # updates the two are equal: the minibatches partition the batch).
+    assert after < 0.9 * stats.loss_total
 
 
 def test_training_learns_the_materials_and_publishes_versioned_weights(tmp_path, graph_core):

@@ -27,7 +27,7 @@ from proto.messages import Proprioception
 from services.simulator.scenarios import SCENARIOS
 from services.simulator.simulation import CONTROL_DT, Simulation
 
-PTP_VERSION = "0.1.0"
+PTP_VERSION = "0.1.0"  # pyproject.toml's (a test keeps them equal); the image does not install the package
 # Seed ranges per split: disjoint, so no test terrain or command sequence is seen in training.
 SPLIT_SEED_BASE = {"train": 0, "val": 1_000_000, "test": 2_000_000, "scenarios": 3_000_000}
 # Every proprioceptive field is stored as float32 but the contact flags (uint8).
