@@ -26,6 +26,7 @@ from shared.settings import ServiceSettings
 log = logging.getLogger(__name__)
 
 QUERY_TIMEOUT_S = 5.0
+MAX_ROBOT_CLOCKS = 256  # robots whose data time status keeps; the least recent is forgotten first
 
 
 class Inbox:
@@ -113,7 +114,13 @@ class RunnerStats:
     window_errors: int = 0
     window_seconds: float = 0.0
     window_start: float = field(default_factory=time.monotonic)
-    last_stamp_ns: int = 0
+    # Per robot: each robot's clock is its own, and one that starts over moves only its own.
+    newest_stamp_ns: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def last_stamp_ns(self) -> int:
+        """The data time status is stamped with: the newest of any robot's."""
+        return max(self.newest_stamp_ns.values(), default=0)
 
 
 class ServiceRunner:
@@ -201,16 +208,17 @@ class ServiceRunner:
         except DecodeError as exc:
             self._reject(key, str(exc))
             return None
-        self._note_stamp(envelope.message.header.stamp_ns)
+        self._note_stamp(envelope.robot, envelope.message.header.stamp_ns)
         return envelope
 
-    def _note_stamp(self, stamp_ns: int) -> None:
-        """The newest data time handled, which status is stamped with. A stamp far behind it is
-        taken as data time starting over (a relaunched source); a service hearing several robots
-        whose clocks differ by more than that follows whichever it heard last."""
-        if self.stats.last_stamp_ns - stamp_ns > STREAM_RESTART_NS:
-            self.stats.last_stamp_ns = stamp_ns
-        self.stats.last_stamp_ns = max(self.stats.last_stamp_ns, stamp_ns)
+    def _note_stamp(self, robot: str, stamp_ns: int) -> None:
+        """The newest data time handled for ``robot``; a stamp far behind it is taken as that
+        robot's data time starting over (a relaunched source)."""
+        newest = self.stats.newest_stamp_ns
+        last = newest.pop(robot, None)  # re-inserted below: the dict runs from least to most recent
+        newest[robot] = stamp_ns if last is None or last - stamp_ns > STREAM_RESTART_NS else max(last, stamp_ns)
+        if len(newest) > MAX_ROBOT_CLOCKS:
+            del newest[next(iter(newest))]
 
     def _handle(self, item: tuple[str, Frame]) -> None:
         key, payload = item
@@ -235,7 +243,7 @@ class ServiceRunner:
                 continue
             self.bus.put(key, encode(env.message), env.topic.qos)
             self.stats.published += 1
-            self._note_stamp(env.message.header.stamp_ns)
+            self._note_stamp(env.robot, env.message.header.stamp_ns)
 
     def process_pending(self, limit: int | None = None) -> int:
         """Process what is queued now, in this thread (deterministic unit tests, replay)."""

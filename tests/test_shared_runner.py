@@ -263,3 +263,17 @@ def test_status_stamp_is_the_newest_data_time_and_follows_a_source_that_starts_o
     bus.put(key, encode(stamped(5, 1_000)), QoS.RELIABLE)  # 10 s behind: the source started over
     runner.process_pending()
     assert runner.status().header.stamp_ns == 1_000
+
+
+def test_status_stamp_of_several_robots_is_the_newest_and_each_clock_is_its_own():
+    bus, core, runner = _runner(spec=dataclasses.replace(PROBE_SPEC, multi_robot=True))
+
+    def stamped(seq, stamp_ns):
+        msg = _foothold(seq)
+        return msg.model_copy(update={"header": msg.header.model_copy(update={"stamp_ns": stamp_ns})})
+
+    # r2's clock runs 50 s behind r1's: neither pulls the other's data time back.
+    for seq, (robot, stamp) in enumerate((("r1", 60_000_000_000), ("r2", 10_000_000_000), ("r2", 10_100_000_000))):
+        bus.put(keys.key(t.FOOTHOLD, robot), encode(stamped(seq, stamp)), QoS.RELIABLE)
+        runner.process_pending()
+        assert runner.status().header.stamp_ns == 60_000_000_000
