@@ -52,6 +52,7 @@ class AblationCurve:
     training_images: int  # supervised nodes the network trained on
     nodes_without_truth: int
     frames: list[int]  # frame seq of each scored image
+    node_frames: list[int]  # frame seq of every node read, training and held out
     materials: list[int]  # the truth's in-distribution materials: stood on and labelled in training
 
     def at_step(self, step: int, which: str = "gmm") -> float | None:
@@ -147,6 +148,7 @@ def run_confidence_ablation(
         training_images=training,
         nodes_without_truth=sum(n.frame_seq not in material_maps for n in nodes),
         frames=[image.frame_seq for image in dataset],
+        node_frames=[n.frame_seq for n in nodes],
         materials=materials,
     )
 

@@ -19,6 +19,7 @@ import sys
 import tempfile
 import time
 from collections import defaultdict, deque
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,13 +53,18 @@ class LockstepMission:
         # One process stands in for all of them: it gives torch the most threads any of them asks
         # for, until close() gives the caller theirs back.
         torch_services = [s for s in service_settings.values() if isinstance(s, TorchServiceSettings)]
-        self._process = max(torch_services, key=lambda s: s.torch_threads).process_configured()
-        self._process.__enter__()
+        self._process = ExitStack()
+        self._process.enter_context(max(torch_services, key=lambda s: s.torch_threads).process_configured())
         self.services: list[LockstepService] = []
-        for spec in SERVICES:
-            core = modules[spec.name].build_core(service_settings[spec.name])
-            period = round(1e9 / spec.rate_hz) if spec.ticks else 0
-            self.services.append(LockstepService(spec, core, period))
+        try:
+            for spec in SERVICES:
+                core = modules[spec.name].build_core(service_settings[spec.name])
+                self._process.callback(core.close)
+                period = round(1e9 / spec.rate_hz) if spec.ticks else 0
+                self.services.append(LockstepService(spec, core, period))
+        except BaseException:
+            self._process.close()  # the cores built so far, then the caller's threads
+            raise
         self.readers = defaultdict(list)
         self.servers = {}
         for s in self.services:
@@ -106,11 +112,7 @@ class LockstepMission:
                 queue.extend((e, reader) for e in reader.core.step(received))
 
     def close(self) -> None:
-        try:
-            for s in self.services:
-                s.core.close()
-        finally:
-            self._process.__exit__(None, None, None)
+        self._process.close()  # every core, in reverse, then the caller's threads
 
 
 def _parse_overrides(pairs: list[str]) -> dict[str, dict]:

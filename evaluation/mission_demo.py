@@ -211,7 +211,9 @@ def confidence_ablation(out: Path, scorer: MissionScorer) -> AblationCurve | Non
         return None
     print("abl1: a fresh visual network trained on the mission's graph, IoU per learning step", flush=True)
     curve = run_confidence_ablation(store, scorer.material_maps, set(scorer.visited))
-    run_folder.save_material_maps(out, {seq: scorer.material_maps[seq] for seq in curve.frames}, scorer.visited)
+    # Every node's map: a rerun splits the nodes again, and takes the truth's materials from the training ones.
+    maps = {seq: scorer.material_maps[seq] for seq in curve.node_frames if seq in scorer.material_maps}
+    run_folder.save_material_maps(out, maps, scorer.visited)
     return curve
 
 

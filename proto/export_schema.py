@@ -17,7 +17,7 @@ from pathlib import Path
 from proto import keys
 from proto.messages import ALL_MESSAGES, SCHEMA_VERSION
 from proto.topics import ALL_TOPICS, status_topic
-from shared.codec import FRAME_LAYOUT
+from proto.wire_format import FRAME_LAYOUT
 
 SCHEMA_DIR = Path(__file__).resolve().parent / "schema"
 

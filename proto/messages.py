@@ -129,6 +129,11 @@ class HeightSamples(Message):
 MAX_ASPECT = 8  # of a camera image's long side to its short side
 
 
+def check_aspect(width: int, height: int) -> None:
+    if max(width, height) > MAX_ASPECT * min(width, height):
+        raise ValueError(f"image sides {width} x {height}: aspect ratio above {MAX_ASPECT}")
+
+
 class CameraModel(BaseModel):
     """Pinhole intrinsics and the camera-to-world transform (OpenCV convention: x right,
     y down, z forward) at capture time."""
@@ -146,8 +151,7 @@ class CameraModel(BaseModel):
 
     @model_validator(mode="after")
     def _proper(self) -> CameraModel:
-        if max(self.width, self.height) > MAX_ASPECT * min(self.width, self.height):
-            raise ValueError(f"image sides {self.width} x {self.height}: aspect ratio above {MAX_ASPECT}")
+        check_aspect(self.width, self.height)
         t = self.T_world_camera
         if t[12:16] != [0.0, 0.0, 0.0, 1.0]:
             raise ValueError("T_world_camera's last row must be 0 0 0 1")

@@ -22,16 +22,10 @@ from pydantic import BaseModel, ValidationError
 from proto import keys
 from proto.arrays import NDArray
 from proto.messages import Message
+from proto.wire_format import MAGIC
 from shared.service_core import Envelope
 
-MAGIC = b"PTP\x01"
 _PREFIX = struct.Struct("<4sI")
-# The layout above in one line, for readers outside Python (proto/schema/index.json).
-FRAME_LAYOUT = (
-    "Zenoh payload: the bytes of the message's largest array alone (empty without arrays); "
-    f"Zenoh attachment: {MAGIC!r} | u32 LE body length | msgpack [type name, fields] | the other arrays' bytes; "
-    "each array is {'__nd__': [dtype, shape, offset, size]}, offset -1 = the payload, else into the bytes after the body"
-)
 _ND = "__nd__"
 _IN_PAYLOAD = -1
 M = TypeVar("M", bound=Message)

@@ -18,6 +18,12 @@ from proto.topics import Topic
 STREAM_RESTART_NS = 2_000_000_000
 
 
+def started_over(newest_ns: int | None, stamp_ns: int) -> bool:
+    """Whether ``stamp_ns``, against the newest stamp seen from its source, means the source
+    started over (rather than a late message)."""
+    return newest_ns is not None and newest_ns - stamp_ns > STREAM_RESTART_NS
+
+
 @dataclass(frozen=True)
 class Envelope:
     """A message with the topic and robot it travels on.

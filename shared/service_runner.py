@@ -19,7 +19,7 @@ from proto.messages import ServiceStatus
 from proto.topics import QoS
 from shared.bus import Bus, Closeable
 from shared.codec import DecodeError, Frame, decode_envelope, encode
-from shared.service_core import STREAM_RESTART_NS, Envelope, HeaderFactory, ServiceCore
+from shared.service_core import Envelope, HeaderFactory, ServiceCore, started_over
 from shared.service_table import ServiceSpec
 from shared.settings import ServiceSettings
 
@@ -145,7 +145,7 @@ class ServiceRunner:
         self._writes = {(t.service, t.name) for t in (*spec.writes, spec.status_topic)}
         self._queries = {(t.service, t.name) for t in spec.queries}
         self._headers = HeaderFactory(spec.name)
-        self._log = RateLimitedLog(log)
+        self._log = RateLimitedLog(log, clock=clock)
         self._state = "starting"
         self._core_lock = threading.RLock()
 
@@ -216,7 +216,7 @@ class ServiceRunner:
         robot's data time starting over (a relaunched source)."""
         newest = self.stats.newest_stamp_ns
         last = newest.pop(robot, None)  # re-inserted below: the dict runs from least to most recent
-        newest[robot] = stamp_ns if last is None or last - stamp_ns > STREAM_RESTART_NS else max(last, stamp_ns)
+        newest[robot] = stamp_ns if last is None or started_over(last, stamp_ns) else max(last, stamp_ns)
         if len(newest) > MAX_ROBOT_CLOCKS:
             del newest[next(iter(newest))]
 

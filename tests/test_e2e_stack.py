@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from evaluation import run_folder
+from evaluation.confidence_ablation import run_confidence_ablation
 from evaluation.mission_demo import confidence_ablation, run_mission
 from evaluation.mission_report import write_report
 
@@ -33,5 +35,10 @@ def test_closed_loop_labels_graph_weights_and_iou(tmp_path):
     assert at_20 is not None and at_20 > 0.7, ablation
     report = write_report(tmp_path, scorer, facts, None, ablation)
     assert report["targets"]["iou_gmm_at_step_20"]["measured"] == at_20
+    # The run folder repeats it: `python -m evaluation.confidence_ablation <run>` gives the same curve.
+    maps, visited = run_folder.load_material_maps(tmp_path)
+    again = run_confidence_ablation(run_folder.graph_store(tmp_path), maps, visited)
+    assert (again.steps, again.frames, again.materials) == (ablation.steps, ablation.frames, ablation.materials)
+    np.testing.assert_allclose(again.iou_gmm, ablation.iou_gmm, atol=1e-6)
     for name in ("report.md", "report.json", "confidence_ablation.png", "material_maps.npz", "iou_vs_step.png"):
         assert (tmp_path / name).stat().st_size > 0, name

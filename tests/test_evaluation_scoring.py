@@ -119,6 +119,7 @@ def test_ablation_curve_reads_the_iou_of_the_weights_served_at_a_step():
         training_images=3,
         nodes_without_truth=0,
         frames=[10, 20, 30],
+        node_frames=[5, 10, 15, 20, 25, 30],
         materials=[0, 7],
     )
     assert curve.at_step(1) is None  # no weights published yet

@@ -35,6 +35,7 @@ class Episode:
     friction: np.ndarray  # (T, 4)
     stiffness: np.ndarray  # (T, 4)
     segment_first: np.ndarray  # (T,) index of the first step of t's segment
+    path: Path | None = None  # the recording it was read from
 
     @property
     def steps(self) -> int:
@@ -65,6 +66,7 @@ def load_episode(path: Path) -> Episode:
         friction=fields["gt_friction"].astype(np.float32),
         stiffness=fields["gt_stiffness"].astype(np.float32),
         segment_first=segment_first,
+        path=path,
     )
 
 
@@ -144,10 +146,20 @@ class IntervalWeights:
         self.counts = counts
 
     def _bin(self, x: np.ndarray) -> np.ndarray:
-        return np.clip(np.searchsorted(self.edges, x, side="right") - 1, 0, len(self.edges) - 2)
+        return interval_index(x, self.edges)
 
     def __call__(self, labels: np.ndarray) -> np.ndarray:
         return self.weights[self._bin(labels)]
+
+
+def interval_index(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Index of the label interval (between consecutive ``edges``) each value falls in; values
+    outside count to the first or last."""
+    return np.clip(np.searchsorted(edges, values, side="right") - 1, 0, len(edges) - 2)
+
+
+def interval_labels(edges: np.ndarray) -> list[str]:
+    return [f"{a:.1f}-{b:.1f}" for a, b in zip(edges[:-1], edges[1:], strict=True)]
 
 
 FRICTION_EDGES = np.round(np.arange(0.0, 1.0 + 1e-9, 0.1), 6)

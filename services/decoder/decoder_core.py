@@ -25,7 +25,7 @@ from services.decoder.observation import live_fields, observation
 from services.decoder.stable_contact import StableContactFilter
 from services.decoder.streaming_twin import StreamingTwin, TwinStream
 from services.decoder.twin_estimator import TwinEstimate, TwinEstimator
-from shared.service_core import STREAM_RESTART_NS, Envelope, HeaderFactory, ServiceCore
+from shared.service_core import Envelope, HeaderFactory, ServiceCore, started_over
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +41,6 @@ class CoreParams:
     foot_radius_m: float = 0.02
     max_pending: int = 8  # unpaired stamps kept per robot and kind
     max_robots: int = 64  # robots with a window; one more evicts the one heard from least recently
-    restart_after_ns: int = STREAM_RESTART_NS  # this far behind the window, the robot's state starts over
 
 
 @dataclass
@@ -98,7 +97,7 @@ class DecoderCore(ServiceCore):
         r = self._robot(envelope.robot)
         stamp = msg.header.stamp_ns
         newest = r.window.newest_stamp_ns
-        if newest is not None and newest - stamp > self.params.restart_after_ns:
+        if started_over(newest, stamp):  # the robot's state starts over with its source
             self.counts["restarts"] += 1
             log.warning(
                 "%s: %s at %d ns is %.1f s behind the window: the stream started over, so does the robot's state",

@@ -18,7 +18,14 @@ import numpy as np
 import torch
 
 from proto.messages import FRICTION_MAX, FRICTION_MIN, STIFFNESS_MAX, STIFFNESS_MIN
-from services.decoder.dataset import FRICTION_EDGES, STIFFNESS_EDGES, WindowSet, load_split, split_files
+from services.decoder.dataset import (
+    FRICTION_EDGES,
+    STIFFNESS_EDGES,
+    WindowSet,
+    interval_index,
+    interval_labels,
+    load_split,
+)
 from services.decoder.friction_observability import error_by_contact, slip_by_friction, stance_steps_on_label
 from services.decoder.model_card import write_card
 from services.decoder.physical_decoder import Checkpoint
@@ -67,18 +74,16 @@ def predict(
 
 def interval_mae(truth: np.ndarray, ours: np.ndarray | None, base: np.ndarray | None, edges: np.ndarray) -> list[dict]:
     t = truth.ravel()
-    b = np.clip(np.searchsorted(edges, t, side="right") - 1, 0, len(edges) - 2)
+    b = interval_index(t, edges)
     rows = []
-    for i in range(len(edges) - 1):
+    for i, label in enumerate(interval_labels(edges)):
         sel = b == i
         n = int(sel.sum())
         mae = [
             None if pred is None or n == 0 else float(np.abs(pred.ravel()[sel] - t[sel]).mean())
             for pred in (ours, base)
         ]
-        rows.append(
-            {"interval": f"{edges[i]:.1f}-{edges[i + 1]:.1f}", "count": n, "mae_ours": mae[0], "mae_baseline": mae[1]}
-        )
+        rows.append({"interval": label, "count": n, "mae_ours": mae[0], "mae_baseline": mae[1]})
     return rows
 
 
@@ -163,7 +168,7 @@ def evaluate(args: argparse.Namespace) -> dict:
     if "friction" in pred:
         stood = stance_steps_on_label(test, ends)
         report["friction_observability"] = {
-            "slip_by_friction": slip_by_friction(split_files(args.data, "test"), FRICTION_EDGES),
+            "slip_by_friction": slip_by_friction(test.episodes, FRICTION_EDGES),
             "error_by_contact": error_by_contact(
                 stood, truth["friction"], pred["friction"], pred.get("baseline_friction")
             ),

@@ -12,48 +12,36 @@ Two tables for the evaluation report (``make eval-decoder``):
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import h5py
 import numpy as np
 
-from services.decoder.dataset import WindowSet
+from services.decoder.dataset import Episode, WindowSet, interval_index, interval_labels
 from services.decoder.observation import CONTACT_COLUMNS
 
 # Steps of the window in stance on the label's terrain: never, a first touch, one stance, longer.
 CONTACT_BINS = ((0, 1), (1, 5), (5, 15), (15, None))
 
 
-def _interval_labels(edges: np.ndarray) -> list[str]:
-    return [f"{a:.1f}-{b:.1f}" for a, b in zip(edges[:-1], edges[1:], strict=True)]
-
-
-def _interval_index(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    return np.clip(np.searchsorted(edges, values, side="right") - 1, 0, len(edges) - 2)
-
-
-def stance_slip(path: Path) -> tuple[np.ndarray, np.ndarray]:
+def stance_slip(episode: Episode) -> tuple[np.ndarray, np.ndarray]:
     """Horizontal speed (m/s) of each foot between two steps it is in contact at, and the true
-    friction there, from one recorded episode (world foot positions are in the recording, not in
-    the decoder's observation)."""
-    with h5py.File(path, "r") as f:
+    friction there. World foot positions are in the recording, not in the decoder's observation,
+    so only they are read again."""
+    with h5py.File(episode.path, "r") as f:
         position = f["foot_position_world"][()]  # (T, 4, 3)
-        contact = f["foot_contact"][()].astype(bool)
-        friction = f["gt_friction"][()]
-        segment_start = f["segment_start"][()].astype(bool)
-        dt = float(f.attrs.get("dt", 0.02))
-    speed = np.linalg.norm(np.diff(position[..., :2], axis=0), axis=-1) / dt
+    contact = episode.proprio[:, CONTACT_COLUMNS] > 0.5
+    segment_start = episode.segment_first == np.arange(episode.steps)
+    speed = np.linalg.norm(np.diff(position[..., :2], axis=0), axis=-1) / episode.dt
     stance = contact[1:] & contact[:-1] & ~segment_start[1:, None]
-    return speed[stance], friction[1:][stance]
+    return speed[stance], episode.friction[1:][stance]
 
 
-def slip_by_friction(paths: list[Path], edges: np.ndarray) -> list[dict]:
-    pairs = [stance_slip(p) for p in paths]
+def slip_by_friction(episodes: list[Episode], edges: np.ndarray) -> list[dict]:
+    pairs = [stance_slip(e) for e in episodes]
     speed = np.concatenate([s for s, _ in pairs])
     friction = np.concatenate([f for _, f in pairs])
-    which = _interval_index(friction, edges)
+    which = interval_index(friction, edges)
     rows = []
-    for i, label in enumerate(_interval_labels(edges)):
+    for i, label in enumerate(interval_labels(edges)):
         s = speed[which == i]
         rows.append(
             {

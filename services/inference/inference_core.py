@@ -16,7 +16,7 @@ from proto.messages import CameraFrame, DenseFeatures, DensePrediction, ModelWei
 from services.inference.confidence import GmmThreshold, apply_threshold, confidence_masks
 from services.inference.features import FeatureExtractor
 from services.inference.visual_network import VisualNetwork, WeightsRejected, load_weights, pixel_reconstruction_error
-from shared.service_core import STREAM_RESTART_NS, Envelope, HeaderFactory, ServiceCore
+from shared.service_core import Envelope, HeaderFactory, ServiceCore, started_over
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +97,7 @@ class InferenceCore(ServiceCore):
 
     def _infer(self, frame: CameraFrame) -> list[Envelope]:
         stamp = frame.header.stamp_ns
-        if self.last_stamp_ns - stamp > STREAM_RESTART_NS:
+        if started_over(self.last_stamp_ns, stamp):
             self.restarts += 1
             log.warning(
                 "frame at %d ns is %.1f s behind the last: the stream started over",

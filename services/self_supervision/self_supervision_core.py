@@ -18,11 +18,14 @@ from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
 log = logging.getLogger(__name__)
 
+# A node's labels cost 24 bytes a pixel in memory (and its features are kept too), max_nodes times.
+MAX_NODE_PIXELS = 512 * 512
+
 
 class SelfSupervisionCore(ServiceCore):
     name = "self_supervision"
 
-    def __init__(self, graph: MissionGraph, robot: str, max_node_pixels: int = 512 * 512):
+    def __init__(self, graph: MissionGraph, robot: str, max_node_pixels: int = MAX_NODE_PIXELS):
         self.graph = graph
         self.robot = robot
         self.max_node_pixels = max_node_pixels

@@ -8,7 +8,7 @@ from pydantic import Field
 
 from services.self_supervision.graph_store import GraphStore
 from services.self_supervision.mission_graph import Eviction, MissionGraph
-from services.self_supervision.self_supervision_core import SelfSupervisionCore
+from services.self_supervision.self_supervision_core import MAX_NODE_PIXELS, SelfSupervisionCore
 from shared.service_core import ServiceCore
 from shared.settings import ServiceSettings, service_config
 
@@ -23,9 +23,8 @@ class Settings(ServiceSettings):
     max_nodes: int = Field(default=40, ge=1, description="nodes kept; one more evicts by `eviction`")
     eviction: Eviction = "oldest"
     max_footholds: int = Field(default=20_000, ge=1, description="footholds kept for nodes added later; oldest evicted")
-    # A node's labels cost 24 bytes a pixel in memory (and its features are kept too), max_nodes times.
     max_node_pixels: int = Field(
-        default=512 * 512, ge=1, description="feature maps with more pixels than this are refused, not stored"
+        default=MAX_NODE_PIXELS, ge=1, description="feature maps with more pixels than this are refused, not stored"
     )
     store_path: Path = Path("var/self_supervision/mission_graph.sqlite")
 

@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from proto.messages import MAX_ASPECT
+from proto.messages import check_aspect
 from services.simulator.simulation import Simulation
 from services.simulator.simulator_core import CameraSettings, SimulatorCore
 from shared.service_core import ServiceCore
@@ -28,10 +28,7 @@ class Settings(ServiceSettings):
 
     @model_validator(mode="after")
     def _publishable_camera(self) -> Settings:
-        # What CameraModel accepts: refused here, at start, rather than on every frame.
-        long, short = max(self.camera_width, self.camera_height), min(self.camera_width, self.camera_height)
-        if long > MAX_ASPECT * short:
-            raise ValueError(f"camera {self.camera_width} x {self.camera_height}: aspect ratio above {MAX_ASPECT}")
+        check_aspect(self.camera_width, self.camera_height)  # CameraModel's rule, at start, not on every frame
         return self
 
 

@@ -60,11 +60,12 @@ class RunningError:
 
     def update(self, errors: torch.Tensor) -> None:
         # Pixels whose error overflows say nothing of the distribution, and would end it for good.
+        # In float64 the squares of finite float32 errors cannot overflow.
         e = errors.double()
         e = e[torch.isfinite(e)]
-        m, m2 = (float(e.mean()), float((e**2).mean())) if e.numel() else (math.nan, math.nan)
-        if not (math.isfinite(m) and math.isfinite(m2)):
+        if not e.numel():
             return
+        m, m2 = float(e.mean()), float((e**2).mean())
         a = self.momentum if self.seen else 1.0
         self.mean += a * (m - self.mean)
         self.second_moment += a * (m2 - self.second_moment)
