@@ -168,3 +168,8 @@ def sample(message_type: type[m.Message], seed: int = 0, size: int = 8) -> m.Mes
         ),
     }
     return builders[message_type]()
+
+
+def restamped(msg: m.Message, stamp_ns: int) -> m.Message:
+    """``msg`` with its header's stamp replaced."""
+    return msg.model_copy(update={"header": msg.header.model_copy(update={"stamp_ns": stamp_ns})})

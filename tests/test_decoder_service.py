@@ -20,6 +20,7 @@ from shared.bus import InMemoryBus
 from shared.codec import decode, encode
 from shared.service_runner import ServiceRunner
 from shared.service_table import spec
+from tests.message_samples import restamped
 
 torch.set_num_threads(1)
 STEPS = 100  # the synthetic episode's first segment is longer: the live stream has no restart in it
@@ -155,23 +156,27 @@ def test_robots_have_separate_windows(setup):
 
 
 def _restamped(pair, stamp_ns):
-    return tuple(m.model_copy(update={"header": m.header.model_copy(update={"stamp_ns": stamp_ns})}) for m in pair)
+    return tuple(restamped(m, stamp_ns) for m in pair)
 
 
 def test_a_source_that_starts_over_restarts_the_robot_instead_of_going_stale(setup, caplog):
     bus, runner = make_runner(setup, min_valid_steps=10)
     pairs = list(episode_messages(setup["episode"], 0, STEPS))
     with caplog.at_level(logging.WARNING):
-        feed(bus, runner, [_restamped(p, 10_000_000_000 + i * 20_000_000) for i, p in enumerate(pairs[:20])])
-        # A stray stamp far in the future, unpaired, many times: it must not evict the stream.
+        stream = [_restamped(p, 10_000_000_000 + i * 20_000_000) for i, p in enumerate(pairs[:30])]
+        feed(bus, runner, stream[:20])
+        # A stray stamp far in the future, unpaired, many times: pending fills with strays...
         for i in range(runner.core.params.max_pending + 2):
             stray = _restamped(pairs[20], 2**63 - 1 - i)[0]
             bus.put(keys.key(topics.PROPRIOCEPTION, "robot0"), encode(stray), topics.PROPRIOCEPTION.qos)
         runner.process_pending()
+        # ...and the stream goes on: each of its messages must evict a stray, not itself.
+        feed(bus, runner, stream[20:])
         # The simulator is relaunched: its stamps start from 0 again.
         feed(bus, runner, pairs[:20])
     stamps = [e.header.stamp_ns for e in outputs(bus, topics.DECODER_ESTIMATE)]
-    assert len(stamps) == 40 and stamps[20:] == [p.header.stamp_ns for p, _ in pairs[:20]]
+    assert stamps[:30] == [p.header.stamp_ns for p, _ in stream]
+    assert len(stamps) == 50 and stamps[30:] == [p.header.stamp_ns for p, _ in pairs[:20]]
     assert runner.core.counts["restarts"] == 1 and "started over" in caplog.text
     assert outputs(bus, topics.DECODER_ESTIMATE)[-1].valid  # a full window again after 20 steps
 

@@ -75,6 +75,7 @@ def _assert_equal_estimates(compiled, reference) -> None:
             np.asarray(getattr(reference, f), dtype=np.float64),
             rtol=0,
             atol=ATOL,
+            equal_nan=False,
             err_msg=f,
         )
 
@@ -169,4 +170,6 @@ def test_decoder_core_compiled_and_torch_runtimes_publish_the_same():
             _assert_equal_estimates(a, b)
         else:
             assert a.foot == b.foot and a.position_world == b.position_world
-            np.testing.assert_allclose([a.friction, a.stiffness], [b.friction, b.stiffness], rtol=0, atol=ATOL)
+            np.testing.assert_allclose(
+                [a.friction, a.stiffness], [b.friction, b.stiffness], rtol=0, atol=ATOL, equal_nan=False
+            )

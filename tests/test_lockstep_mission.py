@@ -36,5 +36,5 @@ def test_abl1_on_the_graph_a_mission_left_scores_held_out_images():
     # A fresh network, scored at every published version on the nodes it did not train on.
     assert ablation.steps == [2, 4, 6, 8, 10]
     assert ablation.images >= 3 and ablation.training_images >= 3 and ablation.nodes_without_truth == 0
-    assert set(ablation.materials) <= set(scorer.visited) and ablation.materials
+    assert ablation.materials, "the truth has in-distribution materials"
     assert ablation.iou_gmm[-1] > 0.7

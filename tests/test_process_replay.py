@@ -32,11 +32,11 @@ def test_decoder_replay_matches_reference(tmp_path):
     for out, ref in pairs:
         if isinstance(ref, m.DecoderEstimate):
             assert out.valid == ref.valid
-            np.testing.assert_allclose(out.friction, ref.friction, atol=1e-4)
-            np.testing.assert_allclose(out.stiffness, ref.stiffness, atol=1e-3)
+            np.testing.assert_allclose(out.friction, ref.friction, atol=1e-4, equal_nan=False)
+            np.testing.assert_allclose(out.stiffness, ref.stiffness, atol=1e-3, equal_nan=False)
         else:
             assert isinstance(ref, m.FootholdLabel) and out.foot == ref.foot
-            np.testing.assert_allclose(out.position_world, ref.position_world, atol=1e-6)
+            np.testing.assert_allclose(out.position_world, ref.position_world, atol=1e-6, equal_nan=False)
             assert abs(out.friction - ref.friction) < 1e-4
             labels += 1
     assert labels > 0
@@ -47,12 +47,12 @@ def test_inference_replay_matches_reference(tmp_path):
     trained = 0
     for out, ref in pairs:
         if isinstance(ref, m.DenseFeatures):
-            np.testing.assert_allclose(out.features.to_numpy(), ref.features.to_numpy(), atol=2e-3)
+            np.testing.assert_allclose(out.features.to_numpy(), ref.features.to_numpy(), atol=2e-3, equal_nan=False)
             continue
         assert isinstance(ref, m.DensePrediction) and out.model_version == ref.model_version
         trained += ref.model_version > 0
-        np.testing.assert_allclose(out.friction.to_numpy(), ref.friction.to_numpy(), atol=1e-4)
-        np.testing.assert_allclose(out.stiffness.to_numpy(), ref.stiffness.to_numpy(), atol=1e-3)
+        np.testing.assert_allclose(out.friction.to_numpy(), ref.friction.to_numpy(), atol=1e-4, equal_nan=False)
+        np.testing.assert_allclose(out.stiffness.to_numpy(), ref.stiffness.to_numpy(), atol=1e-3, equal_nan=False)
         np.testing.assert_allclose(
             out.reconstruction_error.to_numpy(), ref.reconstruction_error.to_numpy(), rtol=1e-3, atol=1e-7
         )

@@ -70,7 +70,7 @@ def test_behind_camera_is_skipped():
 def test_a_projection_that_overflows_labels_nothing():
     cam = fronto_parallel_camera(f=1e7)
     with np.errstate(over="ignore", invalid="ignore"):
-        assert footprint_pixels(cam, (1e305, -1e305, 1e-3), 0.1).size == 0
+        assert footprint_pixels(cam, (1e305, -1e305, 1.0), 0.1).size == 0
 
 
 def test_outside_image_is_skipped_and_partial_is_clipped():

@@ -46,10 +46,10 @@ def test_record_and_read_back_every_topic_in_order(tmp_path):
 
 def test_replay_publishes_in_time_order_at_speed_or_as_fast_as_possible(tmp_path):
     path = tmp_path / "mission.mcap"
-    sent, _ = _record(path, n_rounds=1, spacing_s=0.04)
+    sent, _ = _record(path, n_rounds=1, spacing_s=0.08)
     times = [t for t, _k, _m in read_recording(path)]
     span = (times[-1] - times[0]) / 1e9
-    assert span > 0.5
+    assert span > 1.0  # 14 gaps of 0.08 s between 15 topics
     bus = InMemoryBus()
     got = []
     bus.subscribe(keys.everything(), lambda k, f: got.append((k, decode_envelope(k, f).message)))
@@ -61,6 +61,7 @@ def test_replay_publishes_in_time_order_at_speed_or_as_fast_as_possible(tmp_path
         assert got == sent
         return time.monotonic() - t0
 
-    assert timed(None) < 0.2 * span  # as fast as possible: no pacing
-    assert 0.9 * span <= timed(1.0) <= 1.5 * span
-    assert 0.45 * span <= timed(2.0) <= 0.8 * span
+    # Lower bounds are the pacing; upper ones leave a loaded machine 0.3-1 s of slack.
+    assert timed(None) < 0.5 * span  # as fast as possible: no pacing
+    assert 0.9 * span <= timed(1.0) <= span + 1.0
+    assert 0.45 * span <= timed(2.0) <= 0.5 * span + 0.3

@@ -17,7 +17,7 @@ from shared.codec import Frame, decode, encode
 from shared.service_core import Envelope
 from shared.service_runner import Inbox, ServiceRunner
 from shared.settings import ServiceSettings
-from tests.message_samples import sample
+from tests.message_samples import restamped, sample
 from tests.probe_core import PROBE_SPEC, ProbeCore
 
 
@@ -81,17 +81,23 @@ def test_a_core_exception_is_contained():
 
 
 def test_a_core_failing_on_most_input_says_error_and_logs_each_failure_once_a_period(caplog):
-    bus, core, runner = _runner(ProbeCore(fail_on_foot=2))
+    now = [0.0]
+    bus, core, runner = _runner(ProbeCore(fail_on_foot=2), clock=lambda: now[0])
     key = keys.key(t.FOOTHOLD, "r1")
     with caplog.at_level("ERROR"):
         for seq in range(10):
             bus.put(key, encode(_foothold(seq, foot=2 if seq % 5 else 1)), QoS.RELIABLE)
         runner.process_pending()
-    assert runner.stats.errors == 8 and len(core.footholds) == 2
-    assert caplog.text.count("core raised") == 1 and "probe told to fail" in caplog.text  # with its traceback
+        assert runner.stats.errors == 8 and len(core.footholds) == 2
+        assert caplog.text.count("core raised") == 1 and "probe told to fail" in caplog.text  # with its traceback
+        now[0] += 5.0  # the next period: one more line, saying how many were held back
+        bus.put(key, encode(_foothold(10, foot=2)), QoS.RELIABLE)
+        runner.process_pending()
+    assert caplog.text.count("core raised") == 2 and "7 more suppressed" in caplog.text
     assert runner.status().state == "error"
     bus.put(key, encode(_foothold(20, foot=1)), QoS.RELIABLE)
     runner.process_pending()
+    now[0] += 1.0
     assert runner.status().state == "running", "a window without failures is healthy again"
 
 
@@ -228,12 +234,12 @@ def test_a_ticking_core_that_is_always_due_still_gets_its_messages(tick_hz, tick
     assert runner.tick_period_s() == (0.0 if tick_hz == 0 else 1.0 / tick_hz)
     stop = threading.Event()
     th = threading.Thread(target=runner.run, args=(stop,))
+    key = keys.key(t.FOOTHOLD, "r1")
+    sent = 40
+    for seq in range(sent):  # all queued before the loop starts: the count of ticks does not race the puts
+        bus.put(key, encode(_foothold(seq)), QoS.RELIABLE)
     th.start()
     try:
-        key = keys.key(t.FOOTHOLD, "r1")
-        sent = 40
-        for seq in range(sent):
-            bus.put(key, encode(_foothold(seq)), QoS.RELIABLE)
         end = time.monotonic() + 5.0
         while len(core.footholds) < sent and time.monotonic() < end:
             time.sleep(0.001)
@@ -252,15 +258,11 @@ def test_status_stamp_is_the_newest_data_time_and_follows_a_source_that_starts_o
     bus, core, runner = _runner()
     key = keys.key(t.FOOTHOLD, "r1")
 
-    def stamped(seq, stamp_ns):
-        msg = _foothold(seq)
-        return msg.model_copy(update={"header": msg.header.model_copy(update={"stamp_ns": stamp_ns})})
-
     for seq, stamp in enumerate((10_000_000_000, 9_500_000_000)):  # a late message does not move it back
-        bus.put(key, encode(stamped(seq, stamp)), QoS.RELIABLE)
+        bus.put(key, encode(restamped(_foothold(seq), stamp)), QoS.RELIABLE)
     runner.process_pending()
     assert runner.status().header.stamp_ns == 10_000_000_000
-    bus.put(key, encode(stamped(5, 1_000)), QoS.RELIABLE)  # 10 s behind: the source started over
+    bus.put(key, encode(restamped(_foothold(5), 1_000)), QoS.RELIABLE)  # 10 s behind: the source started over
     runner.process_pending()
     assert runner.status().header.stamp_ns == 1_000
 
@@ -268,12 +270,8 @@ def test_status_stamp_is_the_newest_data_time_and_follows_a_source_that_starts_o
 def test_status_stamp_of_several_robots_is_the_newest_and_each_clock_is_its_own():
     bus, core, runner = _runner(spec=dataclasses.replace(PROBE_SPEC, multi_robot=True))
 
-    def stamped(seq, stamp_ns):
-        msg = _foothold(seq)
-        return msg.model_copy(update={"header": msg.header.model_copy(update={"stamp_ns": stamp_ns})})
-
     # r2's clock runs 50 s behind r1's: neither pulls the other's data time back.
     for seq, (robot, stamp) in enumerate((("r1", 60_000_000_000), ("r2", 10_000_000_000), ("r2", 10_100_000_000))):
-        bus.put(keys.key(t.FOOTHOLD, robot), encode(stamped(seq, stamp)), QoS.RELIABLE)
+        bus.put(keys.key(t.FOOTHOLD, robot), encode(restamped(_foothold(seq), stamp)), QoS.RELIABLE)
         runner.process_pending()
         assert runner.status().header.stamp_ns == 60_000_000_000

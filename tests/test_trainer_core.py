@@ -14,6 +14,7 @@ from services.self_supervision.service import build_core as build_graph_core
 from services.self_supervision.synthetic_mission import FRICTION, SyntheticMission
 from services.trainer.service import Settings, build_core
 from shared.service_core import Envelope
+from tests.message_samples import restamped
 
 C = 16
 
@@ -162,10 +163,10 @@ def test_an_unusable_checkpoint_is_kept_aside_and_training_starts_anew(tmp_path,
     assert (tmp_path / "ckpt.pt.unusable").read_bytes() == before
     (query,) = fresh.tick()
     batch = serve(graph_core, query).message
-    later = batch.model_copy(update={"header": batch.header.model_copy(update={"stamp_ns": batch.header.stamp_ns + 1})})
+    later = restamped(batch, batch.header.stamp_ns + 1)
     (weights,) = [e.message for e in fresh.step(Envelope(t.TRAINING_BATCH, "r1", later)) if e.topic == t.WEIGHTS]
     assert weights.version == 1, "trains from scratch"
-    if content != "garbage":  # inference takes version 1 of a new run over the old run's versions
+    if content != "garbage":  # a run started at a later data time has an id of its own (what inference keys on)
         assert weights.run_id != state["run_id"]
     fresh.close()
 
