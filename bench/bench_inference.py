@@ -152,16 +152,16 @@ def _train_like_the_trainer(x: np.ndarray, y: np.ndarray, context: np.ndarray) -
 
 def _vision_proxy_rows() -> list[tuple[str, str, str]]:
     from evaluation.mission_scorer import iou
-    from services.inference.confidence import GmmThreshold, confidence_masks
-    from services.inference.features import FilterBankExtractor
-    from services.inference.visual_network import load_weights, pixel_reconstruction_error
+    from services.inference.served_model import ServedModel
+    from services.inference.service import build_extractor, confidence_rule
     from services.simulator.materials import BY_NAME
     from services.simulator.scenarios import OUTDOOR_WALKED
     from services.simulator.simulation import Simulation
 
     print(f"inference bench: rendering {PROXY_FRAMES} outdoor frames ...", file=sys.stderr)
     sim = Simulation("outdoor", seed=0, visual=True)
-    ext = FilterBankExtractor()
+    inference = Settings()  # the service's defaults: the filter bank, its GMM and WVN thresholds
+    ext, out = build_extractor(inference), (inference.resolution, inference.resolution)
     feats, labels, walked, materials = [], [], [], []
     walked_ids = [BY_NAME[n].id for n in OUTDOOR_WALKED]
     try:
@@ -180,7 +180,7 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
     finally:
         sim.close()
     half = PROXY_FRAMES // 2
-    near = np.zeros((56, 56), bool)
+    near = np.zeros(out, bool)
     near[NEAR_ROWS:] = True
     sup = [
         (f[(w & near).ravel()], y[(w & near).ravel()])
@@ -190,8 +190,7 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
     y = np.concatenate([b for _, b in sup])
     context = np.concatenate(feats[:half])
     weights = _train_like_the_trainer(x, y, context)
-    net = load_weights(weights, feature_dim=ext.feature_dim).eval()
-    gmm, baseline_k = GmmThreshold(), Settings.model_fields["baseline_k"].default
+    model, confidence = ServedModel.from_weights(weights, ext.feature_dim), confidence_rule(inference)
     # Patches of one material draw their friction from a range, and look alike. For comparison with
     # the network's error: the error of predicting each material's mean friction over the training
     # half, on the same held-out pixels (not evaluation.mission_scorer.appearance_floor, which uses
@@ -200,18 +199,13 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
     material_mean = {m: float(np.nanmean(train_f[train_m == m])) for m in walked_ids if (train_m == m).any()}
     iou_gmm, iou_wvn, fric_err, floor_err = [], [], [], []
     for f, lab, truth, mat in zip(feats[half:], labels[half:], walked[half:], materials[half:], strict=True):
-        xt = torch.from_numpy(f)
-        with torch.no_grad():
-            recon, friction, _ = net.predict_physical(xt)
-        e = pixel_reconstruction_error(recon, xt).numpy().reshape(56, 56)
-        gmm_mask, wvn_mask = confidence_masks(
-            e, gmm, weights.supervised_error_mean, weights.supervised_error_std, baseline_k
-        )
+        pixels = model.predict(torch.from_numpy(f), out)
+        gmm_mask, wvn_mask = model.masks(pixels.errors, confidence)
         mask = gmm_mask.mask
         iou_gmm.append(iou(mask, truth))
         iou_wvn.append(iou(wvn_mask.mask, truth))
         ok = mask.ravel() & np.isfinite(lab[:, 0])
-        fric_err.extend(np.abs(friction.numpy()[ok] - lab[ok, 0]))
+        fric_err.extend(np.abs(pixels.friction.ravel()[ok] - lab[ok, 0]))
         known = ok & np.isin(mat, list(material_mean))
         floor_err.extend(np.abs(np.array([material_mean[m] for m in mat[known]]) - lab[known, 0]))
     print(f"  GMM IoU {np.mean(iou_gmm):.3f}, WVN IoU {np.mean(iou_wvn):.3f}", file=sys.stderr)

@@ -36,8 +36,8 @@ from evaluation import run_folder
 from evaluation.mission_scorer import in_distribution, iou
 from proto import topics as t
 from proto.messages import ModelWeights
-from services.inference.confidence import GmmThreshold, confidence_masks
-from services.inference.visual_network import load_weights, pixel_reconstruction_error
+from services.inference.confidence import ConfidenceRule
+from services.inference.served_model import ServedModel
 from shared.codec import through_the_wire
 from shared.service_core import Envelope
 from shared.service_main import load_service
@@ -108,8 +108,7 @@ def run_confidence_ablation(
     _, supervision = load_service("self_supervision")
     _, trainer_module = load_service("trainer")
     _, inference = load_service("inference")
-    inference_settings = inference.Settings(**settings.get("inference", {}))
-    gmm = GmmThreshold(inference_settings.gmm_samples, inference_settings.seed)
+    confidence = inference.confidence_rule(inference.Settings(**settings.get("inference", {})))
     with tempfile.TemporaryDirectory(prefix="ptp-abl1-") as state:
         # A consistent copy (the store is in WAL mode): batches come from the graph as the mission
         # left it, and the mission's store is not touched.
@@ -136,7 +135,7 @@ def run_confidence_ablation(
                     for out in trainer.step(through_the_wire(Envelope(t.TRAINING_BATCH, trainer.robot, batch))):
                         if isinstance(out.message, ModelWeights):
                             weights = through_the_wire(out).message
-                            scored.append(_score(weights, dataset, gmm, inference_settings.baseline_k))
+                            scored.append(_score(weights, dataset, confidence))
             finally:
                 trainer.close()
                 graph_core.close()
@@ -187,19 +186,12 @@ def _dataset(graph, material_maps: Mapping[int, np.ndarray], visited: set[int]):
     return nodes, images, materials
 
 
-@torch.no_grad()
-def _score(
-    weights: ModelWeights, dataset: list[_Image], gmm: GmmThreshold, baseline_k: float
-) -> tuple[int, float, float]:
-    """The step's mean IoU over the held-out images, GMM and WVN, for the weights as inference loads them."""
-    net = load_weights(weights, feature_dim=dataset[0].features.shape[1]).eval()
+def _score(weights: ModelWeights, dataset: list[_Image], confidence: ConfidenceRule) -> tuple[int, float, float]:
+    """The step's mean IoU over the held-out images, GMM and WVN, for the weights as inference serves them."""
+    model = ServedModel.from_weights(weights, dataset[0].features.shape[1])
     gmm_iou, baseline_iou = [], []
     for image in dataset:
-        x = image.features
-        errors = pixel_reconstruction_error(net(x)[0], x).numpy().reshape(image.shape)
-        mask, baseline = confidence_masks(
-            errors, gmm, weights.supervised_error_mean, weights.supervised_error_std, baseline_k
-        )
+        mask, baseline = model.masks(model.predict(image.features, image.shape).errors, confidence)
         gmm_iou.append(iou(mask.mask, image.truth))
         baseline_iou.append(iou(baseline.mask, image.truth))
     return weights.step, float(np.mean(gmm_iou)), float(np.mean(baseline_iou))

@@ -5,12 +5,15 @@ import numpy as np
 import pytest
 import torch
 
+from proto.messages import Header
 from services.inference.confidence import (
+    ConfidenceRule,
     GmmThreshold,
     apply_threshold,
     gaussian_threshold,
 )
-from services.inference.visual_network import pixel_reconstruction_error
+from services.inference.served_model import ServedModel
+from services.inference.visual_network import VisualNetwork, pixel_reconstruction_error, weights_message
 
 
 def _bimodal(seed=0, n_in=2000, n_out=1136):
@@ -98,3 +101,43 @@ def test_reconstruction_error_is_the_per_pixel_channel_mean():
     f = torch.zeros((3, 4))
     r = torch.tensor([[1.0, 1, 1, 1], [2, 0, 0, 0], [0, 0, 0, 0]])
     assert pixel_reconstruction_error(r, f).tolist() == [1.0, 1.0, 0.0]
+
+
+def test_confidence_rule_gmm_wvn_and_untrained():
+    errors, truth = _bimodal()
+    rule = ConfidenceRule(GmmThreshold(), baseline_k=2.0)
+    gmm, wvn = rule.masks(errors, 0.01, 0.004, trained=True)
+    assert gmm.bimodal and (gmm.mask == truth).mean() > 0.95
+    assert wvn.value == pytest.approx(0.018) and np.array_equal(wvn.mask, errors <= 0.018)
+    # One population: the GMM mask is WVN's.
+    flat = np.random.default_rng(1).normal(0.02, 0.001, (32, 32))
+    gmm, wvn = rule.masks(flat, 0.01, 0.01, trained=True)
+    assert not gmm.bimodal and gmm.value == wvn.value and np.array_equal(gmm.mask, wvn.mask)
+    # Nothing supervised an untrained network: no pixel is trusted, whatever the statistics say.
+    gmm, wvn = rule.masks(errors, 0.01, 0.004, trained=False)
+    assert not gmm.mask.any() and not wvn.mask.any()
+
+
+def test_served_model_maps_are_the_networks_per_pixel_output():
+    torch.manual_seed(0)
+    net = VisualNetwork(6)
+    weights = weights_message(
+        net,
+        version=3,
+        step=5,
+        supervised_error_mean=0.1,
+        supervised_error_std=0.02,
+        header=Header(stamp_ns=0, seq=0, source="trainer"),
+        run_id=7,
+    )
+    model = ServedModel.from_weights(weights, feature_dim=6)
+    assert (model.run_id, model.version, model.error_mean, model.error_std) == (7, 3, 0.1, 0.02)
+    x = torch.randn(12, 6)
+    pixels = model.predict(x, (3, 4))
+    recon, friction, stiffness = net.eval().predict_physical(x)
+    assert all(a.shape == (3, 4) and a.dtype == np.float32 for a in (pixels.friction, pixels.stiffness, pixels.errors))
+    # Row-major: pixel (r, c) is feature row 4 r + c.
+    assert pixels.friction[1, 2] == pytest.approx(float(friction[6]))
+    assert pixels.stiffness[2, 3] == pytest.approx(float(stiffness[11]))
+    assert pixels.errors[0, 1] == pytest.approx(float(pixel_reconstruction_error(recon, x)[1]))
+    assert not ServedModel.untrained(6, seed=0).masks(pixels.errors, ConfidenceRule(GmmThreshold(), 2.0))[0].mask.any()

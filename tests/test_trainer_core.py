@@ -145,12 +145,16 @@ def test_rate_is_steps_per_second_of_data_time(tmp_path, graph_core):
 @pytest.mark.parametrize("content", ["garbage", "nan_weights", "missing_keys"])
 def test_an_unusable_checkpoint_is_kept_aside_and_training_starts_anew(tmp_path, graph_core, content):
     path = tmp_path / "ckpt.pt"
+    core = trainer(tmp_path, checkpoint_every=2)
+    (query,) = core.tick()
+    batch = serve(graph_core, query).message
+    core.step(Envelope(t.TRAINING_BATCH, "r1", batch))
+    train(core, graph_core, 1)
+    core.close()
+    old_run = core.run_id
     if content == "garbage":
         path.write_bytes(b"this is not a checkpoint")
     else:
-        core = trainer(tmp_path, checkpoint_every=2)
-        train(core, graph_core, 2)
-        core.close()
         state = torch.load(path, weights_only=True)
         if content == "nan_weights":
             next(iter(state["model"].values())).fill_(float("nan"))
@@ -161,14 +165,35 @@ def test_an_unusable_checkpoint_is_kept_aside_and_training_starts_anew(tmp_path,
     fresh = trainer(tmp_path, publish_every=1)
     assert fresh.step_count == 0 and fresh.net is None
     assert (tmp_path / "ckpt.pt.unusable").read_bytes() == before
-    (query,) = fresh.tick()
-    batch = serve(graph_core, query).message
-    later = restamped(batch, batch.header.stamp_ns + 1)
-    (weights,) = [e.message for e in fresh.step(Envelope(t.TRAINING_BATCH, "r1", later)) if e.topic == t.WEIGHTS]
+    fresh.tick()
+    # The graph has not moved since the old run's first batch, so the stamps are the same; the
+    # new run's id still differs (inference keys on it to take version 1 again).
+    (weights,) = [e.message for e in fresh.step(Envelope(t.TRAINING_BATCH, "r1", batch)) if e.topic == t.WEIGHTS]
     assert weights.version == 1, "trains from scratch"
-    if content != "garbage":  # a run started at a later data time has an id of its own (what inference keys on)
-        assert weights.run_id != state["run_id"]
+    assert old_run == batch.header.stamp_ns and weights.run_id == old_run + 1
     fresh.close()
+    # A run started later takes its data stamp as its id.
+    path.unlink()
+    later = trainer(tmp_path, publish_every=1)
+    later.tick()
+    (weights,) = [
+        e.message
+        for e in later.step(Envelope(t.TRAINING_BATCH, "r1", restamped(batch, batch.header.stamp_ns + 10)))
+        if e.topic == t.WEIGHTS
+    ]
+    assert weights.run_id == batch.header.stamp_ns + 10
+    later.close()
+
+
+def test_an_unreadable_run_record_is_ignored(tmp_path, graph_core):
+    (tmp_path / "ckpt.pt.run_id").write_text("not a number")
+    core = trainer(tmp_path)
+    (query,) = core.tick()
+    batch = serve(graph_core, query).message
+    core.step(Envelope(t.TRAINING_BATCH, "r1", batch))
+    assert core.run_id == batch.header.stamp_ns
+    assert (tmp_path / "ckpt.pt.run_id").read_text().strip() == str(core.run_id), "and rewritten"
+    core.close()
 
 
 def test_an_update_whose_loss_is_not_finite_is_skipped_and_no_step_is_counted(tmp_path, graph_core):

@@ -47,12 +47,22 @@ def apply_threshold(errors: np.ndarray, threshold: float | None) -> Threshold:
     return Threshold(float(threshold), errors <= threshold, False)
 
 
-def confidence_masks(
-    errors: np.ndarray, gmm: GmmThreshold, error_mean: float, error_std: float, baseline_k: float
-) -> tuple[Threshold, Threshold]:
-    """A trained network's (GMM, WVN) masks: the GMM falls back to WVN's threshold when unimodal."""
-    wvn = gaussian_threshold(error_mean, error_std, baseline_k)
-    return gmm(errors, fallback=wvn), apply_threshold(errors, wvn)
+@dataclass(frozen=True)
+class ConfidenceRule:
+    """How inference turns an image's errors into its (GMM, WVN) masks: the GMM falls back to
+    WVN's threshold when the errors are unimodal; an untrained network's masks are empty."""
+
+    gmm: GmmThreshold
+    baseline_k: float
+
+    def masks(
+        self, errors: np.ndarray, error_mean: float, error_std: float, *, trained: bool = True
+    ) -> tuple[Threshold, Threshold]:
+        if not trained:
+            empty = apply_threshold(errors, None)
+            return empty, empty
+        wvn = gaussian_threshold(error_mean, error_std, self.baseline_k)
+        return self.gmm(errors, fallback=wvn), apply_threshold(errors, wvn)
 
 
 class GmmThreshold:

@@ -13,28 +13,13 @@ import torch
 from proto import topics
 from proto.arrays import NDArray
 from proto.messages import CameraFrame, DenseFeatures, DensePrediction, ModelWeights
-from services.inference.confidence import GmmThreshold, apply_threshold, confidence_masks
+from services.inference.confidence import ConfidenceRule
 from services.inference.features import FeatureExtractor
-from services.inference.visual_network import VisualNetwork, WeightsRejected, load_weights, pixel_reconstruction_error
+from services.inference.served_model import ServedModel
+from services.inference.visual_network import WeightsRejected
 from shared.service_core import Envelope, HeaderFactory, ServiceCore, started_over
 
 log = logging.getLogger(__name__)
-
-
-class ServedModel:
-    """The network in service and what came with it."""
-
-    def __init__(self, net: VisualNetwork, run_id: int | None, version: int, error_mean: float, error_std: float):
-        self.net, self.run_id, self.version = net.eval(), run_id, version
-        self.error_mean, self.error_std = error_mean, error_std
-
-    @classmethod
-    def untrained(cls, feature_dim: int, seed: int) -> ServedModel:
-        """Version 0: a seeded random network, served until the trainer's first weights arrive."""
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            net = VisualNetwork(feature_dim)
-        return cls(net, None, 0, 0.0, 0.0)
 
 
 class InferenceCore(ServiceCore):
@@ -45,15 +30,13 @@ class InferenceCore(ServiceCore):
         extractor: FeatureExtractor,
         *,
         robot: str,
-        gmm: GmmThreshold,
-        baseline_k: float = 2.0,
+        confidence: ConfidenceRule,
         seed: int = 0,
         features_dtype: str = "float16",
     ):
         self.extractor = extractor
         self.robot = robot
-        self.gmm = gmm
-        self.baseline_k = baseline_k
+        self.confidence = confidence
         self.features_dtype = np.dtype(features_dtype)
         self.model = ServedModel.untrained(extractor.feature_dim, seed)
         self.headers = HeaderFactory(self.name)
@@ -81,7 +64,7 @@ class InferenceCore(ServiceCore):
             # Versions count within a training run; a trainer that started anew counts from 1 again.
             if msg.run_id == self.model.run_id and msg.version <= self.model.version:
                 raise WeightsRejected(f"stale version {msg.version} (serving {self.model.version})")
-            net = load_weights(msg, feature_dim=self.extractor.feature_dim)
+            model = ServedModel.from_weights(msg, self.extractor.feature_dim)
         except WeightsRejected as e:
             self.weights_rejected += 1
             self.last_rejection = f"v{msg.version}: {e.reason}"[:200]
@@ -91,7 +74,7 @@ class InferenceCore(ServiceCore):
             return
         if self.model.run_id is not None and msg.run_id != self.model.run_id:
             log.info("weights of a new training run (%d, was %d)", msg.run_id, self.model.run_id)
-        self.model = ServedModel(net, msg.run_id, msg.version, msg.supervised_error_mean, msg.supervised_error_std)
+        self.model = model
         self.weights_accepted += 1
         log.info("serving weights version %d (training step %d)", msg.version, msg.step)
 
@@ -118,19 +101,13 @@ class InferenceCore(ServiceCore):
         t1 = time.perf_counter()
 
         c, h, w = feats.shape
-        x = torch.from_numpy(feats.reshape(c, h * w).T.copy())
         model = self.model
-        recon, friction, stiffness = model.net.predict_physical(x)
-        errors = pixel_reconstruction_error(recon, x).numpy().reshape(h, w)
+        pixels = model.predict(torch.from_numpy(feats.reshape(c, h * w).T.copy()), (h, w))
         t2 = time.perf_counter()
 
-        if model.version == 0:
-            # An untrained network has seen no supervision: nothing is in distribution.
-            gmm = baseline = apply_threshold(errors, None)
-        else:
-            gmm, baseline = confidence_masks(errors, self.gmm, model.error_mean, model.error_std, self.baseline_k)
-            # Frames whose errors were unimodal: the mask came from the fallback, not the GMM.
-            self.gmm_fallbacks += not gmm.bimodal
+        gmm, baseline = model.masks(pixels.errors, self.confidence)
+        # Frames of a trained network whose errors were unimodal: the mask came from the fallback.
+        self.gmm_fallbacks += model.version > 0 and not gmm.bimodal
         t3 = time.perf_counter()
 
         self.frames += 1
@@ -147,11 +124,11 @@ class InferenceCore(ServiceCore):
         prediction = DensePrediction(
             header=self.headers.make(topics.DENSE_PREDICTION, stamp, frame_id),
             frame_seq=frame.header.seq,
-            friction=NDArray.from_numpy(friction.numpy().reshape(h, w).astype(np.float32)),
-            stiffness=NDArray.from_numpy(stiffness.numpy().reshape(h, w).astype(np.float32)),
+            friction=NDArray.from_numpy(pixels.friction),
+            stiffness=NDArray.from_numpy(pixels.stiffness),
             confidence=NDArray.from_numpy(gmm.mask.astype(np.uint8)),
             confidence_baseline=NDArray.from_numpy(baseline.mask.astype(np.uint8)),
-            reconstruction_error=NDArray.from_numpy(errors.astype(np.float32)),
+            reconstruction_error=NDArray.from_numpy(pixels.errors),
             camera=camera,
             model_version=model.version,
             threshold=gmm.value,

@@ -7,7 +7,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from services.inference.confidence import GmmThreshold
+from services.inference.confidence import ConfidenceRule, GmmThreshold
 from services.inference.dinov2_backbone import load_dinov2
 from services.inference.features import Dinov2Extractor, FeatureExtractor, FilterBankExtractor
 from services.inference.inference_core import InferenceCore
@@ -41,12 +41,15 @@ def build_extractor(settings: Settings) -> FeatureExtractor:
     return FilterBankExtractor(**geometry)
 
 
+def confidence_rule(settings: Settings) -> ConfidenceRule:
+    return ConfidenceRule(GmmThreshold(settings.gmm_samples, settings.seed), settings.baseline_k)
+
+
 def build_core(settings: Settings) -> ServiceCore:
     return InferenceCore(
         build_extractor(settings),
         robot=settings.robot,
-        gmm=GmmThreshold(settings.gmm_samples, settings.seed),
-        baseline_k=settings.baseline_k,
+        confidence=confidence_rule(settings),
         seed=settings.seed,
         features_dtype=settings.features_dtype,
     )

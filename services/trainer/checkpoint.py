@@ -1,20 +1,24 @@
 """The trainer's checkpoint: network, optimiser and counters in one file, replaced atomically so
-a crash mid-write leaves the previous checkpoint intact."""
+a crash mid-write leaves the previous checkpoint intact; beside it, the id of the last training
+run started there, so a run whose checkpoint was set aside is still known to the next."""
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 from typing import Any
 
 import torch
 
+log = logging.getLogger(__name__)
 
-def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+
+def _replace_durably(path: Path, write) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as f:
-        torch.save(state, f)
+        write(f)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
@@ -24,6 +28,31 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
+
+
+def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    _replace_durably(path, lambda f: torch.save(state, f))
+
+
+def _run_id_path(path: Path) -> Path:
+    return path.with_name(path.name + ".run_id")
+
+
+def last_run_id(path: Path) -> int | None:
+    """The id of the last run started at checkpoint `path`, or None if none is recorded (or the
+    record is unreadable: ids then start from the data stamp again, as in a fresh folder)."""
+    record = _run_id_path(path)
+    try:
+        return int(record.read_text().strip())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as exc:
+        log.warning("ignoring unreadable run record %s: %s", record, exc)
+        return None
+
+
+def record_run_id(path: Path, run_id: int) -> None:
+    _replace_durably(_run_id_path(path), lambda f: f.write(f"{run_id}\n".encode()))
 
 
 def set_aside(path: Path) -> Path:

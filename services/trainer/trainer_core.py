@@ -25,7 +25,7 @@ import torch
 from proto import topics as t
 from proto.messages import TrainingBatch, TrainingBatchRequest, TrainingStats
 from services.inference.visual_network import VisualNetwork, pixel_reconstruction_error, visual_loss, weights_message
-from services.trainer.checkpoint import load_checkpoint, save_checkpoint, set_aside
+from services.trainer.checkpoint import last_run_id, load_checkpoint, record_run_id, save_checkpoint, set_aside
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
 log = logging.getLogger(__name__)
@@ -87,7 +87,7 @@ class TrainerCore(ServiceCore):
         self.optimizer: torch.optim.Optimizer | None = None
         self.step_count = 0
         self.version = 0
-        self.run_id = 0  # the stamp of the batch a fresh network was first built on
+        self.run_id = 0  # the first batch's stamp, or one past the last run's id at this checkpoint
         self.requests = 0
         self.skipped_updates = 0
         self.errors = RunningError(config.error_momentum)
@@ -162,7 +162,12 @@ class TrainerCore(ServiceCore):
                 self.net.feature_dim,
             )
         else:
-            self.run_id = self._stamp_ns  # a run of its own; a new backbone mid-run keeps counting in it
+            # A run of its own (a new backbone mid-run keeps counting in it). Its id is the data
+            # stamp, unless an earlier run here (its checkpoint perhaps set aside) had that id or a
+            # later one: inference tells runs apart by id, so ids never repeat at one checkpoint.
+            last = last_run_id(self.config.checkpoint_path)
+            self.run_id = self._stamp_ns if last is None or self._stamp_ns > last else last + 1
+            record_run_id(self.config.checkpoint_path, self.run_id)
         with torch.random.fork_rng():
             torch.manual_seed(self.config.seed)
             self._build(VisualNetwork(feature_dim, self.config.hidden))
