@@ -11,7 +11,7 @@ from services.decoder import data_curve, evaluate, train
 from services.decoder.dataset import FRICTION_EDGES, IntervalWeights, WindowSet, load_split
 from services.decoder.episode_replay import episode_messages
 from services.decoder.observation import live_fields, observation, proprio_dim
-from services.decoder.synthetic_dataset import SAMPLES_PER_FOOT, write_dataset
+from services.decoder.synthetic_dataset import DT, SAMPLES_PER_FOOT, write_dataset
 
 torch.set_num_threads(1)
 
@@ -39,6 +39,15 @@ def test_windows_never_cross_a_segment_start(dataset):
     assert valid[0].sum() == 1 and valid[1].sum() == 11 and valid[2].all() and valid[3].sum() == 6
     np.testing.assert_array_equal(p[1, -1], ws.proprio[seg + 10])
     np.testing.assert_array_equal(p[1, -11], ws.proprio[seg])
+
+
+def test_a_data_budget_loads_whole_episodes_up_to_it(tmp_path):
+    root = write_dataset(tmp_path, steps=60, seeds={"train": [1, 2, 3]})
+    episode_hours = 60 * DT / 3600
+    # Two episodes' hours as one would type them; their float sum falls 3e-10 short of it.
+    assert len(load_split(root, "train", round(2 * episode_hours, 9))) == 2
+    assert len(load_split(root, "train", 1.5 * episode_hours)) == 2
+    assert len(load_split(root, "train")) == 3
 
 
 def test_interval_weights_balance_rare_ranges():

@@ -79,7 +79,8 @@ def load_split(root: Path, split: str, max_hours: float | None = None) -> list[E
     episodes: list[Episode] = []
     hours = 0.0
     for path in split_files(root, split):
-        if max_hours is not None and hours >= max_hours:
+        # The tolerance absorbs float sums of episode lengths (six 10-min episodes add up to 0.99..9 h).
+        if max_hours is not None and hours >= max_hours - 1e-9:
             break
         ep = load_episode(path)
         episodes.append(ep)
