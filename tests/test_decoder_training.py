@@ -41,11 +41,14 @@ def test_windows_never_cross_a_segment_start(dataset):
     np.testing.assert_array_equal(p[1, -11], ws.proprio[seg])
 
 
-def test_a_data_budget_loads_whole_episodes_up_to_it(tmp_path):
-    root = write_dataset(tmp_path, steps=60, seeds={"train": [1, 2, 3]})
+def test_a_data_budget_loads_whole_episodes_up_to_it_in_seed_order(tmp_path):
+    root = write_dataset(tmp_path, steps=60, seeds={"train": [10, 2, 1]})
     episode_hours = 60 * DT / 3600
     # Two episodes' hours as one would type them; their float sum falls 3e-10 short of it.
-    assert len(load_split(root, "train", round(2 * episode_hours, 9))) == 2
+    assert [e.path.name for e in load_split(root, "train", round(2 * episode_hours, 9))] == [
+        "random_1.h5",
+        "random_2.h5",
+    ]
     assert len(load_split(root, "train", 1.5 * episode_hours)) == 2
     assert len(load_split(root, "train")) == 3
 
@@ -174,3 +177,16 @@ def test_stance_steps_count_contact_on_the_labelled_terrain_only():
     # Foot 0: 6 steps on 0.2; none yet on 0.8; steps 13-20 on 0.8; after the reset, 25-27.
     np.testing.assert_array_equal(stood[:, 0], [6, 0, 8, 3])
     np.testing.assert_array_equal(stood[:, 1], [6, 12, 21, 3])
+
+
+def test_model_card_commands_reproduce_each_run_on_a_grown_dataset(tmp_path):
+    from services.decoder.model_card import write_card
+
+    runs = [
+        {"command": "python -m services.decoder.train --model friction --fresh", "train_hours": 3.5, "from_epoch": 0},
+        {"command": "python -m services.decoder.train --model friction", "train_hours": 11.0, "from_epoch": 15},
+    ]
+    card = {"model": "friction", "runs": runs, "data": {"train_hours": 11.0}, "training": {}, "validation": {}}
+    text = write_card(tmp_path / "friction.pt", card).read_text()
+    assert "--model friction --fresh --max-train-hours 3.5   # 3.5 h" in text
+    assert "--model friction   # 11.0 h" in text

@@ -70,8 +70,15 @@ def load_episode(path: Path) -> Episode:
     )
 
 
+def _episode_order(path: Path) -> tuple[str, int, str]:
+    """Scenario, then seed as a number (the recorder names episodes ``<scenario>_<seed>.h5``), so
+    the first N hours of a grown dataset are the episodes a smaller one held."""
+    scenario, _, seed = path.stem.rpartition("_")
+    return (scenario, int(seed), "") if seed.isdigit() else (path.stem, -1, path.name)
+
+
 def split_files(root: Path, split: str) -> list[Path]:
-    return sorted((Path(root) / split).glob("*.h5"))
+    return sorted((Path(root) / split).glob("*.h5"), key=_episode_order)
 
 
 def load_split(root: Path, split: str, max_hours: float | None = None) -> list[Episode]:

@@ -6,14 +6,23 @@ import json
 from pathlib import Path
 
 
+def _command(run: dict, dataset_hours: float) -> str:
+    """The run's command; where the dataset has grown since, with the budget that gives that run's data
+    (the first hours in seed order are the episodes the smaller dataset held)."""
+    command = run["command"]
+    if "--max-train-hours" not in command and run["train_hours"] < dataset_hours:
+        command += f" --max-train-hours {run['train_hours']:g}"
+    return command
+
+
 def _reproduce(card: dict) -> list[str]:
-    runs = card["runs"]
+    runs, hours = card["runs"], card["data"]["train_hours"]
     if len(runs) == 1:
-        return [f"    {runs[0]['command']}"]
+        return [f"    {_command(runs[0], hours)}"]
     lines = ["Runs in order, each resuming the one before (from its `last.pt`):", ""]
     for run in runs:
         lines.append(
-            f"    {run['command']}   # {run['train_hours']} h of training data, from epoch {run['from_epoch']}"
+            f"    {_command(run, hours)}   # {run['train_hours']} h of training data, from epoch {run['from_epoch']}"
         )
     return lines
 
