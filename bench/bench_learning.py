@@ -25,10 +25,10 @@ from services.self_supervision.graph_store import GraphStore
 from services.self_supervision.mission_graph import MissionGraph
 from services.self_supervision.synthetic_mission import GraphFeeder, SyntheticMission
 from services.trainer.service import Settings, build_core
+from shared.loopback_peers import free_port, peer, service_process
 from shared.service_core import Envelope
 from shared.service_runner import ServiceRunner
 from shared.service_table import spec
-from tests.zenoh_peers import free_port, peer, service_process
 
 ROBOT = "bench"
 FEATURE_DIM, SIZE, NODES = 384, 56, 40

@@ -16,8 +16,8 @@ from proto import messages as m
 from proto.arrays import NDArray
 from proto.topics import QoS
 from shared.codec import Frame, decode, encode
+from shared.loopback_peers import free_port, peer, service_process
 from shared.zenoh_bus import ZenohBus
-from tests.zenoh_peers import free_port, peer, service_process
 
 SIZES = {"200 B": 200, "100 KB": 100_000, "1 MB": 1_000_000, "3 MB": 3_000_000}
 BURST = {"200 B": 4000, "100 KB": 2000, "1 MB": 600, "3 MB": 250}

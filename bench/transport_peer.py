@@ -1,6 +1,6 @@
 """The far end of the transport benchmark, in its own process: echoes pings, counts bursts.
 
-Started by tests.zenoh_peers.service_process: a loopback peer on the endpoints that puts in
+Started by shared.loopback_peers.service_process: a loopback peer on the endpoints that puts in
 PTP_ZENOH_LISTEN / PTP_ZENOH_CONNECT. Raw keys move bytes untouched; ptp keys decode the full
 message (validation included) and re-encode it, as a service would. The END marker of a burst
 is a bare payload.

@@ -19,17 +19,19 @@ import numpy as np  # noqa: E402
 
 from evaluation.range_error import FRICTION_RANGES, friction_range_error, friction_scene  # noqa: E402
 from proto.messages import FOOT_NAMES  # noqa: E402
-from services.decoder.dataset import WindowSet, load_episode  # noqa: E402
-from services.decoder.evaluate import load_models, predict  # noqa: E402
+from services.decoder.dataset import load_episode  # noqa: E402
+from services.decoder.evaluate import episode_estimates, load_models  # noqa: E402
 from services.decoder.service import SHIPPED_MODELS  # noqa: E402
-from services.simulator.dataset_recorder import Episode, write_episode  # noqa: E402
+from services.simulator.dataset_recorder import SPLIT_SEED_BASE, Episode, write_episode  # noqa: E402
+from services.simulator.scenarios import DECODER_SCENARIOS  # noqa: E402
 
 LH = FOOT_NAMES.index("RL")  # the paper's left-hind foot
 LF = FOOT_NAMES.index("FL")
-SCENARIOS = {
-    "whiteboard": ("friction", "walks backwards from high-friction ground onto a wet whiteboard"),
-    "foam": ("stiffness", "walks over a soft foam board on rigid ground"),
+DESCRIPTIONS = {
+    "whiteboard": "walks backwards from high-friction ground onto a wet whiteboard",
+    "foam": "walks over a soft foam board on rigid ground",
 }
+FOAM_BELOW = 5.0  # stiffness: foam is 1-2, the concrete around it 9.5-10
 
 
 def _scene_table(scenes: dict[str, np.ndarray], error_ours: np.ndarray, error_base: np.ndarray) -> dict:
@@ -55,7 +57,9 @@ def _friction_table(truth: np.ndarray, ours: np.ndarray, base: np.ndarray) -> di
 
 
 def _stiffness_table(truth: np.ndarray, ours: np.ndarray, base: np.ndarray) -> dict:
-    return _scene_table({"FOAM": truth < 5.0, "GROUND": truth >= 5.0}, np.abs(ours - truth), np.abs(base - truth))
+    return _scene_table(
+        {"FOAM": truth < FOAM_BELOW, "GROUND": truth >= FOAM_BELOW}, np.abs(ours - truth), np.abs(base - truth)
+    )
 
 
 def _plot(name: str, parameter: str, truth, ours, base, path: Path) -> None:
@@ -77,30 +81,27 @@ def _plot(name: str, parameter: str, truth, ours, base, path: Path) -> None:
     plt.close(fig)
 
 
-def run_decoder_scenarios(out: Path, seconds: float = 60.0, seed: int = 3_000_000) -> dict:
+def run_decoder_scenarios(out: Path, seconds: float = 60.0, seed: int = SPLIT_SEED_BASE["scenarios"]) -> dict:
     checkpoints = load_models(SHIPPED_MODELS)
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, (parameter, description) in SCENARIOS.items():
+        for name in DECODER_SCENARIOS:
             episode = Episode("scenarios", name, seed, seconds)
             write_episode(tmp, episode)
-            ep = load_episode(Path(tmp) / episode.relative_path)
-            windows = WindowSet([ep], checkpoints[parameter].config.history, "baseline")
-            pred = predict(checkpoints, windows, windows.ends(1))
-            truth = ep.friction if parameter == "friction" else ep.stiffness
+            parameter, truth, pred = episode_estimates(checkpoints, load_episode(Path(tmp) / episode.relative_path))
             ours, base = pred[parameter], pred[f"baseline_{parameter}"]
             table = _friction_table if parameter == "friction" else _stiffness_table
             plot = f"scenario_{name}.png"
             _plot(name, parameter, truth, ours, base, out / plot)
             results[name] = {
-                "description": f"The robot {description} ({seconds:.0f} s, seed {seed}); "
+                "description": f"The robot {DESCRIPTIONS[name]} ({seconds:.0f} s, seed {seed}); "
                 + (
                     "range-based friction error of the LH foot."
                     if parameter == "friction"
                     else "absolute stiffness error of the LH foot per scene."
                 ),
                 "parameter": parameter,
-                "range_error": table(truth[:, LH], ours[:, LH], base[:, LH]),
+                "scene_error": table(truth[:, LH], ours[:, LH], base[:, LH]),
                 "mae_all_feet": {
                     "ours": float(np.abs(ours - truth).mean()),
                     "baseline": float(np.abs(base - truth).mean()),

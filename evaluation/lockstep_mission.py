@@ -25,6 +25,7 @@ from pathlib import Path
 
 from evaluation.confidence_ablation import AblationCurve, run_confidence_ablation
 from evaluation.mission_scorer import MissionScorer
+from services.simulator.scenarios import SCENARIOS
 from shared.codec import through_the_wire
 from shared.service_core import Envelope, ServiceCore
 from shared.service_main import load_service
@@ -163,7 +164,7 @@ def run_lockstep(
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m evaluation.lockstep_mission", description=__doc__)
     parser.add_argument("--duration", type=float, default=30.0, help="simulated seconds")
-    parser.add_argument("--scenario", default="outdoor")
+    parser.add_argument("--scenario", choices=sorted(SCENARIOS), default="outdoor")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--set", action="append", default=[], metavar="SERVICE.FIELD=VALUE")
     parser.add_argument("--abl1", type=int, default=0, metavar="STEPS", help="then figure abl1 for STEPS steps")

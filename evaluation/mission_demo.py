@@ -24,6 +24,7 @@ from evaluation.mission_scorer import MissionScorer
 from proto import keys
 from proto import topics as t
 from proto.topics import Topic
+from services.simulator.scenarios import SCENARIOS
 from shared import service_logging
 from shared.codec import DecodeError, decode_envelope
 from shared.launcher import Launcher
@@ -44,7 +45,8 @@ SCORED_TOPICS: tuple[Topic, ...] = (
     t.TRAINING_STATS,
     t.GRAPH_STATS,
 )
-# What each service's rate is judged by: the topic it produces at its table rate.
+# What each service's rate is judged by: the topic it produces at its table rate. Self-supervision
+# has none (graph statistics follow each input, footholds included), so its rate is not judged.
 RATE_TOPIC = {
     "simulator": t.PROPRIOCEPTION,
     "decoder": t.DECODER_ESTIMATE,
@@ -219,15 +221,16 @@ def confidence_ablation(out: Path, scorer: MissionScorer) -> AblationCurve | Non
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="make demo", description=__doc__)
-    parser.add_argument("--duration", type=float, default=180.0, help="simulated seconds of the outdoor mission")
+    parser.add_argument("--duration", type=float, default=180.0, help="simulated seconds of the mission")
+    parser.add_argument("--scenario", choices=sorted(SCENARIOS), default="outdoor", help="the simulator's mission")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=None, help="run folder (default runs/<UTC time>)")
     parser.add_argument("--no-scenarios", action="store_true", help="skip the whiteboard and foam decoder scenarios")
     args = parser.parse_args(argv)
     service_logging.configure("demo")
     out = args.out or ROOT / "runs" / datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
-    print(f"ptp demo: outdoor mission for {args.duration:.0f} s of simulated time; report in {out}", flush=True)
-    scorer, facts = run_mission(out, duration_s=args.duration, seed=args.seed)
+    print(f"ptp demo: {args.scenario} mission for {args.duration:.0f} s of simulated time; report in {out}", flush=True)
+    scorer, facts = run_mission(out, duration_s=args.duration, scenario=args.scenario, seed=args.seed)
     ablation = confidence_ablation(out, scorer)
     scenarios = None
     if not args.no_scenarios:

@@ -150,7 +150,7 @@ def write_report(
     }
     rate_ok = {n: facts["rates_hz"][n] >= 0.9 * facts["rate_targets_hz"][n] for n in facts["rates_hz"]}
     targets["services_keep_rate"] = {
-        "target": ">= 0.9 x table rate",
+        "target": ">= 0.9 x table rate (services with a rate-keeping output: all but self_supervision)",
         "measured": facts["rates_hz"],
         "met": all(rate_ok.values()),
     }
@@ -253,9 +253,9 @@ def _ablation_markdown(ablation: dict) -> list[str]:
     lines = [
         "## Confidence mask against the learning step, on a fixed dataset (paper `abl1`)",
         "",
-        "A fresh visual network trained by the trainer's core on every second node of the Mission Graph "
-        f"the mission left ({ablation['training_images']} images), every published weights version scored on "
-        f"the {ablation['images']} held-out ones against the materials stood on that the training nodes "
+        "A fresh visual network trained by the trainer's core on the Mission Graph the mission left, less "
+        f"every second node with a truth map ({ablation['training_images']} images), every published weights "
+        f"version scored on the {ablation['images']} held-out ones against the materials stood on that the training nodes "
         "label. Online (above) the IoU by step also waits for the robot to reach each material; here every "
         "one is labelled from step 0, as in the paper's dataset.",
         "",
@@ -270,7 +270,7 @@ def _scenario_markdown(scenarios: dict) -> list[str]:
     lines = ["## Decoder scenarios (paper `tab:pred_error_real`, `realstiff`)", ""]
     for name, result in scenarios.items():
         lines += [f"### {name}", "", result.get("description", ""), "", "| scene | baseline | ours |", "|---|---|---|"]
-        for scene, row in result["range_error"].items():
+        for scene, row in result["scene_error"].items():
             lines.append(
                 f"| {scene} | {row['baseline_mean']:.2f} ± {row['baseline_std']:.2f} | {row['ours_mean']:.2f} ± {row['ours_std']:.2f} |"
             )

@@ -119,7 +119,6 @@ class MissionScorer:
     training: list[m.TrainingStats] = field(default_factory=list)
     graph: m.GraphStats | None = None
     status: dict[str, m.ServiceStatus] = field(default_factory=dict)
-    status_history: dict[str, list[tuple[float, float]]] = field(default_factory=dict)
     footholds: int = 0
     label_sums: dict[int, list[float]] = field(default_factory=dict)  # material -> [friction sum, count]
     # Confident terrain pixels of frames with trained weights, by (material, true friction).
@@ -176,7 +175,6 @@ class MissionScorer:
             self.graph = msg
         elif isinstance(msg, m.ServiceStatus):
             self.status[msg.service] = msg
-            self.status_history.setdefault(msg.service, []).append((msg.header.stamp_ns / 1e9, msg.rate_hz))
 
     # --- decoder ---------------------------------------------------------------------------
 

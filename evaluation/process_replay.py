@@ -61,22 +61,21 @@ def replay_through(service: str, recording: Path, settings_overrides: dict | Non
         bus = InMemoryBus()
         core = module.build_core(settings)
         runner = ServiceRunner(core, s, bus, settings)
-        runner.start()
-        outputs = []
-        written = {keys.key(t, settings.robot) for t in s.writes}
-        sub = bus.subscribe(keys.everything(), lambda k, f: outputs.append(k) if k in written else None)
-        for _log_time, key, message in read_recording(recording):
-            _robot, topic = keys.topic_of(key)
-            if topic in s.reads:
-                bus.put(key, encode(message), topic.qos)
-                runner.process_pending()
-        sub.close()
-        published = [(k, f) for k, f in bus.published if k in written]
-        assert len(published) == len(outputs)
-        for topic in s.serves:
-            query = through_the_wire(Envelope(topic, settings.robot, replay_query(topic)), request=True)
-            published.append((keys.key(topic, settings.robot), encode(core.answer(query))))
-        runner.close()
+        try:
+            runner.start()
+            for _log_time, key, message in read_recording(recording):
+                _robot, topic = keys.topic_of(key)
+                if topic in s.reads:
+                    bus.put(key, encode(message), topic.qos)
+                    runner.process_pending()
+            written = {keys.key(t, settings.robot) for t in s.writes}
+            published = [(k, f) for k, f in bus.published if k in written]
+            for topic in s.serves:
+                query = through_the_wire(Envelope(topic, settings.robot, replay_query(topic)), request=True)
+                published.append((keys.key(topic, settings.robot), encode(core.answer(query))))
+        finally:
+            runner.close()
+            core.close()  # as the service's own process does (a store is closed, a checkpoint written)
         return published
 
 

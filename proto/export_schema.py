@@ -1,11 +1,7 @@
 """Export JSON Schema for every message and an index of every key to proto/schema/ (`make proto`).
 
-A tool outside Python decodes a ptp sample with these (shared/codec.py is the implementation):
-- the Zenoh payload is the bytes of the message's largest array alone (empty without arrays);
-- the Zenoh attachment is b"PTP" + version byte, a u32 LE body length, the msgpack body, then the
-  other arrays' bytes back to back;
-- the body is msgpack of [type name, fields]; each array is {"__nd__": [dtype, shape, offset, size]},
-  offset -1 meaning "the whole payload", else a byte offset into the bytes after the body.
+A tool outside Python decodes a ptp sample with these: the index carries the frame layout
+(proto/wire_format.py's FRAME_LAYOUT; shared/codec.py is the implementation).
 """
 
 from __future__ import annotations

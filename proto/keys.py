@@ -87,15 +87,18 @@ def topic_of(key_expr: str) -> tuple[str, Topic]:
 
 
 def liveliness(robot: str, service: str) -> str:
-    return "/".join((ROOT, LIVELINESS_CHUNK, _chunk(robot, "robot"), _chunk(service, "service")))
+    """A running service's token; with the schema version, so a health check counts only the
+    services it can talk to."""
+    return "/".join((ROOT, LIVELINESS_CHUNK, _chunk(robot, "robot"), _chunk(service, "service"), _version_chunk()))
 
 
 def liveliness_pattern() -> str:
-    return f"{ROOT}/{LIVELINESS_CHUNK}/**"
+    """Every robot's and service's token of this schema version."""
+    return f"{ROOT}/{LIVELINESS_CHUNK}/*/*/{_version_chunk()}"
 
 
 def parse_liveliness(key_expr: str) -> tuple[str, str]:
     parts = str(key_expr).split("/")
-    if len(parts) != 4 or parts[:2] != [ROOT, LIVELINESS_CHUNK]:
-        raise KeyError_(f"{key_expr!r} is not a liveliness key")
+    if len(parts) != 5 or parts[:2] != [ROOT, LIVELINESS_CHUNK] or parts[4] != _version_chunk():
+        raise KeyError_(f"{key_expr!r} is not a v{SCHEMA_VERSION} liveliness key")
     return parts[2], parts[3]

@@ -1,12 +1,9 @@
 """Message <-> wire frame: msgpack for the structure, array bytes carried beside it uncopied.
 
-A frame is two byte strings, sent as a Zenoh sample's payload and attachment:
-- payload: the bytes of the message's largest array, as they are: encode() does not copy
-  them and decode() uses the payload bytes it is given without copying (the Zenoh bus copies
-  each received payload and attachment once, ``to_bytes()``); empty for a message without arrays;
-- attachment: ``b"PTP" + version byte | u32 LE body length | msgpack body | other arrays``.
-The body is ``[type name, fields]``; each array is ``{"__nd__": [dtype, shape, offset, size]}``,
-offset -1 meaning "the payload", else an offset into the attachment's array section.
+A frame is two byte strings, sent as a Zenoh sample's payload and attachment, laid out as
+proto/wire_format.py's FRAME_LAYOUT says. The payload is the message's largest array as it is:
+encode() does not copy it and decode() uses the payload bytes it is given without copying (the
+Zenoh bus copies each received payload and attachment once, ``to_bytes()``).
 Measured here: msgpack of a whole ``model_dump()`` reached about 0.5x raw Zenoh throughput at
 1 MB; carrying the array beside the body, uncopied, is what gets close to raw.
 """

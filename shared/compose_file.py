@@ -19,8 +19,6 @@ COMPOSE_PATH = ROOT / "docker-compose.yml"
 ROUTER = "zenoh-router"
 ROUTER_PORT = 7447
 ZENOH_IMAGE = "eclipse/zenoh:1.10.2"
-# Services whose state must outlive the container: the Mission Graph store, checkpoints.
-PERSISTENT = ("self_supervision", "trainer")
 
 
 def compose() -> dict:
@@ -52,13 +50,13 @@ def compose() -> dict:
                 "start_period": "30s",
             },
         }
-        if s.name in PERSISTENT:
+        if s.persistent:
             entry["volumes"] = [f"ptp-{s.name}:/app/var/{s.name}"]
         services[s.name] = entry
     return {
         "name": "ptp",
         "services": services,
-        "volumes": {f"ptp-{name}": {} for name in PERSISTENT},
+        "volumes": {f"ptp-{s.name}": {} for s in SERVICES if s.persistent},
     }
 
 

@@ -33,7 +33,6 @@ def service_command(s: ServiceSpec) -> list[str]:
 @dataclass
 class ManagedProcess:
     spec: ServiceSpec
-    args: list[str]
     env: dict[str, str]
     log_dir: Path | None
     proc: subprocess.Popen | None = None
@@ -44,7 +43,7 @@ class ManagedProcess:
     _log_file: object = field(default=None, repr=False)
 
     def start(self) -> None:
-        cmd = [sys.executable if a == "python" else a for a in service_command(self.spec)] + self.args
+        cmd = [sys.executable if a == "python" else a for a in service_command(self.spec)]
         out = None
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -92,15 +91,12 @@ class Launcher:
         self,
         names: Sequence[str] = (),
         *,
-        service_args: dict[str, list[str]] | None = None,
         env: dict[str, str] | None = None,
         log_dir: Path | None = None,
     ):
         specs = [spec(n) for n in names] if names else list(SERVICES)
         base_env = {**os.environ, **(env or {}), "PYTHONPATH": str(ROOT)}
-        self.processes = [
-            ManagedProcess(s, list((service_args or {}).get(s.name, [])), base_env, log_dir) for s in specs
-        ]
+        self.processes = [ManagedProcess(s, base_env, log_dir) for s in specs]
         self._stop = threading.Event()
 
     def run(self, until: threading.Event | None = None, poll_s: float = 0.2) -> None:

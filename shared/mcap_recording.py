@@ -18,7 +18,7 @@ from mcap.writer import Writer
 from proto import keys
 from proto.messages import Message
 from shared.bus import Bus
-from shared.codec import DecodeError, decode_envelope, encode
+from shared.codec import DecodeError, Frame, decode_envelope, encode
 
 
 class McapRecorder:
@@ -48,9 +48,9 @@ class McapRecorder:
             )
         return self._channels[key]
 
-    def _on_sample(self, key: str, payload: bytes) -> None:
+    def _on_sample(self, key: str, frame: Frame) -> None:
         try:
-            envelope = decode_envelope(key, payload)
+            envelope = decode_envelope(key, frame)
         except DecodeError:
             self.skipped += 1
             return

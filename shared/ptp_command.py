@@ -13,7 +13,7 @@ from pathlib import Path
 from proto import keys
 from proto import messages as m
 from proto import topics as t
-from shared.codec import DecodeError, decode_envelope, encode
+from shared.codec import DecodeError, Frame, decode_envelope, encode
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
 
@@ -49,9 +49,9 @@ def cmd_echo(args) -> None:
     done = threading.Event()
     count = [0]
 
-    def on_sample(key: str, payload: bytes) -> None:
+    def on_sample(key: str, frame: Frame) -> None:
         try:
-            print(json.dumps({"key": key, **_summary(decode_envelope(key, payload).message)}), flush=True)
+            print(json.dumps({"key": key, **_summary(decode_envelope(key, frame).message)}), flush=True)
         except DecodeError as exc:
             print(json.dumps({"key": key, "error": str(exc)}), file=sys.stderr, flush=True)
         count[0] += 1
@@ -117,7 +117,7 @@ def main(argv=None) -> None:
     p.add_argument("--wait", type=float, default=1.5, help="seconds to listen for status messages")
     p.set_defaults(fn=cmd_status)
     p = sub.add_parser("echo", help="decode and print a key expression")
-    p.add_argument("key", help="key expression, e.g. ptp/*/decoder/foothold/v1 or ptp/**")
+    p.add_argument("key", help=f"key expression, e.g. {keys.pattern(t.FOOTHOLD)} or {keys.everything()}")
     p.add_argument("--count", type=int, default=0)
     p.add_argument("--timeout", type=float, default=0)
     p.set_defaults(fn=cmd_echo)

@@ -42,14 +42,15 @@ class Envelope:
 
 
 class HeaderFactory:
-    """Per-topic sequence numbers for one source."""
+    """Sequence numbers for one source, counted per key: per topic and, for a source that
+    publishes for several robots, per robot, so each key's stream counts 0, 1, 2, ..."""
 
     def __init__(self, source: str):
         self.source = source
-        self._seq: dict[str, int] = defaultdict(int)
+        self._seq: dict[tuple[Topic, str], int] = defaultdict(int)
 
-    def make(self, topic: Topic, stamp_ns: int, frame_id: str = "world") -> Header:
-        key = f"{topic.service}/{topic.name}"
+    def make(self, topic: Topic, stamp_ns: int, frame_id: str = "world", *, robot: str = "") -> Header:
+        key = (topic, robot)
         seq = self._seq[key]
         self._seq[key] = seq + 1
         return Header(stamp_ns=int(stamp_ns), seq=seq, source=self.source, frame_id=frame_id)

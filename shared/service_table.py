@@ -24,6 +24,8 @@ class ServiceSpec:
     port: int = 0  # loopback listen port in peer mode
     # Hears every robot's keys (it keeps per-robot state); otherwise only settings.robot's.
     multi_robot: bool = False
+    # Keeps state under var/<name> that must outlive its process (a store, checkpoints).
+    persistent: bool = False
 
     @property
     def status_topic(self) -> Topic:
@@ -65,6 +67,7 @@ SERVICES: tuple[ServiceSpec, ...] = (
         serves=(t.TRAINING_BATCH,),
         rate_hz=5.0,
         port=7454,
+        persistent=True,
     ),
     ServiceSpec(
         name="trainer",
@@ -75,6 +78,7 @@ SERVICES: tuple[ServiceSpec, ...] = (
         rate_hz=4.0,
         ticks=True,
         port=7455,
+        persistent=True,
     ),
 )
 

@@ -7,7 +7,7 @@ import threading
 from proto import keys
 from proto import messages as m
 from shared.bus import Bus
-from shared.codec import DecodeError, decode
+from shared.codec import DecodeError, Frame, decode
 from shared.service_table import SERVICES
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
@@ -21,9 +21,9 @@ class StatusMonitor:
         self._lock = threading.Lock()
         self._sub = self.bus.subscribe(keys.status_pattern(), self._on_status)
 
-    def _on_status(self, key: str, payload: bytes) -> None:
+    def _on_status(self, key: str, frame: Frame) -> None:
         try:
-            status = decode(payload, m.ServiceStatus, key)
+            status = decode(frame, m.ServiceStatus, key)
         except DecodeError:
             return
         with self._lock:

@@ -144,10 +144,11 @@ def test_robots_have_separate_windows(setup):
     feed(bus, runner, pairs, robot="robot0")
     feed(bus, runner, pairs[:2], robot="robot1")
     assert len(runner.core.robots["robot0"].window) == 5 and len(runner.core.robots["robot1"].window) == 2
-    # one estimate per paired step, on each robot's own key
+    # one estimate per paired step, on each robot's own key, whose sequence numbers count without gaps
     for robot, steps in (("robot0", 5), ("robot1", 2)):
         estimates = outputs(bus, topics.DECODER_ESTIMATE, robot)
         assert [e.header.stamp_ns for e in estimates] == [p.header.stamp_ns for p, _ in pairs[:steps]]
+        assert [e.header.seq for e in estimates] == list(range(steps))
     # Windows are bounded by the number of robots one decoder keeps: the least recent goes.
     runner.core.params = dataclasses.replace(runner.core.params, max_robots=2)
     feed(bus, runner, [next(episode_messages(setup["episode"], 5, 6))], robot="robot0")  # first, yet heard last

@@ -175,6 +175,22 @@ def test_a_key_is_its_one_robot_pattern_and_both_validate_the_robot():
             build(t.FOOTHOLD, "r/1")
 
 
+def test_liveliness_tokens_carry_the_schema_version():
+    import zenoh
+
+    from proto import keys
+
+    token = keys.liveliness("r1", "decoder")
+    assert token == "ptp/alive/r1/decoder/v1" and keys.parse_liveliness(token) == ("r1", "decoder")
+    pattern = zenoh.KeyExpr(keys.liveliness_pattern())
+    assert pattern.intersects(zenoh.KeyExpr(token))
+    other_version = "ptp/alive/r1/decoder/v2"
+    assert not pattern.intersects(zenoh.KeyExpr(other_version))
+    for bad in (other_version, "ptp/alive/r1/decoder"):
+        with pytest.raises(keys.KeyError_):
+            keys.parse_liveliness(bad)
+
+
 def test_header_rejects_unknown_fields_and_stamps_beyond_int64():
     with pytest.raises(ValueError):
         m.Header(stamp_ns=0, seq=0, source="t", colour="red")

@@ -13,7 +13,7 @@ from proto.messages import DenseFeatures
 from services.self_supervision.graph_store import GraphStore
 from services.self_supervision.mission_graph import MissionGraph
 from services.self_supervision.synthetic_mission import GraphFeeder, SyntheticMission
-from tests.zenoh_peers import free_port, peer, peer_env
+from shared.loopback_peers import free_port, peer, peer_env
 
 ROOT = Path(__file__).resolve().parents[1]
 GRAPH = {"max_nodes": 6, "d_main": 0.5}

@@ -9,7 +9,7 @@ import pytest
 
 from proto import keys
 from shared.launcher import Launcher
-from tests.zenoh_peers import free_port, peer, peer_env, service_process
+from shared.loopback_peers import free_port, peer, peer_env, service_process
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])

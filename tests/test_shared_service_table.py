@@ -98,10 +98,22 @@ def test_the_image_creates_every_compose_mount_point_before_handing_var_to_its_u
     run = next(line for line in dockerfile.splitlines() if "mkdir -p" in line)
     made = {f"/app/{d}" for d in run.split("mkdir -p", 1)[1].split("&&")[0].split()}
     mounts = {v.split(":", 1)[1] for e in compose_file.compose()["services"].values() for v in e.get("volumes", ())}
-    assert mounts == {f"/app/var/{name}" for name in compose_file.PERSISTENT}
+    assert mounts == {f"/app/var/{s.name}" for s in SERVICES if s.persistent}
     assert mounts <= made and "/app/var/numba" in made  # NUMBA_CACHE_DIR
     assert run.index("mkdir -p") < run.index("chown -R ptp /app/var")
     assert dockerfile.index(run) < dockerfile.index("USER ptp")
+
+
+def test_services_marked_persistent_are_those_whose_state_defaults_to_var():
+    from pathlib import Path
+
+    from shared.service_main import load_service
+
+    for s in SERVICES:
+        settings = load_service(s.name)[1].Settings()
+        paths = [v for v in settings.model_dump().values() if isinstance(v, Path) and v.parts[:1] == ("var",)]
+        assert bool(paths) == s.persistent, s.name
+        assert all(p.parts[1] == s.name for p in paths), f"{s.name}: state outside var/{s.name}: {paths}"
 
 
 def test_only_the_decoder_hears_every_robot():

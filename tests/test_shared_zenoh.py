@@ -17,12 +17,12 @@ from proto import messages as m
 from proto import topics as t
 from proto.topics import QoS
 from shared.codec import Frame, decode, encode
+from shared.loopback_peers import free_port, peer, wait_for
 from shared.service_runner import ServiceRunner
 from shared.settings import ServiceSettings
 from shared.zenoh_config import build_config, session_settings
 from tests.message_samples import sample
 from tests.probe_core import PROBE_SPEC, ProbeCore
-from tests.zenoh_peers import free_port, peer, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 

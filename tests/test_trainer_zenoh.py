@@ -12,9 +12,9 @@ from proto.messages import ModelWeights, TrainingStats
 from services.self_supervision.synthetic_mission import GraphFeeder, SyntheticMission
 from services.trainer.service import Settings, build_core
 from shared.codec import decode
+from shared.loopback_peers import free_port, peer, service_process, wait_for
 from shared.service_runner import ServiceRunner
 from shared.service_table import spec
-from tests.zenoh_peers import free_port, peer, service_process, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOT = "r1"

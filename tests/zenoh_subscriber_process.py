@@ -7,7 +7,7 @@ from proto import keys
 from proto import messages as m
 from proto import topics as t
 from shared.codec import decode
-from tests.zenoh_peers import peer
+from shared.loopback_peers import peer
 
 bus = peer(int(sys.argv[1]), [int(sys.argv[2])])
 

@@ -13,24 +13,12 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from services.decoder import train
 from services.decoder.dataset import WindowSet, load_split
-from services.decoder.evaluate import predict
+from services.decoder.evaluate import curve_point, mae_by_model, predict, window_truth
 from services.decoder.physical_decoder import Checkpoint
-
-
-def split_mae(checkpoints: dict[str, Checkpoint], test: WindowSet, ends: np.ndarray) -> dict[str, float]:
-    """mae_friction, mae_stiffness (ours) and mae_baseline_friction, mae_baseline_stiffness."""
-    pred = predict(checkpoints, test, ends)
-    truth = {"friction": test.labels[ends, :4], "stiffness": test.labels[ends, 4:]}
-    return {
-        f"mae_{name}": float(np.abs(pred[name] - truth[name.removeprefix("baseline_")]).mean())
-        for name in ("friction", "stiffness", "baseline_friction", "baseline_stiffness")
-        if name in pred
-    }
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -45,8 +33,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    test = WindowSet(load_split(args.data, "test"), 50, "baseline")
-    ends = test.ends(args.test_stride)
+    test_episodes = load_split(args.data, "test")
     points = []
     for hours in args.hours:
         checkpoints = {}
@@ -77,11 +64,14 @@ def main(argv: list[str] | None = None) -> None:
             state = result["state"]
             checkpoints[model] = Checkpoint(model, train.KIND[model], result["config"], state["best_state"])
             train_hours = result["train_hours"]
+        # Test windows of the history the retrained networks read.
+        test = WindowSet(test_episodes, checkpoints["friction"].config.history, "baseline")
+        ends = test.ends(args.test_stride)
         points.append(
             {
                 "train_hours": round(train_hours, 3),
                 "source": f"retrained, {args.max_minutes:g}-min budget",
-                **split_mae(checkpoints, test, ends),
+                **curve_point(mae_by_model(predict(checkpoints, test, ends), window_truth(test, ends))),
             }
         )
         print(json.dumps(points[-1]), file=sys.stderr)

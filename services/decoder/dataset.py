@@ -21,7 +21,6 @@ LABEL_FIELDS = {
     "stiffness": ("gt_stiffness",),
     "baseline": ("gt_friction", "gt_stiffness"),
 }
-SPLITS = ("train", "val", "test", "scenarios")
 
 
 @dataclass

@@ -26,13 +26,14 @@ from services.decoder.stable_contact import StableContactFilter
 from services.decoder.streaming_twin import StreamingTwin, TwinStream
 from services.decoder.twin_estimator import TwinEstimate, TwinEstimator
 from shared.service_core import Envelope, HeaderFactory, ServiceCore, started_over
+from shared.service_table import spec
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class CoreParams:
-    period_ns: int = 20_000_000
+    period_ns: int = round(1e9 / spec("simulator").rate_hz)  # proprioception's, as the service table has it
     gap_factor: float = 1.5
     min_valid_steps: int = 50
     contact_window: int = stable_contact.WINDOW
@@ -165,7 +166,7 @@ class DecoderCore(ServiceCore):
                 topics.DECODER_ESTIMATE,
                 robot,
                 DecoderEstimate(
-                    header=self.headers.make(topics.DECODER_ESTIMATE, stamp),
+                    header=self.headers.make(topics.DECODER_ESTIMATE, stamp, robot=robot),
                     friction=est.friction[0].tolist(),
                     stiffness=est.stiffness[0].tolist(),
                     valid=valid,
@@ -183,7 +184,7 @@ class DecoderCore(ServiceCore):
                     topics.FOOTHOLD,
                     robot,
                     FootholdLabel(
-                        header=self.headers.make(topics.FOOTHOLD, stamp),
+                        header=self.headers.make(topics.FOOTHOLD, stamp, robot=robot),
                         foot=int(foot),
                         position_world=[float(x) for x in proprio.foot_position_world[foot]],
                         friction=float(est.friction[0, foot]),

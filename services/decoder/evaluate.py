@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from proto.messages import FRICTION_MAX, FRICTION_MIN, STIFFNESS_MAX, STIFFNESS_MIN
 from services.decoder.dataset import (
     FRICTION_EDGES,
     STIFFNESS_EDGES,
+    Episode,
     WindowSet,
     interval_index,
     interval_labels,
@@ -35,6 +35,8 @@ from services.decoder.report_figures import (
     plot_histboth,
     plot_phy_sim,
 )
+from services.decoder.twin_estimator import clamp_to_ranges
+from services.simulator.scenarios import DECODER_SCENARIOS
 
 NAMES = ("friction", "stiffness", "baseline")
 TARGETS = {"friction_mae": 0.15, "friction_vs_baseline": 0.75, "stiffness_mae": 0.46}
@@ -62,14 +64,46 @@ def predict(
                 out.setdefault(name, []).append(pred["value"].numpy())
                 out.setdefault(f"gate_{name}", []).append(pred["gate"].numpy())
     result = {k: np.concatenate(v) for k, v in out.items()}
-    # The service clamps to the physical ranges; evaluate what it would publish.
-    for k in ("friction", "baseline_friction"):
-        if k in result:
-            result[k] = np.clip(result[k], FRICTION_MIN, FRICTION_MAX)
-    for k in ("stiffness", "baseline_stiffness"):
-        if k in result:
-            result[k] = np.clip(result[k], STIFFNESS_MIN, STIFFNESS_MAX)
+    # Evaluate what the service would publish.
+    for prefix in ("", "baseline_"):
+        f, s = f"{prefix}friction", f"{prefix}stiffness"
+        if f in result:
+            result[f], result[s] = clamp_to_ranges(result[f], result[s])
     return result
+
+
+def window_truth(windows: WindowSet, ends: np.ndarray) -> dict[str, np.ndarray]:
+    """The labels at the windows' last steps: friction and stiffness, (N, 4) each."""
+    return {"friction": windows.labels[ends, :4], "stiffness": windows.labels[ends, 4:]}
+
+
+def mae_by_model(pred: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> dict[str, dict[str, float | None]]:
+    """Per parameter, the MAE of ours and of the baseline (None for a network not evaluated)."""
+    return {
+        name: {
+            who: None if key not in pred else float(np.abs(pred[key] - truth[name]).mean())
+            for who, key in (("ours", name), ("baseline", f"baseline_{name}"))
+        }
+        for name in ("friction", "stiffness")
+    }
+
+
+def curve_point(mae: dict[str, dict[str, float | None]]) -> dict[str, float | None]:
+    """One point of the data curve: mae_friction, mae_stiffness, mae_baseline_friction, ..."""
+    return {
+        f"mae_{'baseline_' if who == 'baseline' else ''}{name}": value
+        for name, by in mae.items()
+        for who, value in by.items()
+    }
+
+
+def episode_estimates(checkpoints: dict[str, Checkpoint], episode: Episode) -> tuple[str, np.ndarray, dict]:
+    """A decoder scenario's episode at every step: the parameter it shows, its truth (steps, 4)
+    and predict()'s output."""
+    parameter = DECODER_SCENARIOS[episode.scenario]
+    windows = WindowSet([episode], checkpoints[parameter].config.history, "baseline")
+    truth = episode.friction if parameter == "friction" else episode.stiffness
+    return parameter, truth, predict(checkpoints, windows, windows.ends(1))
 
 
 def interval_mae(truth: np.ndarray, ours: np.ndarray | None, base: np.ndarray | None, edges: np.ndarray) -> list[dict]:
@@ -132,22 +166,18 @@ def evaluate(args: argparse.Namespace) -> dict:
     ends = test.ends(args.stride)
     print(f"evaluating {sorted(checkpoints)} on {len(ends)} test windows ({test.hours:.2f} h)", file=sys.stderr)
     pred = predict(checkpoints, test, ends)
-    truth = {"friction": test.labels[ends, :4], "stiffness": test.labels[ends, 4:]}
+    truth = window_truth(test, ends)
     report: dict = {
         "test_hours": round(test.hours, 3),
         "test_windows": int(len(ends)),
         "test_seeds": sorted({e.seed for e in test.episodes}),
-        "mae": {},
+        "mae": mae_by_model(pred, truth),
         "intervals": {},
         "gate_proprio_weight": {},
         "targets": TARGETS,
     }
     for name, edges in (("friction", FRICTION_EDGES), ("stiffness", STIFFNESS_EDGES)):
         ours, base = pred.get(name), pred.get(f"baseline_{name}")
-        report["mae"][name] = {
-            "ours": None if ours is None else float(np.abs(ours - truth[name]).mean()),
-            "baseline": None if base is None else float(np.abs(base - truth[name]).mean()),
-        }
         report["intervals"][name] = interval_mae(truth[name], ours, base, edges)
         if f"gate_{name}" in pred:
             gate = pred[f"gate_{name}"]
@@ -174,16 +204,13 @@ def evaluate(args: argparse.Namespace) -> dict:
             ),
         }
         plot_friction_observability(report["friction_observability"], args.out / "friction_observability.png")
-    report["scenarios"] = scenario_series(checkpoints, args, history)
+    report["scenarios"] = scenario_series(checkpoints, args)
     curve = args.models / "data_curve.json"
     if curve.exists() and "friction" in checkpoints and "stiffness" in checkpoints:
         shipped = {
             "train_hours": checkpoints["friction"].card.get("data", {}).get("train_hours"),
             "source": "shipped models",
-            "mae_friction": f["ours"],
-            "mae_stiffness": s["ours"],
-            "mae_baseline_friction": f["baseline"],
-            "mae_baseline_stiffness": s["baseline"],
+            **curve_point(report["mae"]),
             "test_stride": args.stride,
         }
         points = [*json.loads(curve.read_text()), shipped]
@@ -207,16 +234,13 @@ def evaluate(args: argparse.Namespace) -> dict:
     return report
 
 
-def scenario_series(checkpoints: dict[str, Checkpoint], args: argparse.Namespace, history: int) -> dict:
+def scenario_series(checkpoints: dict[str, Checkpoint], args: argparse.Namespace) -> dict:
     """phy_sim: every step of the whiteboard (friction) and foam (stiffness) episodes."""
     series, summary = {}, {}
     for ep in load_split(args.data, "scenarios"):
-        parameter = {"whiteboard": "friction", "foam": "stiffness"}.get(ep.scenario)
-        if parameter is None or parameter not in checkpoints:
+        if DECODER_SCENARIOS.get(ep.scenario) not in checkpoints:
             continue
-        windows = WindowSet([ep], history, "baseline")
-        pred = predict(checkpoints, windows, windows.ends(1))
-        truth = ep.friction if parameter == "friction" else ep.stiffness
+        parameter, truth, pred = episode_estimates(checkpoints, ep)
         transitions = transition_delays(truth, pred[parameter])
         # The figure shows the first patch entry, as the paper's; the summary covers the episode.
         first = min((t["truth_step"] for t in transitions if t["truth_step"] is not None), default=0)

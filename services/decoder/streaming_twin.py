@@ -1,4 +1,5 @@
-"""The twin networks as a per-robot stream: the torch twin's exact output at a fraction of its cost.
+"""The twin networks as a per-robot stream: the torch twin's output, to float32
+rounding (fast-math sums, a rational tanh: ~6e-6 apart), at a fraction of its cost.
 
 The live service needs both networks' estimate for every robot every 50 Hz step; torch spends
 ~5 ms per robot on one 50-step window, mostly per-op overhead on tiny tensors. This is the

@@ -12,6 +12,11 @@ from proto.messages import FRICTION_MAX, FRICTION_MIN, STIFFNESS_MAX, STIFFNESS_
 from services.decoder.physical_decoder import Checkpoint, PhysicalDecoder
 
 
+def clamp_to_ranges(friction, stiffness) -> tuple[np.ndarray, np.ndarray]:
+    """Estimates as the service publishes them: inside the parameters' physical ranges."""
+    return np.clip(friction, FRICTION_MIN, FRICTION_MAX), np.clip(stiffness, STIFFNESS_MIN, STIFFNESS_MAX)
+
+
 @dataclass(frozen=True)
 class TwinEstimate:
     friction: np.ndarray  # (B, 4) in [0, 1]
@@ -23,8 +28,7 @@ class TwinEstimate:
     def clamped(cls, friction, stiffness, gate_friction, gate_stiffness) -> TwinEstimate:
         """The networks' raw values, clamped to the parameters' ranges."""
         return cls(
-            np.clip(friction, FRICTION_MIN, FRICTION_MAX),
-            np.clip(stiffness, STIFFNESS_MIN, STIFFNESS_MAX),
+            *clamp_to_ranges(friction, stiffness),
             np.asarray(gate_friction),
             np.asarray(gate_stiffness),
         )

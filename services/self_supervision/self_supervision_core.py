@@ -1,7 +1,8 @@
 """The self-supervision task (Sec. III-D): fills the Mission Graph from dense features and
 foothold labels, and serves training batches to the trainer over the bus.
 
-Outputs are stamped with the newest input stamp the core has seen (the graph's data time).
+Graph statistics carry the stamp of the input they follow; training batches the newest input
+stamp the core has seen (the graph's data time).
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ from proto import keys
 from proto import topics as t
 from proto.arrays import NDArray
 from proto.messages import CameraModel, DenseFeatures, FootholdLabel, GraphStats, Header, Message, Pose
-from shared.codec import decode, encode
+from shared.codec import Frame, decode, encode
 
 FRICTION = (0.2, 0.8)
 STIFFNESS = (2.0, 8.0)
@@ -143,9 +143,9 @@ class GraphFeeder:
         self._cv = threading.Condition()
         bus.subscribe(keys.pattern(t.GRAPH_STATS, robot), self._on_stats)
 
-    def _on_stats(self, key: str, payload: bytes) -> None:
+    def _on_stats(self, key: str, frame: Frame) -> None:
         with self._cv:
-            self.stats.append(decode(payload, GraphStats, key))
+            self.stats.append(decode(frame, GraphStats, key))
             self._cv.notify_all()
 
     @classmethod

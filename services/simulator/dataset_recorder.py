@@ -24,7 +24,7 @@ import numpy as np
 import pybullet
 
 from proto.messages import Proprioception
-from services.simulator.scenarios import SCENARIOS
+from services.simulator.scenarios import DECODER_SCENARIOS, SCENARIOS
 from services.simulator.simulation import CONTROL_DT, Simulation
 
 PTP_VERSION = "0.1.0"  # pyproject.toml's (a test keeps them equal); the image does not install the package
@@ -118,7 +118,7 @@ def plan(args: argparse.Namespace) -> list[Episode]:
     for split, hours in (("train", args.train_hours), ("val", args.val_hours), ("test", args.test_hours)):
         n = int(np.ceil(hours * 3600 / args.episode_seconds - 1e-9))
         episodes += [Episode(split, args.scenario, SPLIT_SEED_BASE[split] + i, args.episode_seconds) for i in range(n)]
-    for scenario in ("whiteboard", "foam"):
+    for scenario in DECODER_SCENARIOS:
         episodes.append(Episode("scenarios", scenario, SPLIT_SEED_BASE["scenarios"], args.scenario_seconds))
     return episodes
 

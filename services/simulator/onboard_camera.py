@@ -41,6 +41,8 @@ class Intrinsics:
     @classmethod
     def from_fov(cls, width: int, height: int, vertical_fov_deg: float = VERTICAL_FOV_DEG) -> Intrinsics:
         f = (height / 2) / np.tan(np.radians(vertical_fov_deg) / 2)
+        # Where PyBullet's renderer puts the optical axis, not the textbook ((w-1)/2, (h-1)/2):
+        # patch corners then project onto their segmentation edges (tests/test_simulator_camera.py).
         return cls(width, height, float(f), float(f), width / 2, height / 2 - 1)
 
 

@@ -96,6 +96,9 @@ def foam_scenario(seed: int) -> Scenario:
     return Scenario("foam", seed, layout, (-1.5, 0.0), 0.0, ShuttleCommands([4.0, -1.5], speed=0.35))
 
 
+# The decoder's scenarios (paper `tab:pred_error_real`, `realstiff`) and the parameter each shows.
+DECODER_SCENARIOS = {"whiteboard": "friction", "foam": "stiffness"}
+
 OUTDOOR_WALKED = ("grass", "asphalt", "gravel", "dry_sand")
 OUTDOOR_UNVISITED = ("snow", "mud")
 

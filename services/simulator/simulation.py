@@ -19,10 +19,10 @@ from services.simulator.scenarios import Scenario, build_scenario
 from services.simulator.terrain import BuiltTerrain
 from services.simulator.trot_controller import TrotController
 
-CONTROL_DT = 0.02
+CONTROL_DT_NS = 20_000_000
+CONTROL_DT = CONTROL_DT_NS / 1e9
 SUBSTEPS = 5
 PHYSICS_DT = CONTROL_DT / SUBSTEPS
-CONTROL_DT_NS = 20_000_000
 FALL_HEIGHT = 0.14  # base CoM below this above the ground: fallen
 FALL_UPRIGHT = 0.5  # base z axis' vertical component below this (tilt > 60 deg): fallen
 

@@ -1,4 +1,5 @@
-"""Real Zenoh peers on loopback for tests, on ports away from the service table's, and the wait they need."""
+"""Real Zenoh peers on loopback, for tests and benchmarks: ports away from the service table's,
+and the wait they need."""
 
 from __future__ import annotations
 
