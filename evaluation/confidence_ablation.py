@@ -3,8 +3,8 @@
 The paper trains on a recorded outdoor dataset (82 images) and plots, as training proceeds, the
 mask IoU of its GMM threshold and of WVN's Gaussian threshold. Here the dataset is the Mission
 Graph a mission leaves behind: its nodes' dense features and supervision masks. Every second
-node is held out; a fresh visual network is trained from step 0 on the others by the trainer's
-own core, its batches served by the self-supervision core from a copy of the store, and every
+node with a truth map is held out (never the newest); a fresh visual network is trained from
+step 0 on the others by the trainer's own core, its batches served by the self-supervision core from a copy of the store, and every
 weights message the trainer publishes is scored as inference would serve it: each held-out
 node's image, its GMM and WVN masks (inference's own thresholds) against the truth, the pixels
 of materials the robot stood on that the training nodes label.

@@ -27,10 +27,6 @@ from services.simulator.scenarios import DECODER_SCENARIOS  # noqa: E402
 
 LH = FOOT_NAMES.index("RL")  # the paper's left-hind foot
 LF = FOOT_NAMES.index("FL")
-DESCRIPTIONS = {
-    "whiteboard": "walks backwards from high-friction ground onto a wet whiteboard",
-    "foam": "walks over a soft foam board on rigid ground",
-}
 FOAM_BELOW = 5.0  # stiffness: foam is 1-2, the concrete around it 9.5-10
 
 
@@ -85,7 +81,7 @@ def run_decoder_scenarios(out: Path, seconds: float = 60.0, seed: int = SPLIT_SE
     checkpoints = load_models(SHIPPED_MODELS)
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name in DECODER_SCENARIOS:
+        for name, scenario in DECODER_SCENARIOS.items():
             episode = Episode("scenarios", name, seed, seconds)
             write_episode(tmp, episode)
             parameter, truth, pred = episode_estimates(checkpoints, load_episode(Path(tmp) / episode.relative_path))
@@ -94,7 +90,7 @@ def run_decoder_scenarios(out: Path, seconds: float = 60.0, seed: int = SPLIT_SE
             plot = f"scenario_{name}.png"
             _plot(name, parameter, truth, ours, base, out / plot)
             results[name] = {
-                "description": f"The robot {DESCRIPTIONS[name]} ({seconds:.0f} s, seed {seed}); "
+                "description": f"The robot {scenario.walk} ({seconds:.0f} s, seed {seed}); "
                 + (
                     "range-based friction error of the LH foot."
                     if parameter == "friction"

@@ -21,6 +21,7 @@ SCHEMA_VERSION = 1
 NUM_FEET = 4
 FOOT_NAMES = ("FR", "FL", "RR", "RL")
 NUM_JOINTS = 12
+CONTROL_PERIOD_NS = 20_000_000  # proprioception's stamp step: the robot's 50 Hz control loop
 
 FRICTION_MIN, FRICTION_MAX = 0.0, 1.0
 STIFFNESS_MIN, STIFFNESS_MAX = 1.0, 10.0
@@ -286,7 +287,8 @@ class ModelWeights(Message):
         default=0,
         ge=0,
         le=INT64_MAX,
-        description="the training run (the data stamp it started at): versions count up within a run",
+        description="the training run (the data stamp it started at, or one past the previous run's id at the same "
+        "checkpoint if that is later): versions count up within a run",
     )
     version: int = Field(ge=0)
     step: int = Field(ge=0, description="training step that produced these weights")

@@ -55,6 +55,11 @@ class HeaderFactory:
         self._seq[key] = seq + 1
         return Header(stamp_ns=int(stamp_ns), seq=seq, source=self.source, frame_id=frame_id)
 
+    def forget(self, robot: str) -> None:
+        """Drop a robot's counts (one that is no longer served); if it returns, it counts from 0."""
+        for key in [k for k in self._seq if k[1] == robot]:
+            del self._seq[key]
+
 
 class ServiceCore(ABC):
     """Pure logic of one service. Subclasses set ``name`` to their service-table name."""

@@ -154,6 +154,9 @@ def test_robots_have_separate_windows(setup):
     feed(bus, runner, [next(episode_messages(setup["episode"], 5, 6))], robot="robot0")  # first, yet heard last
     feed(bus, runner, pairs[:2], robot="robot2")
     assert set(runner.core.robots) == {"robot0", "robot2"} and runner.core.counts["robots_evicted"] == 1
+    # An evicted robot's counts go with it: back, it counts from 0, as after a restart.
+    feed(bus, runner, pairs[:1], robot="robot1")
+    assert outputs(bus, topics.DECODER_ESTIMATE, "robot1")[-1].header.seq == 0
 
 
 def _restamped(pair, stamp_ns):

@@ -44,12 +44,12 @@ def test_windows_never_cross_a_segment_start(dataset):
 def test_a_data_budget_loads_whole_episodes_up_to_it_in_seed_order(tmp_path):
     root = write_dataset(tmp_path, steps=60, seeds={"train": [10, 2, 1]})
     episode_hours = 60 * DT / 3600
-    # Two episodes' hours as one would type them; their float sum falls 3e-10 short of it.
-    assert [e.path.name for e in load_split(root, "train", round(2 * episode_hours, 9))] == [
-        "random_1.h5",
-        "random_2.h5",
-    ]
-    assert len(load_split(root, "train", 1.5 * episode_hours)) == 2
+    # Two episodes' hours as one would type them, rounded up or down: two episodes, in seed order.
+    for budget in (round(2 * episode_hours, 9), round(2 * episode_hours, 5), 2 * episode_hours - 1e-6):
+        assert [e.path.name for e in load_split(root, "train", budget)] == ["random_1.h5", "random_2.h5"]
+    # An episode loads while at least half of it fits.
+    assert len(load_split(root, "train", 1.6 * episode_hours)) == 2
+    assert len(load_split(root, "train", 1.4 * episode_hours)) == 1
     assert len(load_split(root, "train")) == 3
 
 

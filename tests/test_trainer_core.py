@@ -185,6 +185,17 @@ def test_an_unusable_checkpoint_is_kept_aside_and_training_starts_anew(tmp_path,
     later.close()
 
 
+def test_a_resumed_run_records_its_id_for_the_runs_after_it(tmp_path, graph_core):
+    core = trainer(tmp_path, checkpoint_every=1)
+    (query,) = core.tick()
+    batch = serve(graph_core, query).message
+    core.step(Envelope(t.TRAINING_BATCH, "r1", batch))
+    core.close()
+    (tmp_path / "ckpt.pt.run_id").unlink()  # as a checkpoint written before the record existed
+    trainer(tmp_path).close()
+    assert (tmp_path / "ckpt.pt.run_id").read_text().strip() == str(core.run_id)
+
+
 def test_an_unreadable_run_record_is_ignored(tmp_path, graph_core):
     (tmp_path / "ckpt.pt.run_id").write_text("not a number")
     core = trainer(tmp_path)

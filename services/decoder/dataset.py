@@ -73,7 +73,7 @@ def _episode_order(path: Path) -> tuple[str, int, str]:
     """Scenario, then seed as a number (the recorder names episodes ``<scenario>_<seed>.h5``), so
     the first N hours of a grown dataset are the episodes a smaller one held."""
     scenario, _, seed = path.stem.rpartition("_")
-    return (scenario, int(seed), "") if seed.isdigit() else (path.stem, -1, path.name)
+    return (scenario, int(seed), path.name) if seed.isdigit() else (path.stem, -1, path.name)
 
 
 def split_files(root: Path, split: str) -> list[Path]:
@@ -81,17 +81,25 @@ def split_files(root: Path, split: str) -> list[Path]:
 
 
 def load_split(root: Path, split: str, max_hours: float | None = None) -> list[Episode]:
-    """Episodes of one split in file order, stopping once ``max_hours`` of steps are loaded."""
+    """Episodes of one split in seed order; with ``max_hours``, whole episodes, each while at least
+    half of it fits in the budget (so a budget rounded either way, 1.0 h or 0.167 h of 10-min
+    episodes, loads the episodes it stands for)."""
     episodes: list[Episode] = []
     hours = 0.0
     for path in split_files(root, split):
-        # The tolerance absorbs float sums of episode lengths (six 10-min episodes add up to 0.99..9 h).
-        if max_hours is not None and hours >= max_hours - 1e-9:
-            break
-        ep = load_episode(path)
-        episodes.append(ep)
-        hours += ep.steps * ep.dt / 3600.0
+        if max_hours is not None:
+            length = episode_hours(path)
+            if hours + length / 2 > max_hours:
+                break
+            hours += length
+        episodes.append(load_episode(path))
     return episodes
+
+
+def episode_hours(path: Path) -> float:
+    """An episode's length, read without loading it."""
+    with h5py.File(path, "r") as f:
+        return f["gt_friction"].shape[0] * float(f.attrs.get("dt", 0.02)) / 3600.0
 
 
 def manifest(root: Path) -> dict:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from proto import topics
-from proto.messages import DecoderEstimate, FootholdLabel, HeightSamples, Proprioception
+from proto.messages import CONTROL_PERIOD_NS, DecoderEstimate, FootholdLabel, HeightSamples, Proprioception
 from services.decoder import stable_contact
 from services.decoder.history_window import Admit, HistoryWindow, Step
 from services.decoder.observation import live_fields, observation
@@ -26,14 +26,13 @@ from services.decoder.stable_contact import StableContactFilter
 from services.decoder.streaming_twin import StreamingTwin, TwinStream
 from services.decoder.twin_estimator import TwinEstimate, TwinEstimator
 from shared.service_core import Envelope, HeaderFactory, ServiceCore, started_over
-from shared.service_table import spec
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class CoreParams:
-    period_ns: int = round(1e9 / spec("simulator").rate_hz)  # proprioception's, as the service table has it
+    period_ns: int = CONTROL_PERIOD_NS
     gap_factor: float = 1.5
     min_valid_steps: int = 50
     contact_window: int = stable_contact.WINDOW
@@ -80,6 +79,7 @@ class DecoderCore(ServiceCore):
             if len(self.robots) >= self.params.max_robots:
                 idle = next(iter(self.robots))
                 del self.robots[idle]
+                self.headers.forget(idle)
                 if not self.counts["robots_evicted"]:  # once: a fleet that keeps changing names does so often
                     log.warning(
                         "%s: %d robots, the most one decoder keeps: %s evicted", robot, len(self.robots) + 1, idle

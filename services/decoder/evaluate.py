@@ -35,7 +35,7 @@ from services.decoder.report_figures import (
     plot_histboth,
     plot_phy_sim,
 )
-from services.decoder.twin_estimator import clamp_to_ranges
+from services.decoder.twin_estimator import PHYSICAL_RANGE, clamped
 from services.simulator.scenarios import DECODER_SCENARIOS
 
 NAMES = ("friction", "stiffness", "baseline")
@@ -65,10 +65,10 @@ def predict(
                 out.setdefault(f"gate_{name}", []).append(pred["gate"].numpy())
     result = {k: np.concatenate(v) for k, v in out.items()}
     # Evaluate what the service would publish.
-    for prefix in ("", "baseline_"):
-        f, s = f"{prefix}friction", f"{prefix}stiffness"
-        if f in result:
-            result[f], result[s] = clamp_to_ranges(result[f], result[s])
+    for parameter in PHYSICAL_RANGE:
+        for key in (parameter, f"baseline_{parameter}"):
+            if key in result:
+                result[key] = clamped(parameter, result[key])
     return result
 
 
@@ -100,7 +100,7 @@ def curve_point(mae: dict[str, dict[str, float | None]]) -> dict[str, float | No
 def episode_estimates(checkpoints: dict[str, Checkpoint], episode: Episode) -> tuple[str, np.ndarray, dict]:
     """A decoder scenario's episode at every step: the parameter it shows, its truth (steps, 4)
     and predict()'s output."""
-    parameter = DECODER_SCENARIOS[episode.scenario]
+    parameter = DECODER_SCENARIOS[episode.scenario].parameter
     windows = WindowSet([episode], checkpoints[parameter].config.history, "baseline")
     truth = episode.friction if parameter == "friction" else episode.stiffness
     return parameter, truth, predict(checkpoints, windows, windows.ends(1))
@@ -238,7 +238,7 @@ def scenario_series(checkpoints: dict[str, Checkpoint], args: argparse.Namespace
     """phy_sim: every step of the whiteboard (friction) and foam (stiffness) episodes."""
     series, summary = {}, {}
     for ep in load_split(args.data, "scenarios"):
-        if DECODER_SCENARIOS.get(ep.scenario) not in checkpoints:
+        if ep.scenario not in DECODER_SCENARIOS or DECODER_SCENARIOS[ep.scenario].parameter not in checkpoints:
             continue
         parameter, truth, pred = episode_estimates(checkpoints, ep)
         transitions = transition_delays(truth, pred[parameter])

@@ -11,10 +11,12 @@ import torch
 from proto.messages import FRICTION_MAX, FRICTION_MIN, STIFFNESS_MAX, STIFFNESS_MIN
 from services.decoder.physical_decoder import Checkpoint, PhysicalDecoder
 
+PHYSICAL_RANGE = {"friction": (FRICTION_MIN, FRICTION_MAX), "stiffness": (STIFFNESS_MIN, STIFFNESS_MAX)}
 
-def clamp_to_ranges(friction, stiffness) -> tuple[np.ndarray, np.ndarray]:
-    """Estimates as the service publishes them: inside the parameters' physical ranges."""
-    return np.clip(friction, FRICTION_MIN, FRICTION_MAX), np.clip(stiffness, STIFFNESS_MIN, STIFFNESS_MAX)
+
+def clamped(parameter: str, values) -> np.ndarray:
+    """Estimates of `parameter` as the service publishes them: inside its physical range."""
+    return np.clip(values, *PHYSICAL_RANGE[parameter])
 
 
 @dataclass(frozen=True)
@@ -28,7 +30,8 @@ class TwinEstimate:
     def clamped(cls, friction, stiffness, gate_friction, gate_stiffness) -> TwinEstimate:
         """The networks' raw values, clamped to the parameters' ranges."""
         return cls(
-            *clamp_to_ranges(friction, stiffness),
+            clamped("friction", friction),
+            clamped("stiffness", stiffness),
             np.asarray(gate_friction),
             np.asarray(gate_stiffness),
         )

@@ -107,7 +107,7 @@ class InferenceCore(ServiceCore):
 
         gmm, baseline = model.masks(pixels.errors, self.confidence)
         # Frames of a trained network whose errors were unimodal: the mask came from the fallback.
-        self.gmm_fallbacks += model.version > 0 and not gmm.bimodal
+        self.gmm_fallbacks += model.trained and not gmm.bimodal
         t3 = time.perf_counter()
 
         self.frames += 1

@@ -54,7 +54,12 @@ class ServedModel:
         errors = pixel_reconstruction_error(recon, features)
         return PixelPrediction(*(t.numpy().reshape(shape).astype(np.float32) for t in (friction, stiffness, errors)))
 
+    @property
+    def trained(self) -> bool:
+        """Whether the weights came from the trainer (version 0 is the untrained network)."""
+        return self.version > 0
+
     def masks(self, errors: np.ndarray, rule: ConfidenceRule) -> tuple[Threshold, Threshold]:
         """(GMM, WVN) confidence masks; an untrained network has seen no supervision, so it
         trusts no pixel."""
-        return rule.masks(errors, self.error_mean, self.error_std, trained=self.version > 0)
+        return rule.masks(errors, self.error_mean, self.error_std, trained=self.trained)

@@ -96,8 +96,18 @@ def foam_scenario(seed: int) -> Scenario:
     return Scenario("foam", seed, layout, (-1.5, 0.0), 0.0, ShuttleCommands([4.0, -1.5], speed=0.35))
 
 
-# The decoder's scenarios (paper `tab:pred_error_real`, `realstiff`) and the parameter each shows.
-DECODER_SCENARIOS = {"whiteboard": "friction", "foam": "stiffness"}
+@dataclass(frozen=True)
+class DecoderScenario:
+    """One of the decoder's scenarios (paper `tab:pred_error_real`, `realstiff`)."""
+
+    parameter: str  # the one it shows
+    walk: str  # what the robot does in it
+
+
+DECODER_SCENARIOS = {
+    "whiteboard": DecoderScenario("friction", "walks backwards from high-friction ground onto a wet whiteboard"),
+    "foam": DecoderScenario("stiffness", "walks over a soft foam board on rigid ground"),
+}
 
 OUTDOOR_WALKED = ("grass", "asphalt", "gravel", "dry_sand")
 OUTDOOR_UNVISITED = ("snow", "mud")

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as pb
 
+from proto.messages import CONTROL_PERIOD_NS
 from services.simulator import onboard_camera
 from services.simulator.a1_robot import A1Robot, RobotState
 from services.simulator.height_sampler import HeightSampler
@@ -19,7 +20,7 @@ from services.simulator.scenarios import Scenario, build_scenario
 from services.simulator.terrain import BuiltTerrain
 from services.simulator.trot_controller import TrotController
 
-CONTROL_DT_NS = 20_000_000
+CONTROL_DT_NS = CONTROL_PERIOD_NS
 CONTROL_DT = CONTROL_DT_NS / 1e9
 SUBSTEPS = 5
 PHYSICS_DT = CONTROL_DT / SUBSTEPS

@@ -124,6 +124,9 @@ class TrainerCore(ServiceCore):
             return
         self.errors = errors
         self.run_id, self.step_count, self.version, self.requests = counters
+        last = last_run_id(path)
+        if last is None or last < self.run_id:  # a checkpoint from before the record was kept
+            record_run_id(path, self.run_id)
         log.info("resumed from %s at step %d, weights version %d", path, self.step_count, self.version)
 
     def checkpoint(self) -> None:
