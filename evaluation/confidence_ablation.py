@@ -3,8 +3,9 @@
 The paper trains on a recorded outdoor dataset (82 images) and plots, as training proceeds, the
 mask IoU of its GMM threshold and of WVN's Gaussian threshold. Here the dataset is the Mission
 Graph a mission leaves behind: its nodes' dense features and supervision masks. Every second
-node with a truth map is held out (never the newest); a fresh visual network is trained from
-step 0 on the others by the trainer's own core, its batches served by the self-supervision core from a copy of the store, and every
+node with a truth map is held out (never the newest), or with ``--hold-out contiguous`` the
+older half of them, whose images lie farther from any training image; a fresh visual network is
+trained from step 0 on the others by the trainer's own core, its batches served by the self-supervision core from a copy of the store, and every
 weights message the trainer publishes is scored as inference would serve it: each held-out
 node's image, its GMM and WVN masks (inference's own thresholds) against the truth, the pixels
 of materials the robot stood on that the training nodes label.
@@ -42,18 +43,21 @@ from shared.codec import through_the_wire
 from shared.service_core import Envelope
 from shared.service_main import load_service
 
+HOLD_OUTS = ("alternate", "contiguous")
+
 
 @dataclass(frozen=True)
 class AblationCurve:
     steps: list[int]  # learning step of each scored weights message
     iou_gmm: list[float]  # mean over the held-out images
     iou_baseline: list[float]
-    images: int  # held-out nodes scored (every second node with a ground-truth material map)
+    images: int  # held-out nodes scored (of those with a ground-truth material map, as `hold_out` picks)
     training_images: int  # supervised nodes the network trained on
     nodes_without_truth: int
     frames: list[int]  # frame seq of each scored image
     node_frames: list[int]  # frame seq of every node read, training and held out
     materials: list[int]  # the truth's in-distribution materials: stood on and labelled in training
+    hold_out: str = "alternate"  # which nodes are held out (HOLD_OUTS)
 
     def at_step(self, step: int, which: str = "gmm") -> float | None:
         """IoU of the last weights published at or before `step`; None if the run stopped before it."""
@@ -69,6 +73,7 @@ class AblationCurve:
 
     def summary(self) -> dict[str, float | int | None]:
         return {
+            "hold_out": self.hold_out,
             "images": self.images,
             "training_images": self.training_images,
             "nodes_without_truth": self.nodes_without_truth,
@@ -97,13 +102,17 @@ def run_confidence_ablation(
     *,
     steps: int = 40,
     settings: Mapping[str, dict] | None = None,
+    hold_out: str = "alternate",
 ) -> AblationCurve:
     """Train from scratch on the graph at `store_path` for `steps` learning steps.
 
     `material_maps[frame_seq]` is the ground-truth material id at a node's prediction pixels
     (H, W); `visited` the materials stood on during the mission; `settings[service]` overrides
-    the trainer's, self-supervision's or inference's defaults, as in the lockstep mission.
+    the trainer's, self-supervision's or inference's defaults, as in the lockstep mission;
+    `hold_out` picks the scored nodes (HOLD_OUTS).
     """
+    if hold_out not in HOLD_OUTS:
+        raise ValueError(f"hold_out must be one of {HOLD_OUTS}, not {hold_out!r}")
     settings = settings or {}
     _, supervision = load_service("self_supervision")
     _, trainer_module = load_service("trainer")
@@ -125,7 +134,7 @@ def run_confidence_ablation(
         # The trainer trains as its own process would (its torch threads), the caller keeps theirs.
         with trainer_settings.process_configured():
             try:
-                nodes, dataset, materials = _dataset(graph_core.graph, material_maps, visited)
+                nodes, dataset, materials = _dataset(graph_core.graph, material_maps, visited, hold_out)
                 training = len(graph_core.graph.supervised_nodes())
                 scored: list[tuple[int, float, float]] = []
                 # A batch whose every update is skipped is no step: bound the queries too.
@@ -149,13 +158,20 @@ def run_confidence_ablation(
         frames=[image.frame_seq for image in dataset],
         node_frames=[n.frame_seq for n in nodes],
         materials=materials,
+        hold_out=hold_out,
     )
 
 
-def _dataset(graph, material_maps: Mapping[int, np.ndarray], visited: set[int]):
+def held_out_nodes(with_truth: list, newest_id: int, hold_out: str) -> list:
+    """Which of the nodes with a truth map (in mission order) are held out: every second one, or
+    the older half; never the newest, which the graph's batches key on."""
+    picked = with_truth[1::2] if hold_out == "alternate" else with_truth[: len(with_truth) // 2]
+    return [n for n in picked if n.id != newest_id]
+
+
+def _dataset(graph, material_maps: Mapping[int, np.ndarray], visited: set[int], hold_out: str):
     """Split the graph's nodes the network can read (the newest node's feature dimension, as the
-    graph's batches) into training and held-out images, every second one held out (never the
-    newest, which the graph's batches key on). Held-out nodes leave the graph's memory, so the
+    graph's batches) into training and held-out images (held_out_nodes). Held-out nodes leave the graph's memory, so the
     network never trains on them; they are scored. The truth's materials: those stood on that
     the training nodes label (a material seen only in evicted nodes has no label here).
     Returns (the readable nodes, the held-out images, the materials)."""
@@ -164,7 +180,7 @@ def _dataset(graph, material_maps: Mapping[int, np.ndarray], visited: set[int]):
     channels = graph.nodes[max(graph.nodes)].features.shape[1]
     nodes = [n for n in graph.nodes.values() if n.features.shape[1] == channels]
     with_truth = [n for n in nodes if n.frame_seq in material_maps]
-    held_out = [n for n in with_truth[1::2] if n.id != max(graph.nodes)]
+    held_out = held_out_nodes(with_truth, max(graph.nodes), hold_out)
     for n in held_out:
         del graph.nodes[n.id]  # memory only: the copied store keeps it
     labelled = set()
@@ -212,7 +228,8 @@ def plot_ablation(curve: AblationCurve, path: Path) -> None:
         xlabel="learning step",
         ylabel="confidence-mask IoU",
         ylim=(0, 1.02),
-        title=f"abl1: fresh network, {curve.training_images} graph images; IoU on {curve.images} held out",
+        title=f"abl1: fresh network, {curve.training_images} graph images; IoU on {curve.images} held out "
+        f"({curve.hold_out})",
     )
     ax.legend(loc="lower right")
     fig.tight_layout()
@@ -224,6 +241,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m evaluation.confidence_ablation", description=__doc__)
     parser.add_argument("run", type=Path, help="a `make demo` run folder (its Mission Graph and material maps)")
     parser.add_argument("--steps", type=int, default=40)
+    parser.add_argument(
+        "--hold-out", choices=HOLD_OUTS, default="alternate", help="every second node, or the older half"
+    )
     args = parser.parse_args(argv)
     store = run_folder.graph_store(args.run)
     if not store.exists():
@@ -232,8 +252,9 @@ def main(argv=None) -> int:
         material_maps, visited = run_folder.load_material_maps(args.run)
     except FileNotFoundError as e:
         raise SystemExit(str(e)) from None
-    curve = run_confidence_ablation(store, material_maps, visited, steps=args.steps)
-    plot_ablation(curve, args.run / "confidence_ablation.png")
+    curve = run_confidence_ablation(store, material_maps, visited, steps=args.steps, hold_out=args.hold_out)
+    suffix = "" if args.hold_out == "alternate" else f"_{args.hold_out}"
+    plot_ablation(curve, args.run / f"confidence_ablation{suffix}.png")
     print(json.dumps({**curve.summary(), "curve": asdict(curve)}, indent=1))
     return 0
 

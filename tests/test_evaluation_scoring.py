@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from evaluation.confidence_ablation import AblationCurve, run_confidence_ablation
 from evaluation.mission_scorer import MissionScorer, iou
@@ -135,3 +138,16 @@ def test_ablation_on_a_graph_without_supervision_trains_nothing(tmp_path):
     curve = run_confidence_ablation(tmp_path / "graph.sqlite", {}, {0}, steps=4)
     assert curve.images == 0 and curve.steps == [] and curve.materials == []
     assert curve.summary()["iou_gmm_at_step_20"] is None
+
+
+def test_ablation_holds_out_every_second_node_or_the_older_half_never_the_newest():
+    from types import SimpleNamespace
+
+    from evaluation.confidence_ablation import held_out_nodes
+
+    nodes = [SimpleNamespace(id=i) for i in range(7)]
+    assert [n.id for n in held_out_nodes(nodes, 6, "alternate")] == [1, 3, 5]
+    assert [n.id for n in held_out_nodes(nodes, 6, "contiguous")] == [0, 1, 2]
+    assert [n.id for n in held_out_nodes(nodes[:2], 1, "alternate")] == [], "the newest stays in the graph"
+    with pytest.raises(ValueError):
+        run_confidence_ablation(Path("unused.sqlite"), {}, set(), hold_out="random")
