@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import sys
 import time
@@ -17,9 +18,14 @@ MODULES = (
 
 
 def main() -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.run_all", description=__doc__)
+    parser.add_argument("modules", nargs="*", metavar="MODULE", help=f"of {', '.join(MODULES)}; default: all")
+    chosen = parser.parse_args().modules
+    if set(chosen) - set(MODULES):
+        parser.error(f"no such benchmark: {', '.join(sorted(set(chosen) - set(MODULES)))}")
     rows: list[tuple[str, str, str]] = []
     failed = []
-    for name in sys.argv[1:] or MODULES:
+    for name in chosen or MODULES:
         print(f"== {name}", file=sys.stderr, flush=True)
         t0 = time.monotonic()
         try:

@@ -253,9 +253,29 @@ def main(argv=None) -> int:
     except FileNotFoundError as e:
         raise SystemExit(str(e)) from None
     curve = run_confidence_ablation(store, material_maps, visited, steps=args.steps, hold_out=args.hold_out)
-    suffix = "" if args.hold_out == "alternate" else f"_{args.hold_out}"
-    plot_ablation(curve, args.run / f"confidence_ablation{suffix}.png")
+    # The report's own figure is the demo's run (alternate, 40 steps); other runs get their own name.
+    suffix = "".join(
+        part
+        for part, default in (
+            (f"_{args.hold_out}", args.hold_out == "alternate"),
+            (f"_{args.steps}steps", args.steps == 40),
+        )
+        if not default
+    )
+    figure = args.run / f"confidence_ablation{suffix}.png"
+    plot_ablation(curve, figure)
     print(json.dumps({**curve.summary(), "curve": asdict(curve)}, indent=1))
+    summary = curve.summary()
+
+    def iou_text(key: str) -> str:
+        return "-" if summary[key] is None else f"{summary[key]:.3f}"
+
+    print(
+        f"abl1 ({args.hold_out}): IoU at step 20 {iou_text('iou_gmm_at_step_20')} "
+        f"(WVN {iou_text('iou_baseline_at_step_20')}), first >= 0.8 at step {summary['first_step_gmm_iou_0.8']}; "
+        f"wrote {figure}",
+        file=sys.stderr,
+    )
     return 0
 
 

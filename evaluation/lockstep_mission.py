@@ -48,7 +48,7 @@ class LockstepMission:
         settings = settings or {}
         unknown = set(settings) - {s.name for s in SERVICES}
         if unknown:
-            raise ValueError(f"no such service: {', '.join(sorted(unknown))}")
+            raise ValueError(_unknown_services(unknown))
         modules = {spec.name: load_service(spec.name)[1] for spec in SERVICES}
         service_settings = {name: m.Settings(**settings.get(name, {})) for name, m in modules.items()}
         # One process stands in for all of them: it gives torch the most threads any of them asks
@@ -116,6 +116,10 @@ class LockstepMission:
         self._process.close()  # every core, in reverse, then the caller's threads
 
 
+def _unknown_services(names) -> str:
+    return f"no such service: {', '.join(sorted(names))}; services are: {', '.join(s.name for s in SERVICES)}"
+
+
 def _parse_overrides(pairs: list[str]) -> dict[str, dict]:
     out: dict[str, dict] = defaultdict(dict)
     for pair in pairs:
@@ -127,6 +131,9 @@ def _parse_overrides(pairs: list[str]) -> dict[str, dict]:
             out[service][field] = json.loads(value)
         except json.JSONDecodeError:
             out[service][field] = value
+    unknown = set(out) - {s.name for s in SERVICES}
+    if unknown:
+        raise SystemExit(f"--set: {_unknown_services(unknown)}")
     return dict(out)
 
 

@@ -47,12 +47,7 @@ SCORED_TOPICS: tuple[Topic, ...] = (
 )
 # What each service's rate is judged by: the topic it produces at its table rate. Self-supervision
 # has none (graph statistics follow each input, footholds included), so its rate is not judged.
-RATE_TOPIC = {
-    "simulator": t.PROPRIOCEPTION,
-    "decoder": t.DECODER_ESTIMATE,
-    "inference": t.DENSE_PREDICTION,
-    "trainer": t.TRAINING_STATS,
-}
+RATE_TOPIC = {s.name: s.rate_topic for s in SERVICES if s.rate_topic is not None}
 
 
 class MissionObserver:
@@ -130,7 +125,7 @@ def progress_line(obs: MissionObserver, wall_s: float) -> str:
         mae = s.decoder_mae()
         nodes = s.graph.node_count if s.graph else 0
         sup = s.graph.supervised_node_count if s.graph else 0
-        states = " ".join(f"{n}:{st.state}/{st.rate_hz:.0f}Hz" for n, st in sorted(s.status.items()))
+        states = " ".join(f"{n}:{st.state}/{st.output_hz:.0f}Hz" for n, st in sorted(s.status.items()))
     dec = f"{mae['friction']['overall']:.3f}/{mae['stiffness']['overall']:.2f}" if "friction" in mae else "-"
     return (
         f"[wall {wall_s:5.0f}s sim {obs.sim_time_s:6.1f}s] step {step:4d}  graph {sup}/{nodes} nodes  "

@@ -360,6 +360,11 @@ class ServiceStatus(Message):
     published: int = Field(ge=0)
     rejected: int = Field(ge=0)
     rate_hz: Finite = Field(description="core steps per wall-clock second over the last window")
+    output_hz: Finite = Field(
+        default=0.0,
+        description="publications of the output the service table rates it by, per wall-clock second over the "
+        "last window (all robots together); its core steps per second where it has none",
+    )
     latency_ms: Finite = Field(description="mean wall time of one core step")
     last_error: str = Field(default="", max_length=500)
     detail: dict[str, float | int | str] = Field(default_factory=dict)

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from shared import service_logging
+from shared.service_main import EXIT_CANNOT_START
 from shared.service_table import SERVICES, ServiceSpec, spec
 
 log = logging.getLogger("launcher")
@@ -37,6 +38,7 @@ class ManagedProcess:
     log_dir: Path | None
     proc: subprocess.Popen | None = None
     restarts: int = 0
+    given_up: bool = False  # it exited EXIT_CANNOT_START: restarting would fail the same way
     backoff_s: float = 1.0
     next_start: float = 0.0
     started_at: float = 0.0
@@ -55,13 +57,17 @@ class ManagedProcess:
 
     def poll(self, now: float) -> None:
         if self.proc is None:
-            if now >= self.next_start:
+            if not self.given_up and now >= self.next_start:
                 self.start()
             return
         code = self.proc.poll()
         if code is None:
             if now - self.started_at > 30.0:
                 self.backoff_s = 1.0  # it ran a while: the next crash starts the back-off afresh
+            return
+        if code == EXIT_CANNOT_START:
+            self.proc, self.given_up = None, True
+            log.error("%s cannot start with its settings or files (its log says why): not restarting", self.spec.name)
             return
         delay = self.backoff_s
         self.next_start = now + delay
@@ -106,6 +112,9 @@ class Launcher:
                 now = time.monotonic()
                 for p in self.processes:
                     p.poll(now)
+                if all(p.given_up for p in self.processes):
+                    log.error("no service can start: stopping")
+                    break
                 until.wait(poll_s)
         finally:
             self.stop()
@@ -147,6 +156,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     finally:
         if monitor is not None:
             monitor.close()
+    if all(p.given_up for p in launcher.processes):
+        raise SystemExit(EXIT_CANNOT_START)
 
 
 if __name__ == "__main__":

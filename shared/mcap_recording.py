@@ -77,13 +77,22 @@ class McapRecorder:
             self._file.close()
 
 
+class RecordingError(ValueError):
+    """A file that is not a ptp MCAP recording."""
+
+
 def read_recording(path: Path):
-    """(log_time_ns, key, message) in log-time order."""
+    """(log_time_ns, key, message) in log-time order; RecordingError for a file that is not one."""
     with open(path, "rb") as f:
-        reader = make_reader(f)
-        for _schema, channel, record in reader.iter_messages(log_time_order=True):
-            _robot, topic = keys.topic_of(channel.topic)
-            yield record.log_time, channel.topic, topic.message.model_validate_json(record.data)
+        try:
+            reader = make_reader(f)
+            for _schema, channel, record in reader.iter_messages(log_time_order=True):
+                _robot, topic = keys.topic_of(channel.topic)
+                yield record.log_time, channel.topic, topic.message.model_validate_json(record.data)
+        except (keys.KeyError_, ValueError) as exc:
+            raise RecordingError(f"{path}: not a ptp recording: {exc}") from None
+        except Exception as exc:  # the MCAP reader raises struct.error and its own types on a foreign file
+            raise RecordingError(f"{path}: not an MCAP file: {type(exc).__name__}: {exc}") from None
 
 
 def replay(bus: Bus, path: Path, *, speed: float | None = 1.0) -> int:

@@ -10,6 +10,8 @@ import threading
 import time
 from pathlib import Path
 
+import zenoh
+
 from proto import keys
 from proto import messages as m
 from proto import topics as t
@@ -48,17 +50,22 @@ def cmd_echo(args) -> None:
     bus = ZenohBus(build_config())
     done = threading.Event()
     count = [0]
+    lock = threading.Lock()  # samples arrive on several Zenoh threads; --count is exact
 
     def on_sample(key: str, frame: Frame) -> None:
-        try:
-            print(json.dumps({"key": key, **_summary(decode_envelope(key, frame).message)}), flush=True)
-        except DecodeError as exc:
-            print(json.dumps({"key": key, "error": str(exc)}), file=sys.stderr, flush=True)
-        count[0] += 1
-        if args.count and count[0] >= args.count:
-            done.set()
+        with lock:
+            if done.is_set():
+                return
+            try:
+                print(json.dumps({"key": key, **_summary(decode_envelope(key, frame).message)}), flush=True)
+            except DecodeError as exc:
+                print(json.dumps({"key": key, "error": str(exc)}), file=sys.stderr, flush=True)
+            count[0] += 1
+            if args.count and count[0] >= args.count:
+                done.set()
 
     bus.subscribe(args.key, on_sample)
+    print(f"listening on {args.key}; Ctrl-C to stop", file=sys.stderr, flush=True)
     with contextlib.suppress(KeyboardInterrupt):
         done.wait(args.timeout or None)
     bus.close()
@@ -92,13 +99,19 @@ def cmd_replay(args) -> None:
 
 
 def cmd_command(args) -> None:
-    bus = ZenohBus(build_config())
-    time.sleep(0.5)
     msg = m.VelocityCommand(
         header=m.Header(stamp_ns=0, seq=0, source="operator"), vx=args.vx, vy=args.vy, yaw_rate=args.yaw_rate
     )
-    bus.put(keys.key(t.COMMAND, args.robot), encode(msg), t.COMMAND.qos)
+    key = keys.key(t.COMMAND, args.robot)
+    bus = ZenohBus(build_config())
+    time.sleep(0.5)
+    bus.put(key, encode(msg), t.COMMAND.qos)
     bus.close()
+    print(
+        f"sent vx={msg.vx} vy={msg.vy} yaw_rate={msg.yaw_rate} on {key}: it holds until the next command "
+        "(`ptp command 0 0 0` stops the robot); the simulator refuses, and logs, what its robot cannot do",
+        file=sys.stderr,
+    )
 
 
 def cmd_up(args) -> None:
@@ -108,6 +121,10 @@ def cmd_up(args) -> None:
 
 
 def main(argv=None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["up"]:  # the launcher parses its own options, before or after the names
+        cmd_up(argparse.Namespace(rest=argv[1:]))
+        return
     parser = argparse.ArgumentParser(prog="ptp", description="physical terrain parameters from vision")
     sub = parser.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("up", help="start services (all, or those named)", add_help=False)
@@ -138,7 +155,10 @@ def main(argv=None) -> None:
     p.add_argument("--robot", default="robot0")
     p.set_defaults(fn=cmd_command)
     args = parser.parse_args(argv)
-    args.fn(args)
+    try:
+        args.fn(args)
+    except (ValueError, OSError, zenoh.ZError) as exc:  # bad input, a missing file, a bad key or endpoint
+        parser.exit(2, f"ptp {args.cmd}: error: {exc}\n")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,9 @@
-"""`python -m services.<name>`: one service alone, over Zenoh, until SIGINT/SIGTERM."""
+"""`python -m services.<name>`: one service alone, over Zenoh, until SIGINT/SIGTERM.
+
+A service that cannot start says why in one line. Settings, files or a store it cannot use exit
+with EXIT_CANNOT_START, which the launcher does not restart (a restart would fail the same way);
+a Zenoh session that cannot open (its port taken) exits 1 and is restarted with back-off.
+"""
 
 from __future__ import annotations
 
@@ -9,12 +14,20 @@ import sys
 import threading
 from collections.abc import Sequence
 
+import zenoh
+
 from shared import service_logging, service_table
 from shared.service_runner import ServiceRunner
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
 
 log = logging.getLogger(__name__)
+
+EXIT_CANNOT_START = 2
+# Startup errors that restarting cannot mend: a setting that fails validation, a file that is
+# missing or unreadable (checkpoints, DINOv2 weights), a store of another layout. Their messages
+# say which and why.
+_CANNOT_START = (ValueError, OSError, RuntimeError)
 
 
 def load_service(name: str):
@@ -23,22 +36,37 @@ def load_service(name: str):
     return spec, importlib.import_module(f"{spec.module}.service")
 
 
+def _cannot_start(name: str, exc: BaseException, code: int):
+    print(f"{name}: cannot start: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+    log.debug("%s: startup failure", name, exc_info=exc)
+    raise SystemExit(code)
+
+
 def main(name: str, argv: Sequence[str] | None = None) -> None:
     spec, module = load_service(name)
     args = list(sys.argv[1:] if argv is None else argv)
-    settings = module.Settings(_cli_parse_args=args, _cli_prog_name=f"python -m {spec.module}")
-    service_logging.configure(name, settings.log_level)
+    try:
+        settings = module.Settings(_cli_parse_args=args, _cli_prog_name=f"python -m {spec.module}")
+        service_logging.configure(name, settings.log_level)
+        settings.configure_process()
+        core = module.build_core(settings)
+    except _CANNOT_START as exc:
+        _cannot_start(name, exc, EXIT_CANNOT_START)
+    try:
+        bus = ZenohBus(build_config(spec.port))
+    except zenoh.ZError as exc:
+        core.close()
+        hint = f" (is another {name} running? `ptp status` lists them)" if "in use" in str(exc) else ""
+        _cannot_start(name, RuntimeError(f"{exc}{hint}"), 1)
     stop = threading.Event()
 
     def on_signal(signum, _frame):
-        log.info("signal %s: stopping", signal.Signals(signum).name)
+        if not stop.is_set():  # Ctrl-C under the launcher brings SIGINT and the launcher's SIGTERM
+            log.info("signal %s: stopping", signal.Signals(signum).name)
         stop.set()
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    settings.configure_process()
-    core = module.build_core(settings)
-    bus = ZenohBus(build_config(spec.port))
     runner = ServiceRunner(core, spec, bus, settings)
     runner.start()
     log.info("%s running for robot %s", name, settings.robot)

@@ -111,6 +111,7 @@ class RunnerStats:
     errors: int = 0
     last_error: str = ""
     window_steps: int = 0
+    window_outputs: int = 0  # publications of the spec's rate_topic
     window_errors: int = 0
     window_seconds: float = 0.0
     window_start: float = field(default_factory=time.monotonic)
@@ -243,6 +244,7 @@ class ServiceRunner:
                 continue
             self.bus.put(key, encode(env.message), env.topic.qos)
             self.stats.published += 1
+            self.stats.window_outputs += env.topic == self.spec.rate_topic
             self._note_stamp(env.robot, env.message.header.stamp_ns)
 
     def process_pending(self, limit: int | None = None) -> int:
@@ -271,10 +273,11 @@ class ServiceRunner:
         s = self.stats
         elapsed = max(now - s.window_start, 1e-9)
         rate = s.window_steps / elapsed
+        output_rate = rate if self.spec.rate_topic is None else s.window_outputs / elapsed
         latency = 1000.0 * s.window_seconds / s.window_steps if s.window_steps else 0.0
         # A core that fails on most of what it handles is broken, even though the service runs on.
         failing = s.window_errors > 0 and 2 * s.window_errors >= s.window_steps
-        s.window_steps, s.window_seconds, s.window_start, s.window_errors = 0, 0.0, now, 0
+        s.window_steps, s.window_seconds, s.window_start, s.window_errors, s.window_outputs = 0, 0.0, now, 0, 0
         state = self._state if self._state != "running" else ("error" if failing else self.core.state())
         detail = {"errors": s.errors, "superseded": self.inbox.superseded, "queued": len(self.inbox)}
         detail.update(self.core.status_detail())
@@ -286,6 +289,7 @@ class ServiceRunner:
             published=s.published,
             rejected=s.rejected,
             rate_hz=rate,
+            output_hz=output_rate,
             latency_ms=latency,
             last_error=s.last_error,
             detail=detail,

@@ -18,6 +18,8 @@ class ServiceSpec:
     reads: tuple[Topic, ...]
     writes: tuple[Topic, ...]
     rate_hz: float  # the rate it must keep in real time
+    # The output it publishes at rate_hz (what its rate is judged by); None: it follows its inputs.
+    rate_topic: Topic | None = None
     ticks: bool = False  # the runner calls core.tick() at rate_hz (sources and loops)
     serves: tuple[Topic, ...] = ()  # queryables it answers
     queries: tuple[Topic, ...] = ()  # queryables it asks
@@ -39,6 +41,7 @@ SERVICES: tuple[ServiceSpec, ...] = (
         reads=(t.COMMAND,),
         writes=(t.PROPRIOCEPTION, t.HEIGHT_SAMPLES, t.POSE, t.CAMERA, t.GT_FEET, t.GT_IMAGE),
         rate_hz=50.0,
+        rate_topic=t.PROPRIOCEPTION,
         ticks=True,
         port=7451,
     ),
@@ -48,6 +51,7 @@ SERVICES: tuple[ServiceSpec, ...] = (
         reads=(t.PROPRIOCEPTION, t.HEIGHT_SAMPLES),
         writes=(t.DECODER_ESTIMATE, t.FOOTHOLD),
         rate_hz=50.0,
+        rate_topic=t.DECODER_ESTIMATE,
         port=7452,
         multi_robot=True,
     ),
@@ -57,6 +61,7 @@ SERVICES: tuple[ServiceSpec, ...] = (
         reads=(t.CAMERA, t.WEIGHTS),
         writes=(t.DENSE_FEATURES, t.DENSE_PREDICTION),
         rate_hz=5.0,
+        rate_topic=t.DENSE_PREDICTION,
         port=7453,
     ),
     ServiceSpec(
@@ -76,6 +81,7 @@ SERVICES: tuple[ServiceSpec, ...] = (
         writes=(t.WEIGHTS, t.TRAINING_STATS),
         queries=(t.TRAINING_BATCH,),
         rate_hz=4.0,
+        rate_topic=t.TRAINING_STATS,
         ticks=True,
         port=7455,
         persistent=True,

@@ -35,7 +35,8 @@ class StatusMonitor:
     def table(self) -> str:
         alive = self.alive()
         rows = [
-            f"{'service':<17}{'alive':<7}{'state':<9}{'rate Hz':>9}{'target':>8}{'lat ms':>8}{'recv':>8}{'pub':>8}{'rej':>6}  detail"
+            f"{'service':<17}{'alive':<7}{'state':<9}{'out Hz':>8}{'target':>8}{'steps/s':>9}{'lat ms':>8}{'recv':>8}"
+            f"{'pub':>8}{'rej':>6}  detail"
         ]
         with self._lock:
             for s in SERVICES:
@@ -45,8 +46,8 @@ class StatusMonitor:
                     continue
                 detail = " ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in st.detail.items())
                 rows.append(
-                    f"{s.name:<17}{'yes' if s.name in alive else 'no':<7}{st.state:<9}{st.rate_hz:>9.1f}{s.rate_hz:>8.1f}"
-                    f"{st.latency_ms:>8.1f}{st.received:>8}{st.published:>8}{st.rejected:>6}  {detail[:90]}"
+                    f"{s.name:<17}{'yes' if s.name in alive else 'no':<7}{st.state:<9}{st.output_hz:>8.1f}{s.rate_hz:>8.1f}"
+                    f"{st.rate_hz:>9.1f}{st.latency_ms:>8.1f}{st.received:>8}{st.published:>8}{st.rejected:>6}  {detail}"
                 )
         return "\n".join(rows)
 

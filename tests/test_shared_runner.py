@@ -196,7 +196,21 @@ def test_status_reports_rate_and_liveliness():
     now[0] += 2.0
     status = runner.publish_status()
     assert status.service == "self_supervision" and status.rate_hz == pytest.approx(4 / 2.0)
+    assert status.output_hz == status.rate_hz, "no rated output: its steps"
     assert decode(bus.published[-1][1], m.ServiceStatus) == status
+    runner.close()
+
+
+def test_status_output_rate_counts_the_rated_topic_only():
+    now = [100.0]
+    bus, core, runner = _runner(spec=dataclasses.replace(PROBE_SPEC, rate_topic=t.GRAPH_STATS), clock=lambda: now[0])
+    for seq in range(3):  # three footholds: three graph statistics out
+        bus.put(keys.key(t.FOOTHOLD, "r1"), encode(_foothold(seq)), QoS.RELIABLE)
+    bus.put(keys.key(t.CAMERA, "r1"), encode(sample(m.CameraFrame)), QoS.LATEST)  # a step with no output
+    runner.process_pending()
+    now[0] += 2.0
+    status = runner.status()
+    assert status.rate_hz == pytest.approx(4 / 2.0) and status.output_hz == pytest.approx(3 / 2.0)
     runner.close()
     assert bus.alive(keys.liveliness_pattern()) == []
 

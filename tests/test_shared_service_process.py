@@ -38,8 +38,9 @@ def test_service_stops_cleanly_within_2_s(tmp_path, signum):
 
 
 def test_launcher_restarts_a_crashing_service_with_back_off(tmp_path):
-    env = {"PTP_DECODER_FRICTION_CHECKPOINT": str(tmp_path / "missing.pt"), **peer_env(free_port(), [])}
-    launcher = Launcher(["decoder"], env=env, log_dir=tmp_path)
+    taken = free_port()
+    holder = peer(taken, [])  # the decoder's listen port is taken: its session cannot open, exit 1
+    launcher = Launcher(["decoder"], env=peer_env(taken, []), log_dir=tmp_path)
     th = launcher.start()
     try:
         end = time.monotonic() + 60
@@ -47,12 +48,27 @@ def test_launcher_restarts_a_crashing_service_with_back_off(tmp_path):
             assert time.monotonic() < end, "no restart seen"
             time.sleep(0.2)
         p = launcher.processes[0]
-        assert p.backoff_s >= 4.0  # doubled after each crash
-        assert "missing.pt" in (tmp_path / "decoder.log").read_text()
+        assert p.backoff_s >= 4.0 and not p.given_up  # doubled after each crash
+        log = (tmp_path / "decoder.log").read_text()
+        assert "decoder: cannot start" in log and "is another decoder running?" in log
     finally:
         launcher.request_stop()
         th.join(10)
+        holder.close()
     assert not th.is_alive()
+
+
+def test_a_service_that_cannot_start_says_why_in_a_line_and_is_not_restarted(tmp_path):
+    env = {"PTP_DECODER_FRICTION_CHECKPOINT": str(tmp_path / "missing.pt"), **peer_env(free_port(), [])}
+    launcher = Launcher(["decoder"], env=env, log_dir=tmp_path)
+    th = launcher.start()
+    th.join(60)  # every service gave up: the launcher stops by itself
+    assert not th.is_alive()
+    p = launcher.processes[0]
+    assert p.given_up and p.restarts == 0
+    log = (tmp_path / "decoder.log").read_text()
+    assert "decoder: cannot start: FileNotFoundError" in log and "missing.pt" in log
+    assert "Traceback" not in log
 
 
 def test_settings_come_from_defaults_env_and_cli(monkeypatch):

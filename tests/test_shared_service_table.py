@@ -116,6 +116,12 @@ def test_services_marked_persistent_are_those_whose_state_defaults_to_var():
         assert all(p.parts[1] == s.name for p in paths), f"{s.name}: state outside var/{s.name}: {paths}"
 
 
+def test_a_rated_output_is_one_the_service_writes():
+    for s in SERVICES:
+        assert s.rate_topic is None or s.rate_topic in s.writes, s.name
+    assert [s.name for s in SERVICES if s.rate_topic is None] == ["self_supervision"]
+
+
 def test_only_the_decoder_hears_every_robot():
     assert [s.name for s in SERVICES if s.multi_robot] == ["decoder"]
 

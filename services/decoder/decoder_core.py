@@ -139,7 +139,14 @@ class DecoderCore(ServiceCore):
                 # far-future stamp rather than the stream's own messages.
                 del d[max(d, key=lambda s: abs(s - stamp))]
                 self.counts["unpaired_dropped"] += 1
-                log.warning("%s: message without its pair dropped (pending > %d)", robot, self.params.max_pending)
+                n = self.counts["unpaired_dropped"]
+                if n & (n - 1) == 0:  # at the 1st, 2nd, 4th, 8th, ... drop: a flood logs a few lines
+                    log.warning(
+                        "%s: message without its pair dropped (pending > %d; %d so far)",
+                        robot,
+                        self.params.max_pending,
+                        n,
+                    )
 
     def _process(self, robot: str, r: _Robot, proprio: Proprioception, heights: HeightSamples) -> list[Envelope]:
         o_p, o_g = observation(live_fields(proprio, heights))

@@ -76,7 +76,8 @@ class InferenceCore(ServiceCore):
             log.info("weights of a new training run (%d, was %d)", msg.run_id, self.model.run_id)
         self.model = model
         self.weights_accepted += 1
-        log.info("serving weights version %d (training step %d)", msg.version, msg.step)
+        # Weights come twice a second: the version served is in the status (model_version), not the log.
+        log.debug("serving weights version %d (training step %d)", msg.version, msg.step)
 
     def _infer(self, frame: CameraFrame) -> list[Envelope]:
         stamp = frame.header.stamp_ns
