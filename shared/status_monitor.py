@@ -44,9 +44,10 @@ class StatusMonitor:
                 if st is None:
                     rows.append(f"{s.name:<17}{'yes' if s.name in alive else 'no':<7}{'-':<9}")
                     continue
+                out = "-" if s.rate_topic is None else f"{st.output_hz:.1f}"  # it follows its inputs
                 detail = " ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in st.detail.items())
                 rows.append(
-                    f"{s.name:<17}{'yes' if s.name in alive else 'no':<7}{st.state:<9}{st.output_hz:>8.1f}{s.rate_hz:>8.1f}"
+                    f"{s.name:<17}{'yes' if s.name in alive else 'no':<7}{st.state:<9}{out:>8}{s.rate_hz:>8.1f}"
                     f"{st.rate_hz:>9.1f}{st.latency_ms:>8.1f}{st.received:>8}{st.published:>8}{st.rejected:>6}  {detail}"
                 )
         return "\n".join(rows)

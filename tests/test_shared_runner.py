@@ -289,3 +289,29 @@ def test_status_stamp_of_several_robots_is_the_newest_and_each_clock_is_its_own(
         bus.put(keys.key(t.FOOTHOLD, robot), encode(restamped(_foothold(seq), stamp)), QoS.RELIABLE)
         runner.process_pending()
         assert runner.status().header.stamp_ns == 60_000_000_000
+
+
+def test_status_table_rates_each_service_by_its_rated_output():
+    from shared.status_monitor import StatusMonitor
+
+    bus = InMemoryBus()
+    monitor = StatusMonitor(bus)
+    for service, steps, out in (("decoder", 100.0, 50.0), ("self_supervision", 33.0, 33.0)):
+        status = m.ServiceStatus(
+            header=m.Header(stamp_ns=0, seq=0, source=service),
+            service=service,
+            state="running",
+            received=1,
+            published=1,
+            rejected=0,
+            rate_hz=steps,
+            output_hz=out,
+            latency_ms=1.0,
+            detail={"a_long_detail_field": "kept whole"},
+        )
+        bus.put(keys.key(t.status_topic(service), "robot0"), encode(status), QoS.LATEST)
+    rows = {line.split()[0]: line.split() for line in monitor.table().splitlines()[1:]}
+    assert rows["decoder"][3:6] == ["50.0", "50.0", "100.0"]  # out Hz, table target, steps/s
+    assert rows["self_supervision"][3:6] == ["-", "5.0", "33.0"], "it follows its inputs: no rated output"
+    assert "a_long_detail_field=kept whole" in monitor.table()
+    monitor.close()
