@@ -167,6 +167,10 @@ def run_mission(
             if now > deadline:
                 print(f"mission stopped at the wall-clock limit ({deadline - wall_start:.0f} s)", file=sys.stderr)
                 break
+            if any(p.given_up for p in launcher.processes):
+                names = ", ".join(p.spec.name for p in launcher.processes if p.given_up)
+                print(f"mission stopped: {names} cannot start (see {out / 'logs'})", file=sys.stderr)
+                break
             if now >= next_progress:
                 print(progress_line(observer, now - wall_start), flush=True)
                 next_progress += progress_every_s
@@ -193,6 +197,7 @@ def run_mission(
             if v
         },
         "restarts": {p.spec.name: p.restarts for p in launcher.processes},
+        "cannot_start": [p.spec.name for p in launcher.processes if p.given_up],
         "rejected_by_observer": observer.rejected,
         "service_status": {n: st.model_dump(mode="json") for n, st in scorer.status.items()},
     }

@@ -92,7 +92,7 @@ def read_recording(path: Path):
         except (keys.KeyError_, ValueError) as exc:
             raise RecordingError(f"{path}: not a ptp recording: {exc}") from None
         except Exception as exc:  # the MCAP reader raises struct.error and its own types on a foreign file
-            raise RecordingError(f"{path}: not an MCAP file: {type(exc).__name__}: {exc}") from None
+            raise RecordingError(f"{path}: not an MCAP file, or a truncated one: {type(exc).__name__}: {exc}") from None
 
 
 def replay(bus: Bus, path: Path, *, speed: float | None = 1.0) -> int:

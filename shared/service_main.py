@@ -1,8 +1,10 @@
 """`python -m services.<name>`: one service alone, over Zenoh, until SIGINT/SIGTERM.
 
-A service that cannot start says why in one line. Settings, files or a store it cannot use exit
-with EXIT_CANNOT_START, which the launcher does not restart (a restart would fail the same way);
-a Zenoh session that cannot open (its port taken) exits 1 and is restarted with back-off.
+A service that cannot start says why in one line (once its settings parse, `--log-level DEBUG`
+adds the traceback).
+Settings, files or a store it cannot use exit with EXIT_CANNOT_START, which the launcher does not
+restart (a restart would fail the same way); a Zenoh session that cannot open (its port taken:
+another copy running) exits 1 before anything is loaded, and is restarted with back-off.
 """
 
 from __future__ import annotations
@@ -24,10 +26,9 @@ from shared.zenoh_config import build_config
 log = logging.getLogger(__name__)
 
 EXIT_CANNOT_START = 2
-# Startup errors that restarting cannot mend: a setting that fails validation, a file that is
-# missing or unreadable (checkpoints, DINOv2 weights), a store of another layout. Their messages
-# say which and why.
-_CANNOT_START = (ValueError, OSError, RuntimeError)
+# What restarting cannot mend: a setting that fails validation (pydantic's errors are ValueErrors;
+# so are unreadable checkpoints and a store of another layout), a missing or unreadable file.
+_CANNOT_START = (ValueError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)
 
 
 def load_service(name: str):
@@ -45,19 +46,6 @@ def _cannot_start(name: str, exc: BaseException, code: int):
 def main(name: str, argv: Sequence[str] | None = None) -> None:
     spec, module = load_service(name)
     args = list(sys.argv[1:] if argv is None else argv)
-    try:
-        settings = module.Settings(_cli_parse_args=args, _cli_prog_name=f"python -m {spec.module}")
-        service_logging.configure(name, settings.log_level)
-        settings.configure_process()
-        core = module.build_core(settings)
-    except _CANNOT_START as exc:
-        _cannot_start(name, exc, EXIT_CANNOT_START)
-    try:
-        bus = ZenohBus(build_config(spec.port))
-    except zenoh.ZError as exc:
-        core.close()
-        hint = f" (is another {name} running? `ptp status` lists them)" if "in use" in str(exc) else ""
-        _cannot_start(name, RuntimeError(f"{exc}{hint}"), 1)
     stop = threading.Event()
 
     def on_signal(signum, _frame):
@@ -65,8 +53,26 @@ def main(name: str, argv: Sequence[str] | None = None) -> None:
             log.info("signal %s: stopping", signal.Signals(signum).name)
         stop.set()
 
+    # From the start: a signal while models load stops the service once they have loaded.
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    try:
+        settings = module.Settings(_cli_parse_args=args, _cli_prog_name=f"python -m {spec.module}")
+        service_logging.configure(name, settings.log_level)
+        settings.configure_process()
+        config = build_config(spec.port)
+    except _CANNOT_START as exc:
+        _cannot_start(name, exc, EXIT_CANNOT_START)
+    try:
+        bus = ZenohBus(config)
+    except zenoh.ZError as exc:
+        hint = f" (is another {name} running? `ptp status` lists them)" if "in use" in str(exc) else ""
+        _cannot_start(name, RuntimeError(f"{exc}{hint}"), 1)
+    try:
+        core = module.build_core(settings)
+    except _CANNOT_START as exc:
+        bus.close()
+        _cannot_start(name, exc, EXIT_CANNOT_START)
     runner = ServiceRunner(core, spec, bus, settings)
     runner.start()
     log.info("%s running for robot %s", name, settings.robot)

@@ -28,6 +28,7 @@ def test_closed_loop_labels_graph_weights_and_iou(tmp_path):
     assert untrained, "frames before the first weights are scored too"
     assert np.mean(late) > np.mean(untrained)
     assert all(n == 0 for n in facts["restarts"].values()), facts["restarts"]
+    assert facts["cannot_start"] == []
     # Figure abl1 on the graph the stack left, and the report around it.
     ablation = confidence_ablation(tmp_path, scorer)
     assert ablation is not None and ablation.images >= 3

@@ -65,3 +65,24 @@ def test_replay_publishes_in_time_order_at_speed_or_as_fast_as_possible(tmp_path
     assert timed(None) < 0.5 * span  # as fast as possible: no pacing
     assert 0.9 * span <= timed(1.0) <= span + 1.0
     assert 0.45 * span <= timed(2.0) <= 0.5 * span + 0.3
+
+
+def test_a_file_that_is_not_a_recording_is_one_error_line(tmp_path, monkeypatch, capsys):
+    import pytest
+
+    from shared import ptp_command
+    from shared.loopback_peers import free_port, peer_env
+    from shared.mcap_recording import RecordingError
+
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"not an mcap file at all")
+    with pytest.raises(RecordingError, match="not an MCAP file"):
+        list(read_recording(garbage))
+    for key, value in peer_env(free_port(), []).items():
+        monkeypatch.setenv(key, value)
+    for path in (garbage, tmp_path / "missing.mcap"):
+        with pytest.raises(SystemExit) as exit_info:
+            ptp_command.main(["replay", str(path)])
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err
+        assert err.startswith("ptp replay: error:") and str(path) in err and "Traceback" not in err

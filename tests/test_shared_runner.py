@@ -199,6 +199,7 @@ def test_status_reports_rate_and_liveliness():
     assert status.output_hz == status.rate_hz, "no rated output: its steps"
     assert decode(bus.published[-1][1], m.ServiceStatus) == status
     runner.close()
+    assert bus.alive(keys.liveliness_pattern()) == []
 
 
 def test_status_output_rate_counts_the_rated_topic_only():
@@ -212,7 +213,6 @@ def test_status_output_rate_counts_the_rated_topic_only():
     status = runner.status()
     assert status.rate_hz == pytest.approx(4 / 2.0) and status.output_hz == pytest.approx(3 / 2.0)
     runner.close()
-    assert bus.alive(keys.liveliness_pattern()) == []
 
 
 def test_run_loop_ticks_at_rate_and_stops_promptly():

@@ -60,6 +60,7 @@ class DecoderCore(ServiceCore):
         self.params = params
         self.headers = HeaderFactory(self.name)
         self.robots: dict[str, _Robot] = {}
+        self._overflow_drops = 0  # drops for a full pending queue, which the log reports
         self.counts = {
             "steps": 0,
             "resets": 0,
@@ -139,8 +140,9 @@ class DecoderCore(ServiceCore):
                 # far-future stamp rather than the stream's own messages.
                 del d[max(d, key=lambda s: abs(s - stamp))]
                 self.counts["unpaired_dropped"] += 1
-                n = self.counts["unpaired_dropped"]
-                if n & (n - 1) == 0:  # at the 1st, 2nd, 4th, 8th, ... drop: a flood logs a few lines
+                self._overflow_drops += 1
+                n = self._overflow_drops
+                if n & (n - 1) == 0:  # at the 1st, 2nd, 4th, 8th, ... overflow: a flood logs a few lines
                     log.warning(
                         "%s: message without its pair dropped (pending > %d; %d so far)",
                         robot,

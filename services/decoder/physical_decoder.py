@@ -217,4 +217,10 @@ class Checkpoint:
 
     @classmethod
     def load(cls, path) -> Checkpoint:
-        return cls.from_dict(torch.load(path, map_location="cpu", weights_only=True))
+        """The checkpoint at `path`; FileNotFoundError if there is none, ValueError if it is not one."""
+        try:
+            return cls.from_dict(torch.load(path, map_location="cpu", weights_only=True))
+        except (FileNotFoundError, IsADirectoryError):
+            raise
+        except Exception as exc:  # torch.load raises pickle, zip and runtime errors for a foreign file
+            raise ValueError(f"{path}: not a decoder checkpoint: {type(exc).__name__}: {exc}") from None

@@ -100,7 +100,7 @@ class Footprint:
     stiffness: float
 
 
-class StoreError(RuntimeError):
+class StoreError(ValueError):
     """A store file this code cannot use as it is; the file is left untouched."""
 
 
