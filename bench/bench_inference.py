@@ -114,7 +114,9 @@ def _rows(label: str, settings: Settings, frames: int, target_hz: str) -> list[t
 
 
 PROXY_FRAMES, PROXY_STEPS_BETWEEN, PROXY_TRAIN_STEPS = 60, 100, 50
-NEAR_ROWS = 40  # of 56: supervision only where footholds land, the ground close to the robot
+NEAR_ROWS = (
+    40  # of the 56 rows of inference's default resolution: supervision only where footholds land, near the robot
+)
 
 
 def _train_like_the_trainer(x: np.ndarray, y: np.ndarray, context: np.ndarray) -> ModelWeights:

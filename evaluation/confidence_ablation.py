@@ -254,18 +254,12 @@ def main(argv=None) -> int:
         raise SystemExit(str(e)) from None
     curve = run_confidence_ablation(store, material_maps, visited, steps=args.steps, hold_out=args.hold_out)
     # The report's own figure is the demo's run (alternate, 40 steps); other runs get their own name.
-    suffix = "".join(
-        part
-        for part, default in (
-            (f"_{args.hold_out}", args.hold_out == "alternate"),
-            (f"_{args.steps}steps", args.steps == 40),
-        )
-        if not default
-    )
-    figure = args.run / f"confidence_ablation{suffix}.png"
+    hold_out = "" if args.hold_out == "alternate" else f"_{args.hold_out}"
+    steps = "" if args.steps == 40 else f"_{args.steps}steps"
+    figure = args.run / f"confidence_ablation{hold_out}{steps}.png"
     plot_ablation(curve, figure)
-    print(json.dumps({**curve.summary(), "curve": asdict(curve)}, indent=1))
     summary = curve.summary()
+    print(json.dumps({**summary, "curve": asdict(curve)}, indent=1))
 
     def iou_text(key: str) -> str:
         return "-" if summary[key] is None else f"{summary[key]:.3f}"

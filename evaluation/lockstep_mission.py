@@ -29,7 +29,7 @@ from services.simulator.scenarios import SCENARIOS
 from shared.codec import through_the_wire
 from shared.service_core import Envelope, ServiceCore
 from shared.service_main import load_service
-from shared.service_table import SERVICES, ServiceSpec
+from shared.service_table import SERVICES, ServiceSpec, unknown_services
 from shared.settings import TorchServiceSettings
 
 
@@ -46,9 +46,9 @@ class LockstepMission:
 
     def __init__(self, settings: dict[str, dict] | None = None):
         settings = settings or {}
-        unknown = set(settings) - {s.name for s in SERVICES}
-        if unknown:
-            raise ValueError(_unknown_services(unknown))
+        problem = unknown_services(settings)
+        if problem:
+            raise ValueError(problem)
         modules = {spec.name: load_service(spec.name)[1] for spec in SERVICES}
         service_settings = {name: m.Settings(**settings.get(name, {})) for name, m in modules.items()}
         # One process stands in for all of them: it gives torch the most threads any of them asks
@@ -116,10 +116,6 @@ class LockstepMission:
         self._process.close()  # every core, in reverse, then the caller's threads
 
 
-def _unknown_services(names) -> str:
-    return f"no such service: {', '.join(sorted(names))}; services are: {', '.join(s.name for s in SERVICES)}"
-
-
 def _parse_overrides(pairs: list[str]) -> dict[str, dict]:
     out: dict[str, dict] = defaultdict(dict)
     for pair in pairs:
@@ -131,9 +127,9 @@ def _parse_overrides(pairs: list[str]) -> dict[str, dict]:
             out[service][field] = json.loads(value)
         except json.JSONDecodeError:
             out[service][field] = value
-    unknown = set(out) - {s.name for s in SERVICES}
-    if unknown:
-        raise SystemExit(f"--set: {_unknown_services(unknown)}")
+    problem = unknown_services(out)
+    if problem:
+        raise SystemExit(f"--set: {problem}")
     return dict(out)
 
 

@@ -15,6 +15,7 @@ import numpy as np  # noqa: E402
 from evaluation.confidence_ablation import AblationCurve, plot_ablation  # noqa: E402
 from evaluation.mission_scorer import MissionScorer  # noqa: E402
 from proto.messages import FOOT_NAMES  # noqa: E402
+from shared.service_table import SERVICES  # noqa: E402
 
 TARGETS = {
     "iou_gmm": (">=", 0.82),
@@ -150,7 +151,8 @@ def write_report(
     }
     rate_ok = {n: facts["rates_hz"][n] >= 0.9 * facts["rate_targets_hz"][n] for n in facts["rates_hz"]}
     targets["services_keep_rate"] = {
-        "target": ">= 0.9 x table rate (services with a rate-keeping output: all but self_supervision)",
+        "target": ">= 0.9 x table rate (services rated by an output: "
+        f"{', '.join(s.name for s in SERVICES if s.rate_topic is not None)})",
         "measured": facts["rates_hz"],
         "met": all(rate_ok.values()),
     }
@@ -249,12 +251,18 @@ def _markdown(report: dict, scorer: MissionScorer) -> str:
     return "\n".join(lines) + "\n"
 
 
+HELD_OUT = {  # confidence_ablation.HOLD_OUTS, in words
+    "alternate": "every second node with a truth map",
+    "contiguous": "the older half of the nodes with a truth map",
+}
+
+
 def _ablation_markdown(ablation: dict) -> list[str]:
     lines = [
         "## Confidence mask against the learning step, on a fixed dataset (paper `abl1`)",
         "",
         "A fresh visual network trained by the trainer's core on the Mission Graph the mission left, less "
-        f"every second node with a truth map ({ablation['training_images']} images), every published weights "
+        f"{HELD_OUT[ablation['hold_out']]} ({ablation['training_images']} images), every published weights "
         f"version scored on the {ablation['images']} held-out ones against the materials stood on that the training nodes "
         "label. Online (above) the IoU by step also waits for the robot to reach each material; here every "
         "one is labelled from step 0, as in the paper's dataset.",

@@ -51,14 +51,22 @@ class NDArray(BaseModel):
         return np.frombuffer(self.data, dtype=self.dtype).reshape(self.shape)
 
     def expect(
-        self, *, ndim: int | None = None, dtypes: tuple[str, ...] | None = None, finite: bool = False
+        self,
+        *,
+        ndim: int | None = None,
+        dtypes: tuple[str, ...] | None = None,
+        finite: bool = False,
+        no_inf: bool = False,
     ) -> NDArray:
-        """Check the array's rank, dtype and, with ``finite``, that it holds no NaN or inf; raises
-        ValueError for the model validator calling it."""
+        """Check the array's rank, dtype and, with ``finite``, that it holds no NaN or inf (with
+        ``no_inf``, no inf: NaN may mark a missing value); raises ValueError for the model validator
+        calling it."""
         if ndim is not None and len(self.shape) != ndim:
             raise ValueError(f"expected a {ndim}-d array, got shape {self.shape}")
         if dtypes is not None and self.dtype not in dtypes:
             raise ValueError(f"expected dtype in {dtypes}, got {self.dtype}")
         if finite and not np.isfinite(self.to_numpy()).all():
             raise ValueError("the array holds NaN or inf")
+        if no_inf and np.isinf(self.to_numpy()).any():
+            raise ValueError("the array holds inf")
         return self

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 from proto.arrays import NDArray
@@ -295,9 +294,7 @@ class ModelWeights(Message):
     supervised_error_mean: Finite = Field(
         description="running mean of reconstruction error on supervised pixels (WVN baseline)"
     )
-    supervised_error_std: Annotated[float, Field(ge=0, allow_inf_nan=False)] = Field(
-        description="running std of the same"
-    )
+    supervised_error_std: Annotated[Finite, Field(ge=0)] = Field(description="running std of the same")
     architecture: dict[str, int] = Field(description="feature_dim and hidden sizes")
     state: bytes = Field(description="torch state_dict serialised with torch.save", max_length=64 * 1024 * 1024)
     sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
@@ -333,9 +330,7 @@ class TrainingBatch(Message):
     @model_validator(mode="after")
     def _shapes(self) -> TrainingBatch:
         self.features.expect(ndim=2, dtypes=("float32",), finite=True)
-        self.labels.expect(ndim=2, dtypes=("float32",))
-        if np.isinf(self.labels.to_numpy()).any():
-            raise ValueError("labels hold inf (NaN marks an unlabelled channel)")
+        self.labels.expect(ndim=2, dtypes=("float32",), no_inf=True)  # NaN marks an unlabelled channel
         self.context_features.expect(ndim=2, dtypes=("float32",), finite=True)
         n, c = self.features.shape
         if self.labels.shape != (n, 2) or self.context_features.shape[1] != c:

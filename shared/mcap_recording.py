@@ -89,7 +89,7 @@ def read_recording(path: Path):
             for _schema, channel, record in reader.iter_messages(log_time_order=True):
                 _robot, topic = keys.topic_of(channel.topic)
                 yield record.log_time, channel.topic, topic.message.model_validate_json(record.data)
-        except (keys.KeyError_, ValueError) as exc:
+        except ValueError as exc:  # keys.KeyError_ and pydantic's errors among them
             raise RecordingError(f"{path}: not a ptp recording: {exc}") from None
         except Exception as exc:  # the MCAP reader raises struct.error and its own types on a foreign file
             raise RecordingError(f"{path}: not an MCAP file, or a truncated one: {type(exc).__name__}: {exc}") from None

@@ -114,22 +114,16 @@ def cmd_command(args) -> None:
     )
 
 
-def cmd_up(args) -> None:
-    from shared import launcher
-
-    launcher.main(args.rest)
-
-
 def main(argv=None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["up"]:  # the launcher parses its own options, before or after the names
-        cmd_up(argparse.Namespace(rest=argv[1:]))
+        from shared import launcher
+
+        launcher.main(argv[1:])
         return
     parser = argparse.ArgumentParser(prog="ptp", description="physical terrain parameters from vision")
     sub = parser.add_subparsers(dest="cmd", required=True)
-    p = sub.add_parser("up", help="start services (all, or those named)", add_help=False)
-    p.add_argument("rest", nargs=argparse.REMAINDER)
-    p.set_defaults(fn=cmd_up)
+    sub.add_parser("up", help="start services (all, or those named; ptp up --help)")  # run above
     p = sub.add_parser("status", help="every service's liveliness, rate and rejected count")
     p.add_argument("--wait", type=float, default=1.5, help="seconds to listen for status messages")
     p.set_defaults(fn=cmd_status)

@@ -19,6 +19,7 @@ from proto.messages import ServiceStatus
 from proto.topics import QoS
 from shared.bus import Bus, Closeable
 from shared.codec import DecodeError, Frame, decode_envelope, encode
+from shared.rate_limited_log import RateLimitedLog
 from shared.service_core import Envelope, HeaderFactory, ServiceCore, started_over
 from shared.service_table import ServiceSpec
 from shared.settings import ServiceSettings
@@ -76,31 +77,6 @@ class Inbox:
     def __len__(self) -> int:
         with self._cv:
             return len(self._fifo) + len(self._latest)
-
-
-class RateLimitedLog:
-    """At most one line per reason every `period_s`, with how many were suppressed."""
-
-    def __init__(self, logger: logging.Logger, period_s: float = 5.0, clock=time.monotonic):
-        self._logger, self._period, self._clock = logger, period_s, clock
-        self._last: dict[str, tuple[float, int]] = {}
-
-    def warning(self, reason: str, message: str) -> None:
-        self._log(logging.WARNING, reason, message, exc_info=False)
-
-    def exception(self, reason: str, message: str) -> None:
-        """An error line with the traceback being handled."""
-        self._log(logging.ERROR, reason, message, exc_info=True)
-
-    def _log(self, level: int, reason: str, message: str, exc_info: bool) -> None:
-        now = self._clock()
-        last, suppressed = self._last.get(reason, (-1e18, 0))
-        if now - last >= self._period:
-            extra = f" ({suppressed} more suppressed)" if suppressed else ""
-            self._logger.log(level, "%s%s", message, extra, exc_info=exc_info)
-            self._last[reason] = (now, 0)
-        else:
-            self._last[reason] = (last, suppressed + 1)
 
 
 @dataclass

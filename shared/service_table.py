@@ -94,8 +94,14 @@ EXTERNAL_PRODUCERS = ("operator",)
 BY_NAME = {s.name: s for s in SERVICES}
 
 
+def unknown_services(names) -> str | None:
+    """What is wrong with `names` as service names (None if nothing), for an error message."""
+    unknown = sorted(set(names) - set(BY_NAME))
+    return f"no such service: {', '.join(unknown)}; services are: {', '.join(BY_NAME)}" if unknown else None
+
+
 def spec(name: str) -> ServiceSpec:
     try:
         return BY_NAME[name]
     except KeyError:
-        raise SystemExit(f"unknown service {name!r}; services are: {', '.join(BY_NAME)}") from None
+        raise SystemExit(unknown_services([name])) from None

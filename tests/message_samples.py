@@ -170,6 +170,7 @@ def sample(message_type: type[m.Message], seed: int = 0, size: int = 8) -> m.Mes
     return builders[message_type]()
 
 
-def restamped(msg: m.Message, stamp_ns: int) -> m.Message:
-    """``msg`` with its header's stamp replaced."""
-    return msg.model_copy(update={"header": msg.header.model_copy(update={"stamp_ns": stamp_ns})})
+def restamped(msg: m.Message, stamp_ns: int, seq: int | None = None) -> m.Message:
+    """``msg`` with its header's stamp (and ``seq``, if given) replaced."""
+    header = {"stamp_ns": stamp_ns} if seq is None else {"stamp_ns": stamp_ns, "seq": seq}
+    return msg.model_copy(update={"header": msg.header.model_copy(update=header)})

@@ -182,10 +182,9 @@ def test_a_source_that_starts_over_restarts_the_robot_instead_of_going_stale(set
     assert stamps[:30] == [p.header.stamp_ns for p, _ in stream]
     assert len(stamps) == 50 and stamps[30:] == [p.header.stamp_ns for p, _ in pairs[:20]]
     assert runner.core.counts["restarts"] == 1 and "started over" in caplog.text
-    # The overflowing strays are logged at the 1st, 2nd, 4th, ... drop, not one line each.
+    # The overflowing strays are logged once in the period, not one line each.
     drops = [r for r in caplog.records if "message without its pair dropped" in r.getMessage()]
-    overflows = runner.core._overflow_drops
-    assert overflows >= 3 and 1 <= len(drops) == overflows.bit_length()
+    assert runner.core.counts["unpaired_dropped"] >= 3 and len(drops) == 1
     assert outputs(bus, topics.DECODER_ESTIMATE)[-1].valid  # a full window again after 20 steps
 
 

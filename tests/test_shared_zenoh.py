@@ -21,7 +21,7 @@ from shared.loopback_peers import free_port, peer, wait_for
 from shared.service_runner import ServiceRunner
 from shared.settings import ServiceSettings
 from shared.zenoh_config import build_config, session_settings
-from tests.message_samples import sample
+from tests.message_samples import restamped, sample
 from tests.probe_core import PROBE_SPEC, ProbeCore
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -109,8 +109,7 @@ def test_publisher_carries_on_when_a_subscriber_process_is_killed():
         key = keys.key(t.FOOTHOLD, "r1")
 
         def numbered(seq):
-            header = m.Header(stamp_ns=seq, seq=seq, source="t")
-            return encode(sample(m.FootholdLabel, seq).model_copy(update={"header": header}))
+            return encode(restamped(sample(m.FootholdLabel, seq), seq, seq))
 
         for seq in range(50):
             publisher.put(key, numbered(seq), QoS.RELIABLE)

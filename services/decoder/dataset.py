@@ -14,7 +14,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from proto.messages import CONTROL_PERIOD_NS
 from services.decoder.observation import observation
+
+CONTROL_DT_S = CONTROL_PERIOD_NS / 1e9  # an episode's step when its file does not say
 
 LABEL_FIELDS = {
     "friction": ("gt_friction",),
@@ -59,7 +62,7 @@ def load_episode(path: Path) -> Episode:
         name=path.stem,
         scenario=str(attrs.get("scenario", "")),
         seed=int(attrs.get("seed", -1)),
-        dt=float(attrs.get("dt", 0.02)),
+        dt=float(attrs.get("dt", CONTROL_DT_S)),
         proprio=proprio,
         extero=extero,
         friction=fields["gt_friction"].astype(np.float32),
@@ -99,7 +102,7 @@ def load_split(root: Path, split: str, max_hours: float | None = None) -> list[E
 def episode_hours(path: Path) -> float:
     """An episode's length, read without loading it."""
     with h5py.File(path, "r") as f:
-        return f["gt_friction"].shape[0] * float(f.attrs.get("dt", 0.02)) / 3600.0
+        return f["gt_friction"].shape[0] * float(f.attrs.get("dt", CONTROL_DT_S)) / 3600.0
 
 
 def manifest(root: Path) -> dict:
@@ -152,7 +155,9 @@ class IntervalWeights:
 
     def __init__(self, edges: np.ndarray, labels: np.ndarray, cap: float = 10.0):
         self.edges = np.asarray(edges, dtype=np.float64)
-        counts = np.bincount(self._bin(labels.ravel()), minlength=len(self.edges) - 1).astype(np.float64)
+        counts = np.bincount(interval_index(labels.ravel(), self.edges), minlength=len(self.edges) - 1).astype(
+            np.float64
+        )
         freq = counts / max(counts.sum(), 1.0)
         inv = np.where(freq > 0, 1.0 / np.maximum(freq, 1e-12), 0.0)
         inv = np.minimum(inv, cap * inv[freq > 0].min() if (freq > 0).any() else 1.0)
@@ -160,11 +165,8 @@ class IntervalWeights:
         self.weights = (inv / mean if mean > 0 else inv).astype(np.float32)
         self.counts = counts
 
-    def _bin(self, x: np.ndarray) -> np.ndarray:
-        return interval_index(x, self.edges)
-
     def __call__(self, labels: np.ndarray) -> np.ndarray:
-        return self.weights[self._bin(labels)]
+        return self.weights[interval_index(labels, self.edges)]
 
 
 def interval_index(values: np.ndarray, edges: np.ndarray) -> np.ndarray:

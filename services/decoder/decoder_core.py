@@ -13,6 +13,7 @@ both give the batch model's output on the same window.
 from __future__ import annotations
 
 import logging
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,6 +26,7 @@ from services.decoder.observation import live_fields, observation
 from services.decoder.stable_contact import StableContactFilter
 from services.decoder.streaming_twin import StreamingTwin, TwinStream
 from services.decoder.twin_estimator import TwinEstimate, TwinEstimator
+from shared.rate_limited_log import RateLimitedLog
 from shared.service_core import Envelope, HeaderFactory, ServiceCore, started_over
 
 log = logging.getLogger(__name__)
@@ -59,8 +61,8 @@ class DecoderCore(ServiceCore):
         self.estimator = estimator
         self.params = params
         self.headers = HeaderFactory(self.name)
-        self.robots: dict[str, _Robot] = {}
-        self._overflow_drops = 0  # drops for a full pending queue, which the log reports
+        self.robots: OrderedDict[str, _Robot] = OrderedDict()
+        self._log = RateLimitedLog(log)  # a flood of unpaired messages (a fast replay) logs a line every 5 s
         self.counts = {
             "steps": 0,
             "resets": 0,
@@ -75,7 +77,7 @@ class DecoderCore(ServiceCore):
     def _robot(self, robot: str) -> _Robot:
         """The robot's state, kept in order of last use, so the least recent is first to evict."""
         if robot in self.robots:
-            self.robots[robot] = self.robots.pop(robot)
+            self.robots.move_to_end(robot)
         else:
             if len(self.robots) >= self.params.max_robots:
                 idle = next(iter(self.robots))
@@ -140,15 +142,10 @@ class DecoderCore(ServiceCore):
                 # far-future stamp rather than the stream's own messages.
                 del d[max(d, key=lambda s: abs(s - stamp))]
                 self.counts["unpaired_dropped"] += 1
-                self._overflow_drops += 1
-                n = self._overflow_drops
-                if n & (n - 1) == 0:  # at the 1st, 2nd, 4th, 8th, ... overflow: a flood logs a few lines
-                    log.warning(
-                        "%s: message without its pair dropped (pending > %d; %d so far)",
-                        robot,
-                        self.params.max_pending,
-                        n,
-                    )
+                self._log.warning(
+                    "pending overflow",
+                    f"{robot}: message without its pair dropped (pending > {self.params.max_pending})",
+                )
 
     def _process(self, robot: str, r: _Robot, proprio: Proprioception, heights: HeightSamples) -> list[Envelope]:
         o_p, o_g = observation(live_fields(proprio, heights))

@@ -13,6 +13,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from services.simulator.scenarios import DECODER_SCENARIOS
+
 SAMPLES_PER_FOOT = 8
 DT = 0.02
 
@@ -71,7 +73,7 @@ def write_dataset(
     root = Path(root)
     seeds = seeds or {"train": [1, 2, 3], "val": [4], "test": [5]}
     plan = [(split, "random", s) for split, ss in seeds.items() for s in ss]
-    plan += [("scenarios", "whiteboard", 100), ("scenarios", "foam", 101)]
+    plan += [("scenarios", name, 100 + i) for i, name in enumerate(DECODER_SCENARIOS)]
     splits: dict[str, dict] = {}
     for split, scenario, seed in plan:
         arrays = _episode(np.random.default_rng(seed), steps, scenario, samples_per_foot)

@@ -47,7 +47,6 @@ class ServedModel:
         net = load_weights(msg, feature_dim=feature_dim)
         return cls(net, msg.run_id, msg.version, msg.supervised_error_mean, msg.supervised_error_std)
 
-    @torch.no_grad()
     def predict(self, features: torch.Tensor, shape: tuple[int, int]) -> PixelPrediction:
         """features (h * w, C), pixels in row-major order -> the image's (h, w) maps."""
         recon, friction, stiffness = self.net.predict_physical(features)

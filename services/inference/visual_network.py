@@ -154,18 +154,24 @@ def load_weights(msg: ModelWeights, *, feature_dim: int | None = None) -> Visual
         raise WeightsRejected(
             f"sha256 mismatch (payload {len(msg.state)} bytes, digest {digest[:12]}..., declared {msg.sha256[:12]}...)"
         )
-    arch = msg.architecture
-    try:
-        net = VisualNetwork.from_architecture(arch)
-    except (KeyError, ValueError) as e:
-        raise WeightsRejected(f"bad architecture {arch}: {e}") from None
-    if feature_dim is not None and net.feature_dim != feature_dim:
-        raise WeightsRejected(f"architecture feature_dim {net.feature_dim} != served features' {feature_dim}")
     try:
         state = torch.load(io.BytesIO(msg.state), map_location="cpu", weights_only=True)
     # A damaged archive raises many exception types from torch; every one means "reject".
     except Exception as e:  # noqa: BLE001
         raise WeightsRejected(f"state does not deserialise ({type(e).__name__}: {e})") from None
+    return network_from_state(msg.architecture, state, feature_dim=feature_dim).eval()
+
+
+def network_from_state(arch: dict, state, *, feature_dim: int | None = None) -> VisualNetwork:
+    """The network of architecture ``arch`` holding ``state``, as weights messages and trainer
+    checkpoints carry them; raises WeightsRejected for a bad architecture, a state that does not
+    fit it or non-finite values."""
+    try:
+        net = VisualNetwork.from_architecture(arch)
+    except (KeyError, ValueError, TypeError) as e:
+        raise WeightsRejected(f"bad architecture {arch}: {e}") from None
+    if feature_dim is not None and net.feature_dim != feature_dim:
+        raise WeightsRejected(f"architecture feature_dim {net.feature_dim} != served features' {feature_dim}")
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise WeightsRejected("state is not a state_dict of tensors")
     try:
@@ -175,5 +181,4 @@ def load_weights(msg: ModelWeights, *, feature_dim: int | None = None) -> Visual
     bad = [k for k, v in state.items() if not bool(torch.isfinite(v).all())]
     if bad:
         raise WeightsRejected(f"non-finite values in {bad}")
-    net.eval()
     return net

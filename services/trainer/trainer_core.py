@@ -24,7 +24,13 @@ import torch
 
 from proto import topics as t
 from proto.messages import TrainingBatch, TrainingBatchRequest, TrainingStats
-from services.inference.visual_network import VisualNetwork, pixel_reconstruction_error, visual_loss, weights_message
+from services.inference.visual_network import (
+    VisualNetwork,
+    network_from_state,
+    pixel_reconstruction_error,
+    visual_loss,
+    weights_message,
+)
 from services.trainer.checkpoint import last_run_id, load_checkpoint, record_run_id, save_checkpoint, set_aside
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
@@ -107,10 +113,7 @@ class TrainerCore(ServiceCore):
             state = load_checkpoint(path)
             if state is None:
                 return
-            net = VisualNetwork.from_architecture(state["architecture"])
-            net.load_state_dict(state["model"])
-            if not all(torch.isfinite(p).all() for p in net.parameters()):
-                raise ValueError("its weights hold NaN or inf")
+            net = network_from_state(state["architecture"], state["model"])
             errors = RunningError(self.config.error_momentum, state["error_mean"], state["error_second_moment"], True)
             self._build(net)
             self.optimizer.load_state_dict(state["optimizer"])

@@ -1,0 +1,31 @@
+"""A log that says a thing at most once a period, and how often it held back."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+
+class RateLimitedLog:
+    """At most one line per reason every `period_s`, with how many were suppressed."""
+
+    def __init__(self, logger: logging.Logger, period_s: float = 5.0, clock=time.monotonic):
+        self._logger, self._period, self._clock = logger, period_s, clock
+        self._last: dict[str, tuple[float, int]] = {}
+
+    def warning(self, reason: str, message: str) -> None:
+        self._log(logging.WARNING, reason, message, exc_info=False)
+
+    def exception(self, reason: str, message: str) -> None:
+        """An error line with the traceback being handled."""
+        self._log(logging.ERROR, reason, message, exc_info=True)
+
+    def _log(self, level: int, reason: str, message: str, exc_info: bool) -> None:
+        now = self._clock()
+        last, suppressed = self._last.get(reason, (-1e18, 0))
+        if now - last >= self._period:
+            extra = f" ({suppressed} more suppressed)" if suppressed else ""
+            self._logger.log(level, "%s%s", message, extra, exc_info=exc_info)
+            self._last[reason] = (now, 0)
+        else:
+            self._last[reason] = (last, suppressed + 1)
