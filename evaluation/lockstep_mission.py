@@ -20,14 +20,14 @@ import tempfile
 import time
 from collections import defaultdict, deque
 from contextlib import ExitStack
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from evaluation.confidence_ablation import AblationCurve, run_confidence_ablation
 from evaluation.mission_scorer import MissionScorer
 from services.simulator.scenarios import SCENARIOS
 from shared.codec import through_the_wire
-from shared.service_core import Envelope, ServiceCore
+from shared.service_core import Envelope, InputDelivery, ServiceCore
 from shared.service_main import load_service
 from shared.service_table import SERVICES, ServiceSpec, unknown_services
 from shared.settings import TorchServiceSettings
@@ -39,6 +39,10 @@ class LockstepService:
     core: ServiceCore
     period_ns: int  # tick period in simulation time; 0 for services that do not tick
     next_tick_ns: int = 0
+    deliver: InputDelivery = field(init=False)
+
+    def __post_init__(self):
+        self.deliver = InputDelivery(self.core)
 
 
 class LockstepMission:
@@ -102,7 +106,7 @@ class LockstepMission:
                 reply = self.servers[envelope.topic].core.answer(through_the_wire(envelope, request=True))
                 if reply is not None and origin is not None:
                     answer = through_the_wire(Envelope(envelope.topic, envelope.robot, reply))
-                    queue.extend((e, origin) for e in origin.core.step(answer))
+                    queue.extend((e, origin) for e in origin.deliver(answer))
                 continue
             received = through_the_wire(envelope)
             self.time_ns = max(self.time_ns, received.message.header.stamp_ns)
@@ -110,7 +114,7 @@ class LockstepMission:
             if observe is not None:
                 observe(received)
             for reader in self.readers[received.topic]:
-                queue.extend((e, reader) for e in reader.core.step(received))
+                queue.extend((e, reader) for e in reader.deliver(received))
 
     def close(self) -> None:
         self._process.close()  # every core, in reverse, then the caller's threads
@@ -120,13 +124,13 @@ def _parse_overrides(pairs: list[str]) -> dict[str, dict]:
     out: dict[str, dict] = defaultdict(dict)
     for pair in pairs:
         name, sep, value = pair.partition("=")
-        service, dot, field = name.partition(".")
+        service, dot, setting = name.partition(".")
         if not sep or not dot:
             raise SystemExit(f"--set takes service.field=value, got {pair!r}")
         try:  # JSON for numbers, lists and booleans; anything else is a string setting
-            out[service][field] = json.loads(value)
+            out[service][setting] = json.loads(value)
         except json.JSONDecodeError:
-            out[service][field] = value
+            out[service][setting] = value
     problem = unknown_services(out)
     if problem:
         raise SystemExit(f"--set: {problem}")

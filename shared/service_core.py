@@ -7,7 +7,7 @@ returns envelopes, and stamps what it emits with the time of what it received.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections import defaultdict
+from collections import OrderedDict, defaultdict
 from dataclasses import dataclass
 
 from proto.messages import Header, Message
@@ -85,5 +85,37 @@ class ServiceCore(ABC):
     def status_detail(self) -> dict[str, float | int | str]:
         return {}
 
+    def source_restarted(self, envelope: Envelope, newest_ns: int) -> None:  # noqa: B027 - optional hook
+        """Called just before ``step(envelope)`` when its stamp is far behind ``newest_ns``, the
+        newest seen on its key: its source started over (a relaunched simulator, a recording
+        replayed again). A core whose state follows data time drops or rebases it here."""
+
     def close(self) -> None:  # noqa: B027 - optional hook, most cores hold nothing
         """Flush and release what the core holds (files, stores)."""
+
+
+class InputDelivery:
+    """Hands a core its inputs, for every shell (the service runner, the lockstep mission).
+
+    It keeps the newest stamp seen on each input key (topic and robot) and, when a stamp is far
+    behind it, calls the core's ``source_restarted`` before stepping: one place decides what a
+    restart is, each core what of its state follows data time. Keys are forgotten least
+    recently heard first, past ``max_keys``.
+    """
+
+    def __init__(self, core: ServiceCore, max_keys: int = 1024):
+        self.core = core
+        self.max_keys = max_keys
+        self._newest: OrderedDict[tuple[Topic, str], int] = OrderedDict()
+
+    def __call__(self, envelope: Envelope) -> list[Envelope]:
+        key = (envelope.topic, envelope.robot)
+        stamp = envelope.message.header.stamp_ns
+        last = self._newest.pop(key, None)  # re-inserted: the dict runs from least to most recent
+        restarted = started_over(last, stamp)
+        self._newest[key] = stamp if last is None or restarted else max(last, stamp)
+        if len(self._newest) > self.max_keys:
+            del self._newest[next(iter(self._newest))]
+        if restarted:
+            self.core.source_restarted(envelope, last)
+        return self.core.step(envelope)

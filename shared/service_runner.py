@@ -20,7 +20,7 @@ from proto.topics import QoS
 from shared.bus import Bus, Closeable
 from shared.codec import DecodeError, Frame, decode_envelope, encode
 from shared.rate_limited_log import RateLimitedLog
-from shared.service_core import Envelope, HeaderFactory, ServiceCore, started_over
+from shared.service_core import Envelope, HeaderFactory, InputDelivery, ServiceCore, started_over
 from shared.service_table import ServiceSpec
 from shared.settings import ServiceSettings
 
@@ -114,6 +114,7 @@ class ServiceRunner:
         if core.name != spec.name:
             raise ValueError(f"core {core.name!r} does not implement service {spec.name!r}")
         self.core, self.spec, self.bus, self.settings = core, spec, bus, settings
+        self._deliver = InputDelivery(core)
         self.robot = settings.robot
         self.inbox = Inbox(inbox_capacity)
         self.stats = RunnerStats(window_start=clock())
@@ -201,7 +202,7 @@ class ServiceRunner:
         key, payload = item
         envelope = self._decode(key, payload, want_request=False)
         if envelope is not None:
-            self._emit(self._timed(self.core.step, envelope) or [])
+            self._emit(self._timed(self._deliver, envelope) or [])
 
     def _emit(self, envelopes: list[Envelope]) -> None:
         pending = deque(envelopes)
@@ -216,7 +217,7 @@ class ServiceRunner:
                 for reply_key, data in self.bus.query(key, encode(env.message), QUERY_TIMEOUT_S):
                     reply = self._decode(reply_key, data, want_request=False)
                     if reply is not None:
-                        pending.extend(self._timed(self.core.step, reply) or [])
+                        pending.extend(self._timed(self._deliver, reply) or [])
                 continue
             self.bus.put(key, encode(env.message), env.topic.qos)
             self.stats.published += 1

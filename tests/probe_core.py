@@ -29,6 +29,7 @@ class ProbeCore(ServiceCore):
         self.footholds: list[m.FootholdLabel] = []
         self.frames: list[int] = []
         self.ticks = 0
+        self.restarts: list[tuple[str, str, int, int]] = []  # (topic, robot, stamp, newest before)
         self.fail_on_foot = fail_on_foot
         self._headers = HeaderFactory("probe")
 
@@ -49,6 +50,9 @@ class ProbeCore(ServiceCore):
             labelled_pixels=0,
         )
         return [Envelope(t.GRAPH_STATS, envelope.robot, stats)]
+
+    def source_restarted(self, envelope: Envelope, newest_ns: int) -> None:
+        self.restarts.append((envelope.topic.name, envelope.robot, envelope.message.header.stamp_ns, newest_ns))
 
     def tick(self) -> list[Envelope]:
         self.ticks += 1

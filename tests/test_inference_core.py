@@ -17,7 +17,7 @@ from services.simulator.textures import render
 from shared import service_table
 from shared.bus import InMemoryBus
 from shared.codec import decode, encode
-from shared.service_core import Envelope
+from shared.service_core import Envelope, InputDelivery
 from shared.service_runner import ServiceRunner
 
 ROBOT = "r1"
@@ -61,8 +61,11 @@ def _weights(core, version, seed, mean=0.1, std=0.02):
 
 
 def _step(core, msg):
+    """One input as a shell hands it over (a source that starts over is told first)."""
     topic = t.CAMERA if isinstance(msg, CameraFrame) else t.WEIGHTS
-    return core.step(Envelope(topic, ROBOT, msg))
+    if not hasattr(core, "delivery"):
+        core.delivery = InputDelivery(core)
+    return core.delivery(Envelope(topic, ROBOT, msg))
 
 
 @pytest.fixture

@@ -6,7 +6,7 @@ from proto import topics as t
 from proto.messages import DenseFeatures, GraphStats, Header, TrainingBatch, TrainingBatchRequest
 from services.self_supervision.service import Settings, build_core
 from services.self_supervision.synthetic_mission import SyntheticMission
-from shared.service_core import Envelope
+from shared.service_core import Envelope, InputDelivery
 
 
 def request(seed: int = 0, max_pixels: int = 500) -> Envelope:
@@ -55,3 +55,17 @@ def test_feature_maps_above_the_pixel_bound_are_refused(tmp_path):
     for msg in frames:
         assert core.step(Envelope(t.DENSE_FEATURES, "r1", msg)) == []
     assert not core.graph.nodes and core.status_detail()["refused_frames"] == len(frames) > 0
+
+
+def test_a_mission_that_starts_over_moves_the_graphs_data_time_back_and_keeps_its_nodes(tmp_path):
+    core = build_core(Settings(robot="r1", store_path=tmp_path / "g.sqlite", d_main=0.45))
+    deliver = InputDelivery(core)  # as the runner hands inputs over
+    mission = list(SyntheticMission(feature_dim=8, size=24).messages(10.0))
+    replay = [m for m in mission if m.header.stamp_ns <= 3_000_000_000]  # the mission again, from the start
+    for msg in mission + replay:
+        deliver(Envelope(t.DENSE_FEATURES if isinstance(msg, DenseFeatures) else t.FOOTHOLD, "r1", msg))
+    assert core.status_detail()["restarts"] == 2  # features and footholds, each once
+    # Batches carry the new stream's data time, not the first mission's newest stamp.
+    assert core.answer(request()).header.stamp_ns == replay[-1].header.stamp_ns
+    assert core.status_detail()["nodes"] >= 10  # the first mission's nodes are kept
+    core.close()

@@ -281,6 +281,25 @@ def test_status_stamp_is_the_newest_data_time_and_follows_a_source_that_starts_o
     assert runner.status().header.stamp_ns == 1_000
 
 
+def test_the_core_is_told_once_when_an_inputs_source_starts_over_and_each_key_is_its_own():
+    bus, core, runner = _runner(spec=dataclasses.replace(PROBE_SPEC, multi_robot=True))
+    sent = (
+        ("r1", t.FOOTHOLD, 60_000_000_000),
+        ("r1", t.FOOTHOLD, 59_000_000_000),  # 1 s late: not a restart
+        ("r2", t.FOOTHOLD, 5_000_000_000),  # another robot's clock, behind r1's: not a restart
+        ("r1", t.CAMERA, 1_000_000_000),  # another topic's clock: not a restart
+        ("r1", t.FOOTHOLD, 2_000_000_000),  # 58 s behind r1's footholds: their source started over
+        ("r1", t.FOOTHOLD, 2_020_000_000),
+    )
+    for seq, (robot, topic, stamp) in enumerate(sent):
+        msg = _foothold(seq) if topic == t.FOOTHOLD else sample(m.CameraFrame, seq)
+        bus.put(keys.key(topic, robot), encode(restamped(msg, stamp, seq)), topic.qos)
+        runner.process_pending()
+    assert core.restarts == [("foothold", "r1", 2_000_000_000, 60_000_000_000)]
+    # Told before the message is stepped: the core works on it as the new stream's first.
+    assert [f.header.stamp_ns for f in core.footholds][-2:] == [2_000_000_000, 2_020_000_000]
+
+
 def test_status_stamp_of_several_robots_is_the_newest_and_each_clock_is_its_own():
     bus, core, runner = _runner(spec=dataclasses.replace(PROBE_SPEC, multi_robot=True))
 

@@ -13,7 +13,7 @@ from services.self_supervision.service import Settings as GraphSettings
 from services.self_supervision.service import build_core as build_graph_core
 from services.self_supervision.synthetic_mission import FRICTION, SyntheticMission
 from services.trainer.service import Settings, build_core
-from shared.service_core import Envelope
+from shared.service_core import Envelope, InputDelivery
 from tests.message_samples import restamped
 
 C = 16
@@ -140,6 +140,21 @@ def test_rate_is_steps_per_second_of_data_time(tmp_path, graph_core):
         msg = batch.model_copy(update={"header": Header(stamp_ns=k * 250_000_000, seq=k, source="self_supervision")})
         rates.append(core.step(Envelope(t.TRAINING_BATCH, "r1", msg))[0].message.rate_hz)
     assert rates[0] == 0.0 and rates[-1] == pytest.approx(4.0)
+
+
+def test_after_the_graphs_data_time_starts_over_the_rate_and_stamps_follow_it(tmp_path, graph_core):
+    core = trainer(tmp_path)
+    deliver = InputDelivery(core)  # as the runner hands replies over
+    (query,) = core.tick()
+    batch = serve(graph_core, query).message
+    stamps = [60_000_000_000 + k * 250_000_000 for k in range(4)] + [k * 250_000_000 for k in range(4)]
+    out = [deliver(Envelope(t.TRAINING_BATCH, "r1", restamped(batch, s, k)))[0].message for k, s in enumerate(stamps)]
+    assert [o.header.stamp_ns for o in out] == stamps
+    assert out[3].rate_hz == pytest.approx(4.0) and out[4].rate_hz == 0.0  # measured anew on the new stream
+    assert out[-1].rate_hz == pytest.approx(4.0)
+    (query,) = core.tick()
+    assert query.message.header.stamp_ns == stamps[-1]
+    assert core.step_count == len(stamps)  # the network went on learning
 
 
 @pytest.mark.parametrize("content", ["garbage", "nan_weights", "missing_keys"])

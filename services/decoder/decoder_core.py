@@ -96,22 +96,28 @@ class DecoderCore(ServiceCore):
             )
         return self.robots[robot]
 
+    def source_restarted(self, envelope: Envelope, newest_ns: int) -> None:
+        r = self.robots.get(envelope.robot)
+        newest = r.window.newest_stamp_ns if r is not None else None
+        stamp = envelope.message.header.stamp_ns
+        # The robot's other input may have started over first: then its state already follows.
+        if not started_over(newest, stamp):
+            return
+        self.counts["restarts"] += 1
+        log.warning(
+            "%s: %s at %d ns is %.1f s behind the window: the stream started over, so does the robot's state",
+            envelope.robot,
+            envelope.topic.name,
+            stamp,
+            (newest - stamp) / 1e9,
+        )
+        del self.robots[envelope.robot]
+
     def step(self, envelope: Envelope) -> list[Envelope]:
         msg = envelope.message
         r = self._robot(envelope.robot)
         stamp = msg.header.stamp_ns
         newest = r.window.newest_stamp_ns
-        if started_over(newest, stamp):  # the robot's state starts over with its source
-            self.counts["restarts"] += 1
-            log.warning(
-                "%s: %s at %d ns is %.1f s behind the window: the stream started over, so does the robot's state",
-                envelope.robot,
-                envelope.topic.name,
-                stamp,
-                (newest - stamp) / 1e9,
-            )
-            del self.robots[envelope.robot]
-            r, newest = self._robot(envelope.robot), None
         if newest is not None and stamp <= newest:
             self.counts["stale"] += 1
             log.warning(

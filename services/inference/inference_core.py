@@ -17,7 +17,7 @@ from services.inference.confidence import ConfidenceRule
 from services.inference.features import FeatureExtractor
 from services.inference.served_model import ServedModel
 from services.inference.visual_network import WeightsRejected
-from shared.service_core import Envelope, HeaderFactory, ServiceCore, started_over
+from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +59,19 @@ class InferenceCore(ServiceCore):
             return self._infer(msg)
         return []
 
+    def source_restarted(self, envelope: Envelope, newest_ns: int) -> None:
+        if envelope.topic != topics.CAMERA:  # weights are told apart by run and version, not by stamp
+            return
+        self.restarts += 1
+        log.warning(
+            "frame at %d ns is %.1f s behind the last: the stream started over",
+            envelope.message.header.stamp_ns,
+            (newest_ns - envelope.message.header.stamp_ns) / 1e9,
+        )
+        self.last_stamp_ns = -1
+        # A replayed or relaunched mission trains a new run that may repeat the old one's id.
+        self.model.run_id = None
+
     def _swap(self, msg: ModelWeights) -> None:
         try:
             # Versions count within a training run; a trainer that started anew counts from 1 again.
@@ -81,16 +94,6 @@ class InferenceCore(ServiceCore):
 
     def _infer(self, frame: CameraFrame) -> list[Envelope]:
         stamp = frame.header.stamp_ns
-        if started_over(self.last_stamp_ns, stamp):
-            self.restarts += 1
-            log.warning(
-                "frame at %d ns is %.1f s behind the last: the stream started over",
-                stamp,
-                (self.last_stamp_ns - stamp) / 1e9,
-            )
-            self.last_stamp_ns = -1
-            # A replayed or relaunched mission trains a new run that may repeat the old one's id.
-            self.model.run_id = None
         if stamp <= self.last_stamp_ns:  # an out-of-order frame: a newer one was already served
             self.stale_frames += 1
             return []

@@ -14,6 +14,7 @@ import numpy as np
 from proto import topics as t
 from proto.arrays import NDArray
 from proto.messages import DenseFeatures, FootholdLabel, GraphStats, Message, TrainingBatch, TrainingBatchRequest
+from proto.topics import Topic
 from services.self_supervision.mission_graph import MissionGraph
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
@@ -32,12 +33,32 @@ class SelfSupervisionCore(ServiceCore):
         self.max_node_pixels = max_node_pixels
         self.refused_frames = 0
         self._headers = HeaderFactory(self.name)
-        self._stamp_ns = max((n.stamp_ns for n in graph.nodes.values()), default=0)
+        # Data time: the newest stamp on each input (one that started over counts from there);
+        # before any input, the stored graph's newest node.
+        self._newest: dict[Topic, int] = {}
+        self._stored_ns = max((n.stamp_ns for n in graph.nodes.values()), default=0)
         self._served = 0
+        self.restarts = 0
+
+    @property
+    def data_time_ns(self) -> int:
+        return max(self._newest.values(), default=self._stored_ns)
+
+    def source_restarted(self, envelope: Envelope, newest_ns: int) -> None:
+        self.restarts += 1
+        log.warning(
+            "%s at %d ns is %.1f s behind the last: the stream started over; the graph's data time "
+            "follows it, its nodes are kept",
+            envelope.topic.name,
+            envelope.message.header.stamp_ns,
+            (newest_ns - envelope.message.header.stamp_ns) / 1e9,
+        )
+        self._newest.pop(envelope.topic, None)
 
     def step(self, envelope: Envelope) -> list[Envelope]:
         msg = envelope.message
-        self._stamp_ns = max(self._stamp_ns, msg.header.stamp_ns)
+        stamp = msg.header.stamp_ns
+        self._newest[envelope.topic] = max(self._newest.get(envelope.topic, stamp), stamp)
         if isinstance(msg, DenseFeatures):
             pixels = msg.camera.width * msg.camera.height
             if pixels > self.max_node_pixels:
@@ -74,7 +95,7 @@ class SelfSupervisionCore(ServiceCore):
         batch = self.graph.sample_batch(np.random.default_rng(request.seed), request.max_nodes, request.max_pixels)
         self._served += 1
         return TrainingBatch(
-            header=self._headers.make(t.TRAINING_BATCH, self._stamp_ns),
+            header=self._headers.make(t.TRAINING_BATCH, self.data_time_ns),
             features=NDArray.from_numpy(batch.features),
             labels=NDArray.from_numpy(batch.labels),
             context_features=NDArray.from_numpy(batch.context_features),
@@ -93,6 +114,7 @@ class SelfSupervisionCore(ServiceCore):
             "labelled_pixels": self.graph.labelled_pixel_count(),
             "batches_served": self._served,
             "refused_frames": self.refused_frames,
+            "restarts": self.restarts,
         }
 
     def close(self) -> None:

@@ -196,6 +196,17 @@ class TrainerCore(ServiceCore):
         self.requests += 1
         return [Envelope(t.TRAINING_BATCH, self.robot, request)]
 
+    def source_restarted(self, envelope: Envelope, newest_ns: int) -> None:
+        # The graph's data time started over with its mission: the rate is measured on the new
+        # one, and the network goes on learning.
+        log.info(
+            "batch at %d ns is %.1f s behind the last: the graph's data time started over",
+            envelope.message.header.stamp_ns,
+            (newest_ns - envelope.message.header.stamp_ns) / 1e9,
+        )
+        self._stamp_ns = 0
+        self._stamps.clear()
+
     def step(self, envelope: Envelope) -> list[Envelope]:
         batch = envelope.message
         if not isinstance(batch, TrainingBatch):
