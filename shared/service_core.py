@@ -94,28 +94,43 @@ class ServiceCore(ABC):
         """Flush and release what the core holds (files, stores)."""
 
 
+class StreamClocks:
+    """The newest stamp on each key, following a source that starts over; past ``max_keys``
+    the least recently heard key is forgotten first."""
+
+    def __init__(self, max_keys: int):
+        self.max_keys = max_keys
+        self._newest: OrderedDict = OrderedDict()
+
+    def note(self, key, stamp_ns: int) -> int | None:
+        """Take ``stamp_ns`` on ``key``; returns the newest stamp before it if this one means
+        the key's source started over, else None."""
+        last = self._newest.pop(key, None)  # re-inserted: the dict runs from least to most recent
+        restarted = started_over(last, stamp_ns)
+        self._newest[key] = stamp_ns if last is None or restarted else max(last, stamp_ns)
+        if len(self._newest) > self.max_keys:
+            del self._newest[next(iter(self._newest))]
+        return last if restarted else None
+
+    def newest(self) -> int:
+        """The newest stamp of any key (0 before any)."""
+        return max(self._newest.values(), default=0)
+
+
 class InputDelivery:
     """Hands a core its inputs, for every shell (the service runner, the lockstep mission).
 
-    It keeps the newest stamp seen on each input key (topic and robot) and, when a stamp is far
+    It keeps the newest stamp on each input key (topic and robot) and, when a stamp is far
     behind it, calls the core's ``source_restarted`` before stepping: one place decides what a
-    restart is, each core what of its state follows data time. Keys are forgotten least
-    recently heard first, past ``max_keys``.
+    restart is, each core what of its state follows data time.
     """
 
     def __init__(self, core: ServiceCore, max_keys: int = 1024):
         self.core = core
-        self.max_keys = max_keys
-        self._newest: OrderedDict[tuple[Topic, str], int] = OrderedDict()
+        self._clocks = StreamClocks(max_keys)
 
     def __call__(self, envelope: Envelope) -> list[Envelope]:
-        key = (envelope.topic, envelope.robot)
-        stamp = envelope.message.header.stamp_ns
-        last = self._newest.pop(key, None)  # re-inserted: the dict runs from least to most recent
-        restarted = started_over(last, stamp)
-        self._newest[key] = stamp if last is None or restarted else max(last, stamp)
-        if len(self._newest) > self.max_keys:
-            del self._newest[next(iter(self._newest))]
-        if restarted:
-            self.core.source_restarted(envelope, last)
+        newest = self._clocks.note((envelope.topic, envelope.robot), envelope.message.header.stamp_ns)
+        if newest is not None:
+            self.core.source_restarted(envelope, newest)
         return self.core.step(envelope)

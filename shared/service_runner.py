@@ -20,7 +20,7 @@ from proto.topics import QoS
 from shared.bus import Bus, Closeable
 from shared.codec import DecodeError, Frame, decode_envelope, encode
 from shared.rate_limited_log import RateLimitedLog
-from shared.service_core import Envelope, HeaderFactory, InputDelivery, ServiceCore, started_over
+from shared.service_core import Envelope, HeaderFactory, InputDelivery, ServiceCore, StreamClocks
 from shared.service_table import ServiceSpec
 from shared.settings import ServiceSettings
 
@@ -92,12 +92,8 @@ class RunnerStats:
     window_seconds: float = 0.0
     window_start: float = field(default_factory=time.monotonic)
     # Per robot: each robot's clock is its own, and one that starts over moves only its own.
-    newest_stamp_ns: dict[str, int] = field(default_factory=dict)
-
-    @property
-    def last_stamp_ns(self) -> int:
-        """The data time status is stamped with: the newest of any robot's."""
-        return max(self.newest_stamp_ns.values(), default=0)
+    # Status is stamped with the newest of any robot's.
+    robot_clocks: StreamClocks = field(default_factory=lambda: StreamClocks(MAX_ROBOT_CLOCKS))
 
 
 class ServiceRunner:
@@ -186,17 +182,8 @@ class ServiceRunner:
         except DecodeError as exc:
             self._reject(key, str(exc))
             return None
-        self._note_stamp(envelope.robot, envelope.message.header.stamp_ns)
+        self.stats.robot_clocks.note(envelope.robot, envelope.message.header.stamp_ns)
         return envelope
-
-    def _note_stamp(self, robot: str, stamp_ns: int) -> None:
-        """The newest data time handled for ``robot``; a stamp far behind it is taken as that
-        robot's data time starting over (a relaunched source)."""
-        newest = self.stats.newest_stamp_ns
-        last = newest.pop(robot, None)  # re-inserted below: the dict runs from least to most recent
-        newest[robot] = stamp_ns if last is None or started_over(last, stamp_ns) else max(last, stamp_ns)
-        if len(newest) > MAX_ROBOT_CLOCKS:
-            del newest[next(iter(newest))]
 
     def _handle(self, item: tuple[str, Frame]) -> None:
         key, payload = item
@@ -222,7 +209,7 @@ class ServiceRunner:
             self.bus.put(key, encode(env.message), env.topic.qos)
             self.stats.published += 1
             self.stats.window_outputs += env.topic == self.spec.rate_topic
-            self._note_stamp(env.robot, env.message.header.stamp_ns)
+            self.stats.robot_clocks.note(env.robot, env.message.header.stamp_ns)
 
     def process_pending(self, limit: int | None = None) -> int:
         """Process what is queued now, in this thread (deterministic unit tests, replay)."""
@@ -259,7 +246,7 @@ class ServiceRunner:
         detail = {"errors": s.errors, "superseded": self.inbox.superseded, "queued": len(self.inbox)}
         detail.update(self.core.status_detail())
         return ServiceStatus(
-            header=self._headers.make(self.spec.status_topic, s.last_stamp_ns),
+            header=self._headers.make(self.spec.status_topic, s.robot_clocks.newest()),
             service=self.spec.name,
             state=state,
             received=s.received,
