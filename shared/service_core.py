@@ -29,7 +29,7 @@ class Envelope:
     """A message with the topic and robot it travels on.
 
     An envelope whose topic is a queryable (``topic.request`` set) and whose message is that
-    request type is a query: the runner sends it and feeds each reply back through ``step``.
+    request type is a query: the runner sends it and hands each reply back to the core as an input.
     """
 
     topic: Topic
@@ -102,15 +102,17 @@ class StreamClocks:
         self.max_keys = max_keys
         self._newest: OrderedDict = OrderedDict()
 
-    def note(self, key, stamp_ns: int) -> int | None:
-        """Take ``stamp_ns`` on ``key``; returns the newest stamp before it if this one means
-        the key's source started over, else None."""
+    def restarted_from(self, key, stamp_ns: int) -> int | None:
+        """The newest stamp on ``key`` if ``stamp_ns`` means its source started over, else None."""
+        last = self._newest.get(key)
+        return last if started_over(last, stamp_ns) else None
+
+    def note(self, key, stamp_ns: int) -> None:
+        """Take ``stamp_ns`` on ``key``: the newest so far, or the first after a restart."""
         last = self._newest.pop(key, None)  # re-inserted: the dict runs from least to most recent
-        restarted = started_over(last, stamp_ns)
-        self._newest[key] = stamp_ns if last is None or restarted else max(last, stamp_ns)
+        self._newest[key] = stamp_ns if last is None or started_over(last, stamp_ns) else max(last, stamp_ns)
         if len(self._newest) > self.max_keys:
             del self._newest[next(iter(self._newest))]
-        return last if restarted else None
 
     def newest(self) -> int:
         """The newest stamp of any key (0 before any)."""
@@ -122,7 +124,10 @@ class InputDelivery:
 
     It keeps the newest stamp on each input key (topic and robot) and, when a stamp is far
     behind it, calls the core's ``source_restarted`` before stepping: one place decides what a
-    restart is, each core what of its state follows data time.
+    restart is, each core what of its state follows data time. The clock moves only once the
+    core has been told, so a hook that raised is called again on the next input. ``max_keys``
+    must exceed the keys a core keeps state for (the decoder: 2 x its 64 robots), else a key
+    forgotten here would hide that source's restart from the core.
     """
 
     def __init__(self, core: ServiceCore, max_keys: int = 1024):
@@ -130,7 +135,9 @@ class InputDelivery:
         self._clocks = StreamClocks(max_keys)
 
     def __call__(self, envelope: Envelope) -> list[Envelope]:
-        newest = self._clocks.note((envelope.topic, envelope.robot), envelope.message.header.stamp_ns)
+        key, stamp = (envelope.topic, envelope.robot), envelope.message.header.stamp_ns
+        newest = self._clocks.restarted_from(key, stamp)
         if newest is not None:
             self.core.source_restarted(envelope, newest)
+        self._clocks.note(key, stamp)
         return self.core.step(envelope)

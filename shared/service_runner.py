@@ -182,8 +182,12 @@ class ServiceRunner:
         except DecodeError as exc:
             self._reject(key, str(exc))
             return None
-        self.stats.robot_clocks.note(envelope.robot, envelope.message.header.stamp_ns)
+        self._note_stamp(envelope)
         return envelope
+
+    def _note_stamp(self, envelope: Envelope) -> None:
+        with self._core_lock:  # queries are decoded in the transport's thread
+            self.stats.robot_clocks.note(envelope.robot, envelope.message.header.stamp_ns)
 
     def _handle(self, item: tuple[str, Frame]) -> None:
         key, payload = item
@@ -209,7 +213,7 @@ class ServiceRunner:
             self.bus.put(key, encode(env.message), env.topic.qos)
             self.stats.published += 1
             self.stats.window_outputs += env.topic == self.spec.rate_topic
-            self.stats.robot_clocks.note(env.robot, env.message.header.stamp_ns)
+            self._note_stamp(env)
 
     def process_pending(self, limit: int | None = None) -> int:
         """Process what is queued now, in this thread (deterministic unit tests, replay)."""
@@ -246,7 +250,7 @@ class ServiceRunner:
         detail = {"errors": s.errors, "superseded": self.inbox.superseded, "queued": len(self.inbox)}
         detail.update(self.core.status_detail())
         return ServiceStatus(
-            header=self._headers.make(self.spec.status_topic, s.robot_clocks.newest()),
+            header=self._headers.make(self.spec.status_topic, self._status_stamp()),
             service=self.spec.name,
             state=state,
             received=s.received,
@@ -258,6 +262,10 @@ class ServiceRunner:
             last_error=s.last_error,
             detail=detail,
         )
+
+    def _status_stamp(self) -> int:
+        with self._core_lock:
+            return self.stats.robot_clocks.newest()
 
     def publish_status(self) -> ServiceStatus:
         status = self.status()

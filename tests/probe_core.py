@@ -29,7 +29,8 @@ class ProbeCore(ServiceCore):
         self.footholds: list[m.FootholdLabel] = []
         self.frames: list[int] = []
         self.ticks = 0
-        self.restarts: list[tuple[str, str, int, int]] = []  # (topic, robot, stamp, newest before)
+        # (topic, robot, stamp, newest before, footholds stepped by then)
+        self.restarts: list[tuple[str, str, int, int, int]] = []
         self.fail_on_foot = fail_on_foot
         self._headers = HeaderFactory("probe")
 
@@ -52,7 +53,8 @@ class ProbeCore(ServiceCore):
         return [Envelope(t.GRAPH_STATS, envelope.robot, stats)]
 
     def source_restarted(self, envelope: Envelope, newest_ns: int) -> None:
-        self.restarts.append((envelope.topic.name, envelope.robot, envelope.message.header.stamp_ns, newest_ns))
+        stamp = envelope.message.header.stamp_ns
+        self.restarts.append((envelope.topic.name, envelope.robot, stamp, newest_ns, len(self.footholds)))
 
     def tick(self) -> list[Envelope]:
         self.ticks += 1

@@ -2,6 +2,7 @@
 weights while the old model keeps serving, stale frames, and the service wiring."""
 
 import hashlib
+import weakref
 
 import numpy as np
 import pytest
@@ -60,12 +61,13 @@ def _weights(core, version, seed, mean=0.1, std=0.02):
     ), net
 
 
+_DELIVERIES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # one per core, as its runner holds
+
+
 def _step(core, msg):
     """One input as a shell hands it over (a source that starts over is told first)."""
     topic = t.CAMERA if isinstance(msg, CameraFrame) else t.WEIGHTS
-    if not hasattr(core, "delivery"):
-        core.delivery = InputDelivery(core)
-    return core.delivery(Envelope(topic, ROBOT, msg))
+    return _DELIVERIES.setdefault(core, InputDelivery(core))(Envelope(topic, ROBOT, msg))
 
 
 @pytest.fixture

@@ -295,9 +295,28 @@ def test_the_core_is_told_once_when_an_inputs_source_starts_over_and_each_key_is
         msg = _foothold(seq) if topic == t.FOOTHOLD else sample(m.CameraFrame, seq)
         bus.put(keys.key(topic, robot), encode(restamped(msg, stamp, seq)), topic.qos)
         runner.process_pending()
-    assert core.restarts == [("foothold", "r1", 2_000_000_000, 60_000_000_000)]
-    # Told before the message is stepped: the core works on it as the new stream's first.
+    # Told before the message is stepped (3 footholds stepped by then), so the core works on it
+    # as the new stream's first.
+    assert core.restarts == [("foothold", "r1", 2_000_000_000, 60_000_000_000, 3)]
     assert [f.header.stamp_ns for f in core.footholds][-2:] == [2_000_000_000, 2_020_000_000]
+
+
+def test_a_restart_hook_that_raises_is_called_again_on_the_next_input():
+    class FailsOnce(ProbeCore):
+        def source_restarted(self, envelope, newest_ns):
+            super().source_restarted(envelope, newest_ns)
+            if len(self.restarts) == 1:
+                raise RuntimeError("hook failed")
+
+    bus, core, runner = _runner(FailsOnce())
+    for seq, stamp in enumerate((60_000_000_000, 1_000_000_000, 1_020_000_000, 1_040_000_000)):
+        bus.put(keys.key(t.FOOTHOLD, "r1"), encode(restamped(_foothold(seq), stamp, seq)), QoS.RELIABLE)
+    runner.process_pending()
+    assert [r[2] for r in core.restarts] == [1_000_000_000, 1_020_000_000]  # told again, then no more
+    assert runner.stats.errors == 1 and [f.header.stamp_ns for f in core.footholds][1:] == [
+        1_020_000_000,
+        1_040_000_000,
+    ]
 
 
 def test_status_stamp_of_several_robots_is_the_newest_and_each_clock_is_its_own():

@@ -100,7 +100,8 @@ class DecoderCore(ServiceCore):
         r = self.robots.get(envelope.robot)
         newest = r.window.newest_stamp_ns if r is not None else None
         stamp = envelope.message.header.stamp_ns
-        # The robot's other input may have started over first: then its state already follows.
+        # Told per input key; the robot's state decides. Its other input may have started over
+        # first (the state already follows), or a stray far-future stamp moved only the key's clock.
         if not started_over(newest, stamp):
             return
         self.counts["restarts"] += 1

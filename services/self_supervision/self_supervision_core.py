@@ -14,9 +14,8 @@ import numpy as np
 from proto import topics as t
 from proto.arrays import NDArray
 from proto.messages import DenseFeatures, FootholdLabel, GraphStats, Message, TrainingBatch, TrainingBatchRequest
-from proto.topics import Topic
 from services.self_supervision.mission_graph import MissionGraph
-from shared.service_core import Envelope, HeaderFactory, ServiceCore
+from shared.service_core import Envelope, HeaderFactory, ServiceCore, StreamClocks
 
 log = logging.getLogger(__name__)
 
@@ -33,32 +32,30 @@ class SelfSupervisionCore(ServiceCore):
         self.max_node_pixels = max_node_pixels
         self.refused_frames = 0
         self._headers = HeaderFactory(self.name)
-        # Data time: the newest stamp on each input (one that started over counts from there);
+        # Data time: the newest stamp of its inputs, each followed past a restart of its source;
         # before any input, the stored graph's newest node.
-        self._newest: dict[Topic, int] = {}
+        self._clocks = StreamClocks(max_keys=2)  # its two inputs: features and footholds
         self._stored_ns = max((n.stamp_ns for n in graph.nodes.values()), default=0)
         self._served = 0
         self.restarts = 0
 
     @property
     def data_time_ns(self) -> int:
-        return max(self._newest.values(), default=self._stored_ns)
+        return self._clocks.newest() or self._stored_ns
 
     def source_restarted(self, envelope: Envelope, newest_ns: int) -> None:
         self.restarts += 1
         log.warning(
-            "%s at %d ns is %.1f s behind the last: the stream started over; the graph's data time "
-            "follows it, its nodes are kept",
+            "%s at %d ns is %.1f s behind the newest: taken as its stream starting over; the graph's "
+            "data time follows it once every input has, its nodes are kept",
             envelope.topic.name,
             envelope.message.header.stamp_ns,
             (newest_ns - envelope.message.header.stamp_ns) / 1e9,
         )
-        self._newest.pop(envelope.topic, None)
 
     def step(self, envelope: Envelope) -> list[Envelope]:
         msg = envelope.message
-        stamp = msg.header.stamp_ns
-        self._newest[envelope.topic] = max(self._newest.get(envelope.topic, stamp), stamp)
+        self._clocks.note(envelope.topic, msg.header.stamp_ns)
         if isinstance(msg, DenseFeatures):
             pixels = msg.camera.width * msg.camera.height
             if pixels > self.max_node_pixels:
