@@ -77,6 +77,10 @@ class VelocityCommand(Message):
     yaw_rate: Annotated[float, Field(ge=-3.0, le=3.0)]
 
 
+class CommandRelease(Message):
+    """Ends an operator override: the robot goes back to its scenario's command schedule."""
+
+
 class Pose(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -367,6 +371,7 @@ class ServiceStatus(Message):
 
 ALL_MESSAGES: tuple[type[Message], ...] = (
     VelocityCommand,
+    CommandRelease,
     RobotPose,
     Proprioception,
     HeightSamples,

@@ -31,6 +31,7 @@ T = Topic
 R, L = QoS.RELIABLE, QoS.LATEST
 
 COMMAND = T("operator", "command", m.VelocityCommand, R)
+COMMAND_RELEASE = T("operator", "release", m.CommandRelease, R)
 
 PROPRIOCEPTION = T("simulator", "proprioception", m.Proprioception, R)
 HEIGHT_SAMPLES = T("simulator", "height_samples", m.HeightSamples, R)
@@ -58,6 +59,7 @@ def status_topic(service: str) -> Topic:
 
 ALL_TOPICS: tuple[Topic, ...] = (
     COMMAND,
+    COMMAND_RELEASE,
     PROPRIOCEPTION,
     HEIGHT_SAMPLES,
     POSE,

@@ -1,4 +1,4 @@
-"""The `ptp` command: up, status, echo, record, replay, command."""
+"""The `ptp` command: up, status, echo, record, replay, command, release."""
 
 from __future__ import annotations
 
@@ -98,20 +98,33 @@ def cmd_replay(args) -> None:
     print(f"{n} messages replayed", file=sys.stderr)
 
 
-def cmd_command(args) -> None:
-    msg = m.VelocityCommand(
-        header=m.Header(stamp_ns=0, seq=0, source="operator"), vx=args.vx, vy=args.vy, yaw_rate=args.yaw_rate
-    )
-    key = keys.key(t.COMMAND, args.robot)
+def _send(topic, message: m.Message, robot: str) -> str:
+    key = keys.key(topic, robot)
     bus = ZenohBus(build_config())
-    time.sleep(0.5)
-    bus.put(key, encode(msg), t.COMMAND.qos)
+    time.sleep(0.5)  # let the simulator's subscriber match before the one message goes out
+    bus.put(key, encode(message), topic.qos)
     bus.close()
+    return key
+
+
+def _operator_header() -> m.Header:
+    return m.Header(stamp_ns=0, seq=0, source="operator")
+
+
+def cmd_command(args) -> None:
+    msg = m.VelocityCommand(header=_operator_header(), vx=args.vx, vy=args.vy, yaw_rate=args.yaw_rate)
+    key = _send(t.COMMAND, msg, args.robot)
     print(
         f"sent vx={msg.vx} vy={msg.vy} yaw_rate={msg.yaw_rate} on {key}: it holds until the next command "
-        "(`ptp command 0 0 0` stops the robot); the simulator refuses, and logs, what its robot cannot do",
+        "(`ptp command 0 0 0` stops the robot, `ptp release` hands it back to its scenario's schedule); "
+        "the simulator refuses, and logs, what its robot cannot do",
         file=sys.stderr,
     )
+
+
+def cmd_release(args) -> None:
+    key = _send(t.COMMAND_RELEASE, m.CommandRelease(header=_operator_header()), args.robot)
+    print(f"sent a release on {key}: the robot follows its scenario's schedule again", file=sys.stderr)
 
 
 def main(argv=None) -> None:
@@ -148,6 +161,9 @@ def main(argv=None) -> None:
     p.add_argument("yaw_rate", type=float)
     p.add_argument("--robot", default="robot0")
     p.set_defaults(fn=cmd_command)
+    p = sub.add_parser("release", help="end the operator override: back to the scenario's schedule")
+    p.add_argument("--robot", default="robot0")
+    p.set_defaults(fn=cmd_release)
     args = parser.parse_args(argv)
     try:
         args.fn(args)

@@ -38,7 +38,7 @@ SERVICES: tuple[ServiceSpec, ...] = (
     ServiceSpec(
         name="simulator",
         module="services.simulator",
-        reads=(t.COMMAND,),
+        reads=(t.COMMAND, t.COMMAND_RELEASE),
         writes=(t.PROPRIOCEPTION, t.HEIGHT_SAMPLES, t.POSE, t.CAMERA, t.GT_FEET, t.GT_IMAGE),
         rate_hz=50.0,
         rate_topic=t.PROPRIOCEPTION,

@@ -59,6 +59,7 @@ def sample(message_type: type[m.Message], seed: int = 0, size: int = 8) -> m.Mes
     s = size
     builders = {
         m.VelocityCommand: lambda: m.VelocityCommand(header=h, vx=0.5, vy=-0.1, yaw_rate=0.2),
+        m.CommandRelease: lambda: m.CommandRelease(header=h),
         m.RobotPose: lambda: m.RobotPose(header=h, pose=_pose(rng), linear_velocity_world=_vec(rng, 3)),
         m.Proprioception: lambda: m.Proprioception(
             header=h,

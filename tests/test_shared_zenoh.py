@@ -66,6 +66,31 @@ def test_every_message_type_crosses_two_real_peers(two_peers):
         assert decode(got[key], type(msg), key) == msg
 
 
+def test_ptp_command_and_release_reach_the_simulators_keys_over_zenoh(monkeypatch, capsys):
+    from shared import ptp_command
+    from shared.loopback_peers import peer_env
+
+    listen = free_port()
+    simulator_side = peer(listen, [])
+    got: list[tuple[str, m.Message]] = []
+    for topic in (t.COMMAND, t.COMMAND_RELEASE):
+        simulator_side.subscribe(
+            keys.pattern(topic, "robot0"), lambda k, p, topic=topic: got.append((k, decode(p, topic.message, k)))
+        )
+    for key, value in peer_env(free_port(), [listen]).items():
+        monkeypatch.setenv(key, value)
+    try:
+        ptp_command.main(["command", "0.4", "0", "0.1"])
+        ptp_command.main(["release"])
+        assert wait_for(lambda: len(got) == 2, 5.0), got
+    finally:
+        simulator_side.close()
+    (command_key, command), (release_key, release) = got
+    assert command_key == keys.key(t.COMMAND, "robot0") and (command.vx, command.yaw_rate) == (0.4, 0.1)
+    assert release_key == keys.key(t.COMMAND_RELEASE, "robot0") and isinstance(release, m.CommandRelease)
+    assert "ptp release" in capsys.readouterr().err
+
+
 def test_runner_over_zenoh_answers_queries_and_reports_liveliness(two_peers):
     a, b = two_peers
     core = ProbeCore()

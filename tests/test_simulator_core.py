@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from proto import keys, topics
-from proto.messages import Header, VelocityCommand
+from proto.messages import CommandRelease, Header, VelocityCommand
 from services.simulator import service
 from shared.bus import InMemoryBus
 from shared.codec import Frame, decode, encode
@@ -93,6 +93,24 @@ def test_operator_command_overrides_and_invalid_commands_are_rejected():
     assert len(outputs(bus, topics.PROPRIOCEPTION)) == 66, "the simulation carries on"
     status = runner.status()
     assert status.detail["sim_time_s"] == pytest.approx(66 * 0.02) and status.detail["falls"] == 0
+    runner.close()
+    runner.core.close()
+
+
+def test_a_release_hands_the_robot_back_to_its_schedule():
+    bus, runner = make_runner(scenario="random", seed=2, camera=False)
+    runner.run_ticks(60)
+    scheduled = runner.core.sim.desired_command()
+    bus.put(keys.key(topics.COMMAND, "robot0"), encode(command(0.0, 0.0, 0.0)), topics.COMMAND.qos)
+    runner.run_ticks(60)
+    np.testing.assert_allclose(outputs(bus, topics.PROPRIOCEPTION)[-1].command, [0.0, 0.0, 0.0], atol=1e-9)
+    release = CommandRelease(header=Header(stamp_ns=0, seq=0, source="operator"))
+    bus.put(keys.key(topics.COMMAND_RELEASE, "robot0"), encode(release), topics.COMMAND_RELEASE.qos)
+    runner.run_ticks(60)
+    assert runner.core.status_detail()["override"] == "none"
+    tracked = outputs(bus, topics.PROPRIOCEPTION)[-1].command
+    assert np.abs(np.asarray(scheduled)).max() > 0.1, "the schedule asks for motion"
+    np.testing.assert_allclose(tracked, runner.core.sim.desired_command(), atol=1e-6)
     runner.close()
     runner.core.close()
 

@@ -3,7 +3,8 @@
 Every tick: proprioception, height samples, pose and ground truth under the feet. At the
 camera rate: an onboard frame (the robot's own body hidden) with intrinsics and the
 camera-to-world transform at capture, and per-pixel ground truth from the segmentation.
-Stamps are simulation time. Operator velocity commands override the scenario's schedule.
+Stamps are simulation time. Operator velocity commands override the scenario's schedule until a
+release hands the robot back to it.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from proto.arrays import NDArray
 from proto.messages import (
     CameraFrame,
     CameraModel,
+    CommandRelease,
     GroundTruthFeet,
     GroundTruthImage,
     HeightSamples,
@@ -61,8 +63,13 @@ class SimulatorCore(ServiceCore):
 
     def step(self, envelope: Envelope) -> list[Envelope]:
         msg = envelope.message
+        if isinstance(msg, CommandRelease):
+            if self.override is not None:
+                log.info("operator override released: back to the %s schedule", self.sim.scenario.name)
+            self.override = None
+            return []
         if not isinstance(msg, VelocityCommand):
-            raise TypeError(f"simulator reads velocity commands only, got {type(msg).__name__}")
+            raise TypeError(f"simulator reads velocity commands and their release only, got {type(msg).__name__}")
         command = np.array([msg.vx, msg.vy, msg.yaw_rate])
         if np.any(np.abs(command) > COMMAND_LIMITS):
             self.commands_rejected += 1
