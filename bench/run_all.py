@@ -14,6 +14,7 @@ MODULES = (
     "bench.bench_decoder",
     "bench.bench_inference",
     "bench.bench_learning",
+    "bench.bench_abl1",
 )
 
 

@@ -43,7 +43,11 @@ from shared.codec import through_the_wire
 from shared.service_core import Envelope
 from shared.service_main import load_service
 
-HOLD_OUTS = ("alternate", "contiguous")
+HOLD_OUTS = {  # which nodes with a truth map are held out and scored, in the report's words
+    "alternate": "every second node with a truth map",
+    "contiguous": "the older half of the nodes with a truth map",
+}
+DEFAULT_STEPS = 40  # the demo's curve
 
 
 @dataclass(frozen=True)
@@ -100,7 +104,7 @@ def run_confidence_ablation(
     material_maps: Mapping[int, np.ndarray],
     visited: set[int],
     *,
-    steps: int = 40,
+    steps: int = DEFAULT_STEPS,
     settings: Mapping[str, dict] | None = None,
     hold_out: str = "alternate",
 ) -> AblationCurve:
@@ -112,7 +116,7 @@ def run_confidence_ablation(
     `hold_out` picks the scored nodes (HOLD_OUTS).
     """
     if hold_out not in HOLD_OUTS:
-        raise ValueError(f"hold_out must be one of {HOLD_OUTS}, not {hold_out!r}")
+        raise ValueError(f"hold_out must be one of {sorted(HOLD_OUTS)}, not {hold_out!r}")
     settings = settings or {}
     _, supervision = load_service("self_supervision")
     _, trainer_module = load_service("trainer")
@@ -240,9 +244,12 @@ def plot_ablation(curve: AblationCurve, path: Path) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m evaluation.confidence_ablation", description=__doc__)
     parser.add_argument("run", type=Path, help="a `make demo` run folder (its Mission Graph and material maps)")
-    parser.add_argument("--steps", type=int, default=40)
+    parser.add_argument("--steps", type=int, default=DEFAULT_STEPS)
     parser.add_argument(
-        "--hold-out", choices=HOLD_OUTS, default="alternate", help="every second node, or the older half"
+        "--hold-out",
+        choices=sorted(HOLD_OUTS),
+        default="alternate",
+        help="; ".join(f"{k}: {v}" for k, v in HOLD_OUTS.items()),
     )
     args = parser.parse_args(argv)
     store = run_folder.graph_store(args.run)
@@ -253,9 +260,9 @@ def main(argv=None) -> int:
     except FileNotFoundError as e:
         raise SystemExit(str(e)) from None
     curve = run_confidence_ablation(store, material_maps, visited, steps=args.steps, hold_out=args.hold_out)
-    # The report's own figure is the demo's run (alternate, 40 steps); other runs get their own name.
+    # The report's own figure is the demo's run (alternate, DEFAULT_STEPS); other runs get their own name.
     hold_out = "" if args.hold_out == "alternate" else f"_{args.hold_out}"
-    steps = "" if args.steps == 40 else f"_{args.steps}steps"
+    steps = "" if args.steps == DEFAULT_STEPS else f"_{args.steps}steps"
     figure = args.run / f"confidence_ablation{hold_out}{steps}.png"
     plot_ablation(curve, figure)
     summary = curve.summary()

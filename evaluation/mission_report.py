@@ -12,7 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from evaluation.confidence_ablation import AblationCurve, plot_ablation  # noqa: E402
+from evaluation.confidence_ablation import HOLD_OUTS, AblationCurve, plot_ablation  # noqa: E402
 from evaluation.mission_scorer import MissionScorer  # noqa: E402
 from proto.messages import FOOT_NAMES  # noqa: E402
 from shared.service_table import SERVICES  # noqa: E402
@@ -251,18 +251,12 @@ def _markdown(report: dict, scorer: MissionScorer) -> str:
     return "\n".join(lines) + "\n"
 
 
-HELD_OUT = {  # confidence_ablation.HOLD_OUTS, in words
-    "alternate": "every second node with a truth map",
-    "contiguous": "the older half of the nodes with a truth map",
-}
-
-
 def _ablation_markdown(ablation: dict) -> list[str]:
     lines = [
         "## Confidence mask against the learning step, on a fixed dataset (paper `abl1`)",
         "",
         "A fresh visual network trained by the trainer's core on the Mission Graph the mission left, less "
-        f"{HELD_OUT[ablation['hold_out']]} ({ablation['training_images']} images), every published weights "
+        f"{HOLD_OUTS[ablation['hold_out']]} ({ablation['training_images']} images), every published weights "
         f"version scored on the {ablation['images']} held-out ones against the materials stood on that the training nodes "
         "label. Online (above) the IoU by step also waits for the robot to reach each material; here every "
         "one is labelled from step 0, as in the paper's dataset.",

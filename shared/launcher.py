@@ -18,8 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from shared import service_logging
-from shared.service_main import EXIT_CANNOT_START
-from shared.service_table import SERVICES, ServiceSpec, spec
+from shared.service_table import EXIT_CANNOT_START, SERVICES, ServiceSpec, spec
 
 log = logging.getLogger("launcher")
 ROOT = Path(__file__).resolve().parents[1]

@@ -25,7 +25,7 @@ from shared.zenoh_config import build_config
 
 log = logging.getLogger(__name__)
 
-EXIT_CANNOT_START = 2
+EXIT_CANNOT_START = service_table.EXIT_CANNOT_START
 # What restarting cannot mend: a setting that fails validation (pydantic's errors are ValueErrors;
 # so are unreadable checkpoints and a store of another layout), a missing or unreadable file.
 _CANNOT_START = (ValueError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)

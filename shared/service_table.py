@@ -10,6 +10,9 @@ from dataclasses import dataclass
 from proto import topics as t
 from proto.topics import Topic
 
+# A service's exit status when its settings or files cannot work: the launcher does not restart it.
+EXIT_CANNOT_START = 2
+
 
 @dataclass(frozen=True)
 class ServiceSpec:

@@ -178,9 +178,11 @@ def test_a_source_that_starts_over_restarts_the_robot_instead_of_going_stale(set
         feed(bus, runner, stream[20:])
         # The simulator is relaunched: its stamps start from 0 again.
         feed(bus, runner, pairs[:20])
-    stamps = [e.header.stamp_ns for e in outputs(bus, topics.DECODER_ESTIMATE)]
+    estimates = outputs(bus, topics.DECODER_ESTIMATE)
+    stamps = [e.header.stamp_ns for e in estimates]
     assert stamps[:30] == [p.header.stamp_ns for p, _ in stream]
     assert len(stamps) == 50 and stamps[30:] == [p.header.stamp_ns for p, _ in pairs[:20]]
+    assert estimates[30].header.seq == 0  # the restarted robot counts afresh, as an evicted one does
     assert runner.core.counts["restarts"] == 1 and "started over" in caplog.text
     # The overflowing strays are logged once in the period, not one line each.
     drops = [r for r in caplog.records if "message without its pair dropped" in r.getMessage()]

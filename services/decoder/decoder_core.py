@@ -81,8 +81,7 @@ class DecoderCore(ServiceCore):
         else:
             if len(self.robots) >= self.params.max_robots:
                 idle = next(iter(self.robots))
-                del self.robots[idle]
-                self.headers.forget(idle)
+                self._drop(idle)
                 if not self.counts["robots_evicted"]:  # once: a fleet that keeps changing names does so often
                     log.warning(
                         "%s: %d robots, the most one decoder keeps: %s evicted", robot, len(self.robots) + 1, idle
@@ -95,6 +94,11 @@ class DecoderCore(ServiceCore):
                 self.estimator.stream() if isinstance(self.estimator, StreamingTwin) else None,
             )
         return self.robots[robot]
+
+    def _drop(self, robot: str) -> None:
+        """Forget a robot's state and its sequence counts: if it comes back, it starts afresh."""
+        del self.robots[robot]
+        self.headers.forget(robot)
 
     def source_restarted(self, envelope: Envelope, newest_ns: int) -> None:
         r = self.robots.get(envelope.robot)
@@ -112,7 +116,7 @@ class DecoderCore(ServiceCore):
             stamp,
             (newest - stamp) / 1e9,
         )
-        del self.robots[envelope.robot]
+        self._drop(envelope.robot)
 
     def step(self, envelope: Envelope) -> list[Envelope]:
         msg = envelope.message

@@ -238,7 +238,8 @@ def scenario_series(checkpoints: dict[str, Checkpoint], args: argparse.Namespace
     """phy_sim: every step of the whiteboard (friction) and foam (stiffness) episodes."""
     series, summary = {}, {}
     for ep in load_split(args.data, "scenarios"):
-        if ep.scenario not in DECODER_SCENARIOS or DECODER_SCENARIOS[ep.scenario].parameter not in checkpoints:
+        scenario = DECODER_SCENARIOS.get(ep.scenario)
+        if scenario is None or scenario.parameter not in checkpoints:
             continue
         parameter, truth, pred = episode_estimates(checkpoints, ep)
         transitions = transition_delays(truth, pred[parameter])

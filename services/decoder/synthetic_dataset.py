@@ -13,10 +13,11 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from services.decoder.dataset import CONTROL_DT_S
 from services.simulator.scenarios import DECODER_SCENARIOS
 
 SAMPLES_PER_FOOT = 8
-DT = 0.02
+DT = CONTROL_DT_S
 
 
 def _episode(rng: np.random.Generator, steps: int, scenario: str, samples: int) -> dict[str, np.ndarray]:

@@ -14,8 +14,9 @@ import numpy as np
 from proto import topics as t
 from proto.arrays import NDArray
 from proto.messages import DenseFeatures, FootholdLabel, GraphStats, Message, TrainingBatch, TrainingBatchRequest
+from proto.topics import Topic
 from services.self_supervision.mission_graph import MissionGraph
-from shared.service_core import Envelope, HeaderFactory, ServiceCore, StreamClocks
+from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
 log = logging.getLogger(__name__)
 
@@ -32,16 +33,16 @@ class SelfSupervisionCore(ServiceCore):
         self.max_node_pixels = max_node_pixels
         self.refused_frames = 0
         self._headers = HeaderFactory(self.name)
-        # Data time: the newest stamp of its inputs, each followed past a restart of its source;
-        # before any input, the stored graph's newest node.
-        self._clocks = StreamClocks(max_keys=2)  # its two inputs: features and footholds
+        # Data time: the newest stamp of its inputs (an input whose source started over counts
+        # from its restart); before any input, the stored graph's newest node.
+        self._newest: dict[Topic, int] = {}
         self._stored_ns = max((n.stamp_ns for n in graph.nodes.values()), default=0)
         self._served = 0
         self.restarts = 0
 
     @property
     def data_time_ns(self) -> int:
-        return self._clocks.newest() or self._stored_ns
+        return max(self._newest.values(), default=0) or self._stored_ns
 
     def source_restarted(self, envelope: Envelope, newest_ns: int) -> None:
         self.restarts += 1
@@ -52,10 +53,11 @@ class SelfSupervisionCore(ServiceCore):
             envelope.message.header.stamp_ns,
             (newest_ns - envelope.message.header.stamp_ns) / 1e9,
         )
+        self._newest.pop(envelope.topic, None)
 
     def step(self, envelope: Envelope) -> list[Envelope]:
         msg = envelope.message
-        self._clocks.note(envelope.topic, msg.header.stamp_ns)
+        self._newest[envelope.topic] = max(self._newest.get(envelope.topic, 0), msg.header.stamp_ns)
         if isinstance(msg, DenseFeatures):
             pixels = msg.camera.width * msg.camera.height
             if pixels > self.max_node_pixels:

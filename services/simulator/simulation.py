@@ -20,8 +20,7 @@ from services.simulator.scenarios import Scenario, build_scenario
 from services.simulator.terrain import BuiltTerrain
 from services.simulator.trot_controller import TrotController
 
-CONTROL_DT_NS = CONTROL_PERIOD_NS
-CONTROL_DT = CONTROL_DT_NS / 1e9
+CONTROL_DT = CONTROL_PERIOD_NS / 1e9
 SUBSTEPS = 5
 PHYSICS_DT = CONTROL_DT / SUBSTEPS
 FALL_HEIGHT = 0.14  # base CoM below this above the ground: fallen
@@ -82,7 +81,7 @@ class Simulation:
 
     @property
     def stamp_ns(self) -> int:
-        return self.steps * CONTROL_DT_NS
+        return self.steps * CONTROL_PERIOD_NS
 
     def _restart(self, xy: tuple[float, float], yaw: float) -> None:
         self.robot.reset(xy, yaw)
