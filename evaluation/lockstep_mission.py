@@ -87,10 +87,15 @@ class LockstepMission:
         next_progress = progress_every_s
         wall = time.monotonic()
         while self.time_ns < deadline:
-            # The simulator's tick advances simulation time; the other tickers follow it.
-            self._dispatch(self.simulator.core.tick(), observe)
+            # Simulation time is the simulator's clock: its tick advances it; the other tickers
+            # follow it, and start their schedule over when it goes back (a relaunched simulator).
+            produced = self.simulator.core.tick()
+            self.time_ns = max((e.message.header.stamp_ns for e in produced), default=self.time_ns)
+            self._dispatch(produced, observe)
             for s in self.services:
-                if s is not self.simulator and s.period_ns and self.time_ns >= s.next_tick_ns:
+                if s is self.simulator or not s.period_ns:
+                    continue
+                if self.time_ns >= s.next_tick_ns or s.next_tick_ns - self.time_ns > s.period_ns:
                     s.next_tick_ns = self.time_ns + s.period_ns
                     self._dispatch(s.core.tick(), observe, asker=s)
             if self.time_ns / 1e9 >= next_progress:
@@ -109,7 +114,6 @@ class LockstepMission:
                     queue.extend((e, origin) for e in origin.deliver(answer))
                 continue
             received = through_the_wire(envelope)
-            self.time_ns = max(self.time_ns, received.message.header.stamp_ns)
             self.delivered += 1
             if observe is not None:
                 observe(received)

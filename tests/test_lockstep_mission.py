@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from evaluation.lockstep_mission import LockstepMission, _parse_overrides, run_lockstep
+from shared.service_main import load_service
 
 
 def test_overrides_take_json_values_and_plain_strings():
@@ -38,3 +39,29 @@ def test_abl1_on_the_graph_a_mission_left_scores_held_out_images():
     assert ablation.images >= 3 and ablation.training_images >= 3 and ablation.nodes_without_truth == 0
     assert ablation.materials, "the truth has in-distribution materials"
     assert ablation.iou_gmm[-1] > 0.7
+
+
+def test_a_relaunched_simulator_is_a_restart_for_every_reader(tmp_path):
+    # The lockstep mission hands inputs over as the runner does (InputDelivery), so a simulator
+    # started over mid-mission reaches each core's restart hook, not only its step.
+    settings = {
+        "self_supervision": {"store_path": str(tmp_path / "graph.sqlite")},
+        "trainer": {"checkpoint_path": str(tmp_path / "trainer.pt")},
+    }
+    mission = LockstepMission(settings)
+    # Every service that reads the simulator's stream, directly or through another service.
+    readers = [s for s in mission.services if s is not mission.simulator]
+    relaunched = None
+    try:
+        mission.run(4.0)
+        assert {s.core.status_detail()["restarts"] for s in readers} == {0}
+        _, module = load_service("simulator")
+        relaunched = module.build_core(module.Settings())
+        mission.simulator.core = relaunched  # its stamps start at 0 again, 4 s behind every reader
+        mission.run(4.5)  # simulation time is the newest stamp, so the new stream runs to 4.5 s
+        after = {s.spec.name: s.core.status_detail()["restarts"] for s in readers}
+    finally:
+        mission.close()
+        if relaunched is not None:
+            relaunched.close()
+    assert len(after) == 4 and min(after.values()) >= 1, after
