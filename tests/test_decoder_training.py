@@ -153,6 +153,14 @@ def test_evaluation_report_has_every_part(dataset, tmp_path):
     assert len(observability["slip_by_friction"]) == 10
     assert sum(r["stance_steps"] for r in observability["slip_by_friction"]) > 0
     assert abs(sum(r["share"] for r in observability["error_by_contact"]) - 1.0) < 1e-9
+    terrain = observability["error_by_terrain"]
+    assert [(r["terrain"], r["friction"]) for r in terrain] == [
+        ("generic", "0.0-0.2"),
+        ("generic", ">=0.2"),
+        ("library", "0.0-0.2"),
+        ("library", ">=0.2"),
+    ]
+    assert abs(sum(r["share"] for r in terrain) - 1.0) < 1e-9  # the synthetic terrain is all one material
     for fig in ("histboth.png", "phy_sim.png", "data_curve.png", "friction_observability.png", "report.json"):
         assert (tmp_path / "report" / fig).stat().st_size > 0
     assert json.loads((tmp_path / "report" / "report.json").read_text())["checks"].keys() == report["checks"].keys()
@@ -190,3 +198,19 @@ def test_model_card_commands_reproduce_each_run_on_a_grown_dataset(tmp_path):
     text = write_card(tmp_path / "friction.pt", card).read_text()
     assert "--model friction --fresh --max-train-hours 3.5   # 3.5 h" in text
     assert "--model friction   # 11.0 h" in text
+
+
+def test_error_by_terrain_splits_generic_from_library_and_compares_with_the_best_constant():
+    from services.decoder.friction_observability import error_by_terrain
+    from services.simulator.materials import BY_NAME
+
+    generic, ice = BY_NAME["generic"].id, BY_NAME["ice"].id
+    material = np.array([[generic, generic, generic, ice], [generic, ice, ice, -1]])
+    truth = np.array([[0.1, 0.4, 0.8, 0.05], [0.6, 0.07, 0.3, 0.5]], np.float32)
+    ours = truth + 0.05
+    rows = {(r["terrain"], r["friction"]): r for r in error_by_terrain(material, truth, ours, None)}
+    assert rows["generic", ">=0.2"]["share"] == 3 / 8  # 0.4, 0.8, 0.6
+    assert rows["generic", ">=0.2"]["mae_best_constant"] == pytest.approx((0.2 + 0.2 + 0.0) / 3)  # median 0.6
+    assert rows["library", "0.0-0.2"]["mae_ours"] == pytest.approx(0.05)
+    assert rows["library", ">=0.2"]["share"] == 1 / 8  # ice at 0.3; the scenery foot (-1) is neither
+    assert rows["generic", "0.0-0.2"]["mae_baseline"] is None

@@ -3,7 +3,7 @@
 Writes ``report.json`` and the figures ``histboth.png`` (MAE per label interval, ours against
 the baseline), ``phy_sim.png`` (per-foot estimates in the whiteboard and foam scenarios),
 ``friction_observability.png`` (stance-foot slip per friction interval, friction error by steps
-stood on the label's terrain) and, when ``data_curve.json`` exists (``python -m services.decoder.data_curve``), ``data_curve.png``.
+stood on the label's terrain and by kind of terrain) and, when ``data_curve.json`` exists (``python -m services.decoder.data_curve``), ``data_curve.png``.
 It also refreshes each model card's test-metrics section.
 """
 
@@ -26,7 +26,13 @@ from services.decoder.dataset import (
     interval_labels,
     load_split,
 )
-from services.decoder.friction_observability import error_by_contact, slip_by_friction, stance_steps_on_label
+from services.decoder.friction_observability import (
+    error_by_contact,
+    error_by_terrain,
+    slip_by_friction,
+    stance_steps_on_label,
+    terrain_materials,
+)
 from services.decoder.model_card import write_card
 from services.decoder.physical_decoder import Checkpoint
 from services.decoder.report_figures import (
@@ -201,6 +207,12 @@ def evaluate(args: argparse.Namespace) -> dict:
             "slip_by_friction": slip_by_friction(test.episodes, FRICTION_EDGES),
             "error_by_contact": error_by_contact(
                 stood, truth["friction"], pred["friction"], pred.get("baseline_friction")
+            ),
+            "error_by_terrain": error_by_terrain(
+                terrain_materials(test.episodes)[ends],
+                truth["friction"],
+                pred["friction"],
+                pred.get("baseline_friction"),
             ),
         }
         plot_friction_observability(report["friction_observability"], args.out / "friction_observability.png")

@@ -1,6 +1,6 @@
 """How much of the friction error the data allows, measured on the test split itself.
 
-Two tables for the evaluation report (``make eval-decoder``):
+Three tables for the evaluation report (``make eval-decoder``):
 - :func:`slip_by_friction`: how fast a stance foot slides, per true-friction interval. Slip is what
   makes friction observable; where it no longer changes with friction, the motion does not tell
   frictions apart (paper Sec. IV-A: on high friction "no foot slippage occurs, which renders the
@@ -17,9 +17,12 @@ import numpy as np
 
 from services.decoder.dataset import Episode, WindowSet, interval_index, interval_labels
 from services.decoder.observation import CONTACT_COLUMNS
+from services.simulator.materials import BY_NAME
 
 # Steps of the window in stance on the label's terrain: never, a first touch, one stance, longer.
 CONTACT_BINS = ((0, 1), (1, 5), (5, 15), (15, None))
+# Where slip stops changing with friction (slip_by_friction): sliding tells frictions apart below.
+SLIP_LIMIT = 0.2
 
 
 def stance_slip(episode: Episode) -> tuple[np.ndarray, np.ndarray]:
@@ -77,4 +80,37 @@ def error_by_contact(stood: np.ndarray, truth: np.ndarray, ours: np.ndarray, bas
                 "mae_baseline": float(np.abs(baseline - truth)[sel].mean()) if n and baseline is not None else None,
             }
         )
+    return rows
+
+
+def terrain_materials(episodes: list[Episode]) -> np.ndarray:
+    """(T, 4): the material id under each foot at every step, in WindowSet order (read again from
+    the recordings: the decoder's observation does not carry it)."""
+    parts = []
+    for e in episodes:
+        with h5py.File(e.path, "r") as f:
+            parts.append(f["gt_material"][()])
+    return np.concatenate(parts)
+
+
+def error_by_terrain(
+    material: np.ndarray, truth: np.ndarray, ours: np.ndarray, baseline: np.ndarray | None
+) -> list[dict]:
+    generic = material == BY_NAME["generic"].id
+    rows = []
+    for kind, of_kind in (("generic", generic), ("library", ~generic & (material >= 0))):
+        for lo, hi in ((0.0, SLIP_LIMIT), (SLIP_LIMIT, None)):
+            sel = of_kind & (truth >= lo) & (truth < (hi if hi is not None else np.inf))
+            t = truth[sel]
+            n = int(t.size)
+            rows.append(
+                {
+                    "terrain": kind,
+                    "friction": f"{lo:.1f}-{hi:.1f}" if hi is not None else f">={lo:.1f}",
+                    "share": n / truth.size,  # of (window, foot) pairs
+                    "mae_ours": float(np.abs(ours[sel] - t).mean()) if n else None,
+                    "mae_baseline": float(np.abs(baseline[sel] - t).mean()) if n and baseline is not None else None,
+                    "mae_best_constant": float(np.abs(t - np.median(t)).mean()) if n else None,
+                }
+            )
     return rows

@@ -49,8 +49,9 @@ def plot_histboth(intervals: dict, path: Path) -> None:
 
 
 def plot_friction_observability(tables: dict, path: Path) -> None:
-    """Stance-foot slip speed per friction interval, and the friction MAE by time stood on the label."""
-    fig, (slip, error) = plt.subplots(1, 2, figsize=(11, 3.6))
+    """Stance-foot slip speed per friction interval, the friction MAE by time stood on the label,
+    and by kind of terrain against the best constant."""
+    fig, (slip, error, terrain) = plt.subplots(1, 3, figsize=(16, 3.8))
     rows = tables["slip_by_friction"]
     x = np.arange(len(rows))
     for key, label in (("slip_median_m_s", "median"), ("slip_p90_m_s", "90th percentile")):
@@ -71,6 +72,21 @@ def plot_friction_observability(tables: dict, path: Path) -> None:
         title="before and after contact",
     )
     error.legend()
+    rows = tables["error_by_terrain"]
+    x = np.arange(len(rows))
+    w = 0.27
+    for offset, key, label in (
+        (-w, "mae_ours", "ours"),
+        (0.0, "mae_baseline", "baseline"),
+        (w, "mae_best_constant", "best constant for the cell (reads no window)"),
+    ):
+        if any(r[key] is not None for r in rows):
+            terrain.bar(x + offset, [r[key] if r[key] is not None else np.nan for r in rows], w, label=label)
+    terrain.set_xticks(
+        x, [f"{r['terrain']}\nfriction {r['friction']}\n{100 * r['share']:.0f}%" for r in rows], fontsize=7
+    )
+    terrain.set(ylabel="friction MAE", title="by terrain: generic friction is independent of stiffness")
+    terrain.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
