@@ -1,13 +1,18 @@
 """How much of the friction error the data allows, measured on the test split itself.
 
 Three tables for the evaluation report (``make eval-decoder``):
-- :func:`slip_by_friction`: how fast a stance foot slides, per true-friction interval. Slip is what
-  makes friction observable; where it no longer changes with friction, the motion does not tell
-  frictions apart (paper Sec. IV-A: on high friction "no foot slippage occurs, which renders the
-  exact friction value unobservable").
+- :func:`slip_by_friction`: how fast a stance foot slides, per true-friction interval. Sliding is
+  the plainest sign of friction (paper Sec. IV-A: on high friction "no foot slippage occurs, which
+  renders the exact friction value unobservable"); here its median stops changing above 0.2.
 - :func:`error_by_contact`: test MAE of ours and the baseline by how many steps of its window the
   foot has stood on terrain of its label. Before it has stood there the label cannot be read from
   the window at all (the paper's delay of ~20 steps after entering a patch).
+- :func:`error_by_terrain`: test MAE on generic patches, whose friction is drawn independently
+  of their stiffness, and on library materials, whose friction and stiffness ranges go together
+  (so stiffness, which height samples show, hints at friction), below and above SLIP_LIMIT;
+  beside each, the MAE of the best constant for that cell: what a predictor told the cell but
+  reading nothing of the window gets. Where a network sits below it, it reads friction from the
+  window beyond what the cell tells, sliding's median or not.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ from services.simulator.materials import BY_NAME
 
 # Steps of the window in stance on the label's terrain: never, a first touch, one stance, longer.
 CONTACT_BINS = ((0, 1), (1, 5), (5, 15), (15, None))
-# Where slip stops changing with friction (slip_by_friction): sliding tells frictions apart below.
+# Where the median slip stops changing with friction (slip_by_friction).
 SLIP_LIMIT = 0.2
 
 

@@ -57,7 +57,7 @@ def plot_friction_observability(tables: dict, path: Path) -> None:
     for key, label in (("slip_median_m_s", "median"), ("slip_p90_m_s", "90th percentile")):
         slip.plot(x, [r[key] if r[key] is not None else np.nan for r in rows], "o-", label=label)
     slip.set_xticks(x, [r["interval"] for r in rows], rotation=45, fontsize=7)
-    slip.set(xlabel="true friction", ylabel="stance foot speed (m/s)", title="slip: what makes friction visible")
+    slip.set(xlabel="true friction", ylabel="stance foot speed (m/s)", title="slip: the plainest sign of friction")
     slip.legend()
     rows = tables["error_by_contact"]
     x = np.arange(len(rows))
