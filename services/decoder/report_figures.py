@@ -65,9 +65,9 @@ def plot_friction_observability(tables: dict, path: Path) -> None:
     for offset, key, label in ((-w / 2, "mae_ours", "ours"), (w / 2, "mae_baseline", "baseline")):
         if any(r[key] is not None for r in rows):
             error.bar(x + offset, [r[key] if r[key] is not None else np.nan for r in rows], w, label=label)
-    error.set_xticks(x, [f"{r['stance_steps']}\n{100 * r['share']:.0f}% of foot-windows" for r in rows], fontsize=7)
+    error.set_xticks(x, [f"{r['stance_steps']} steps\n{100 * r['share']:.0f}%" for r in rows], fontsize=7)
     error.set(
-        xlabel="steps of the window stood on the label's terrain",
+        xlabel="steps of the window stood on the label's terrain (% of foot-windows)",
         ylabel="friction MAE",
         title="before and after contact",
     )
