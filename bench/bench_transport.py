@@ -20,9 +20,7 @@ from shared.loopback_peers import free_port, peer, service_process
 from shared.zenoh_bus import ZenohBus
 
 SIZES = {"200 B": 200, "100 KB": 100_000, "1 MB": 1_000_000, "3 MB": 3_000_000}
-# Bursts of a few tenths of a second each: shorter ones are swung by single scheduling hiccups
-# on 2 shared cores.
-BURST = {"200 B": 20000, "100 KB": 8000, "1 MB": 2000, "3 MB": 700}
+BURST = {"200 B": 4000, "100 KB": 2000, "1 MB": 600, "3 MB": 250}
 ROUNDS = 7
 PINGS = {"200 B": 300, "100 KB": 200, "1 MB": 100, "3 MB": 50}
 
