@@ -280,7 +280,34 @@ class ServiceRunner:
         hz = self.settings.tick_hz if self.settings.tick_hz is not None else self.spec.rate_hz
         return 0.0 if hz <= 0 else 1.0 / hz
 
+    def await_services(self, stop: threading.Event, poll_s: float = 0.2) -> list[str]:
+        """Wait, up to settings.wait_for_s, for the liveliness of the services the table says
+        this one waits for (its robot's); returns those still missing when it gave up."""
+        wanted = {keys.liveliness(self.robot, name): name for name in self.spec.waits_for}
+        if not wanted or self.settings.wait_for_s <= 0:
+            return []
+        deadline = self._clock() + self.settings.wait_for_s
+        self._state = "waiting"
+        missing = list(wanted.values())
+        log.info("waiting up to %.0f s for %s", self.settings.wait_for_s, ", ".join(missing))
+        while not stop.is_set():
+            alive = set(self.bus.alive(keys.liveliness_pattern(), timeout_s=1.0))
+            missing = [name for key, name in wanted.items() if key not in alive]
+            if not missing:
+                log.info("%s alive: starting", ", ".join(wanted.values()))
+                break
+            if self._clock() >= deadline:
+                log.warning(
+                    "%s not alive after %.0f s: starting without them", ", ".join(missing), self.settings.wait_for_s
+                )
+                break
+            self.publish_status()
+            stop.wait(poll_s)
+        self._state = "running"
+        return missing
+
     def run(self, stop: threading.Event) -> None:
+        self.await_services(stop)
         period = self.tick_period_s()
         next_tick = self._clock()
         next_status = self._clock()

@@ -31,6 +31,10 @@ class ServiceSpec:
     multi_robot: bool = False
     # Keeps state under var/<name> that must outlive its process (a store, checkpoints).
     persistent: bool = False
+    # Services whose liveliness its first tick waits for (up to settings.wait_for_s): the
+    # simulator's mission starts once the services that hear it are up, not while they load
+    # their models, so what a mission's first seconds teach does not depend on start-up order.
+    waits_for: tuple[str, ...] = ()
 
     @property
     def status_topic(self) -> Topic:
@@ -47,6 +51,7 @@ SERVICES: tuple[ServiceSpec, ...] = (
         rate_topic=t.PROPRIOCEPTION,
         ticks=True,
         port=7451,
+        waits_for=("decoder", "inference", "self_supervision", "trainer"),
     ),
     ServiceSpec(
         name="decoder",

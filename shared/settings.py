@@ -20,6 +20,11 @@ class ServiceSettings(BaseSettings):
     tick_hz: float | None = Field(
         default=None, ge=0, description="override the table's tick rate; 0 = as fast as possible"
     )
+    wait_for_s: float = Field(
+        default=60.0,
+        ge=0,
+        description="how long the first tick waits for the services the table says it waits for; 0 = not at all",
+    )
 
     def configure_process(self) -> None:
         """Process-wide settings. Whatever runs a core as its process applies them (the service

@@ -353,3 +353,41 @@ def test_status_table_rates_each_service_by_its_rated_output():
     assert rows["self_supervision"][3:6] == ["-", "5.0", "33.0"], "it follows its inputs: no rated output"
     assert "a_long_detail_field=kept whole" in monitor.table()
     monitor.close()
+
+
+WAITING_SPEC = dataclasses.replace(PROBE_SPEC, waits_for=("decoder", "trainer"))
+
+
+def test_the_first_tick_waits_for_the_services_the_table_names():
+    bus, core, runner = _runner(spec=WAITING_SPEC, wait_for_s=30.0, status_period_s=0.05)
+    bus.declare_liveliness(keys.liveliness("r1", "decoder"))
+    bus.declare_liveliness(keys.liveliness("other_robot", "trainer"))  # another robot's does not count
+    stop = threading.Event()
+    th = threading.Thread(target=runner.run, args=(stop,))
+    th.start()
+    try:
+        time.sleep(0.5)
+        assert core.ticks == 0, "ticked before the trainer was alive"
+        status_key = keys.key(WAITING_SPEC.status_topic, "r1")
+        states = [decode(p, m.ServiceStatus).state for k, p in bus.published if k == status_key]
+        assert states and set(states) == {"waiting"}
+        bus.declare_liveliness(keys.liveliness("r1", "trainer"))
+        deadline = time.monotonic() + 5.0
+        while core.ticks == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert core.ticks > 0
+    finally:
+        stop.set()
+        th.join(5)
+    assert runner.status().state == "running"
+
+
+def test_a_service_waited_for_in_vain_is_started_without_after_wait_for_s():
+    bus, core, runner = _runner(spec=WAITING_SPEC, wait_for_s=0.3)
+    bus.declare_liveliness(keys.liveliness("r1", "trainer"))
+    t0 = time.monotonic()
+    assert runner.await_services(threading.Event()) == ["decoder"]
+    assert 0.3 <= time.monotonic() - t0 < 3.0
+    # 0 waits not at all: the service run alone for debugging starts at once.
+    _, _, alone = _runner(spec=WAITING_SPEC, wait_for_s=0.0)
+    assert alone.await_services(threading.Event()) == []

@@ -14,7 +14,7 @@ from proto.topics import ALL_TOPICS, status_topic
 from shared import compose_file
 from shared.launcher import Launcher, service_command
 from shared.service_core import ServiceCore
-from shared.service_table import EXTERNAL_PRODUCERS, SERVICES
+from shared.service_table import EXTERNAL_PRODUCERS, SERVICES, spec
 from shared.settings import ServiceSettings
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -120,6 +120,14 @@ def test_a_rated_output_is_one_the_service_writes():
     for s in SERVICES:
         assert s.rate_topic is None or s.rate_topic in s.writes, s.name
     assert [s.name for s in SERVICES if s.rate_topic is None] == ["self_supervision"]
+
+
+def test_a_service_waits_only_for_other_services_of_the_table():
+    names = {s.name for s in SERVICES}
+    for s in SERVICES:
+        assert set(s.waits_for) <= names - {s.name}, s.name
+    # The simulator's mission starts once every service that hears it is up.
+    assert set(spec("simulator").waits_for) == names - {"simulator"}
 
 
 def test_only_the_decoder_hears_every_robot():
