@@ -53,23 +53,29 @@ class LockstepMission:
         problem = unknown_services(settings)
         if problem:
             raise ValueError(problem)
-        modules = {spec.name: load_service(spec.name)[1] for spec in SERVICES}
-        service_settings = {name: m.Settings(**settings.get(name, {})) for name, m in modules.items()}
+        self._modules = {spec.name: load_service(spec.name)[1] for spec in SERVICES}
+        self._settings = {name: m.Settings(**settings.get(name, {})) for name, m in self._modules.items()}
         # One process stands in for all of them: it gives torch the most threads any of them asks
         # for, until close() gives the caller theirs back.
-        torch_services = [s for s in service_settings.values() if isinstance(s, TorchServiceSettings)]
+        torch_services = [s for s in self._settings.values() if isinstance(s, TorchServiceSettings)]
         self._process = ExitStack()
         self._process.enter_context(max(torch_services, key=lambda s: s.torch_threads).process_configured())
         self.services: list[LockstepService] = []
         try:
             for spec in SERVICES:
-                core = modules[spec.name].build_core(service_settings[spec.name])
-                self._process.callback(core.close)
-                period = round(1e9 / spec.rate_hz) if spec.ticks else 0
-                self.services.append(LockstepService(spec, core, period))
+                self.services.append(self._launch(spec))
         except BaseException:
-            self._process.close()  # the cores built so far, then the caller's threads
+            self.close()  # the cores built so far, then the caller's threads
             raise
+        self._wire()
+        self.time_ns = 0
+        self.delivered = 0
+
+    def _launch(self, spec: ServiceSpec) -> LockstepService:
+        core = self._modules[spec.name].build_core(self._settings[spec.name])
+        return LockstepService(spec, core, round(1e9 / spec.rate_hz) if spec.ticks else 0)
+
+    def _wire(self) -> None:
         self.readers = defaultdict(list)
         self.servers = {}
         for s in self.services:
@@ -78,8 +84,16 @@ class LockstepMission:
             for topic in s.spec.serves:
                 self.servers[topic] = s
         self.simulator = next(s for s in self.services if s.spec.name == "simulator")
-        self.time_ns = 0
-        self.delivered = 0
+
+    def relaunch(self, name: str) -> None:
+        """Start one service over as a relaunched process: its core closed, a fresh one built with
+        the same settings (what it persists, it finds again); the others keep their state and see
+        its stream start over."""
+        i = next(i for i, s in enumerate(self.services) if s.spec.name == name)
+        old = self.services.pop(i)  # out of the list first: close() must not close it twice
+        old.core.close()
+        self.services.insert(i, self._launch(old.spec))
+        self._wire()
 
     def run(self, duration_s: float, observe=None, progress_every_s: float = 10.0) -> None:
         """Step until `duration_s` of simulated time; `observe(envelope)` sees every message."""
@@ -98,6 +112,7 @@ class LockstepMission:
                 if self.time_ns >= s.next_tick_ns or s.next_tick_ns - self.time_ns > s.period_ns:
                     s.next_tick_ns = self.time_ns + s.period_ns
                     self._dispatch(s.core.tick(), observe, asker=s)
+            next_progress = min(next_progress, self.time_ns / 1e9 + progress_every_s)  # time went back
             if self.time_ns / 1e9 >= next_progress:
                 rate = self.time_ns / 1e9 / max(time.monotonic() - wall, 1e-9)
                 print(f"[lockstep] sim {self.time_ns / 1e9:6.1f} s  ({rate:.2f}x real time)", file=sys.stderr)
@@ -121,7 +136,10 @@ class LockstepMission:
                 queue.extend((e, reader) for e in reader.deliver(received))
 
     def close(self) -> None:
-        self._process.close()  # every core, in reverse, then the caller's threads
+        # The caller's threads back last, whatever a core's close raises; cores close in reverse.
+        with self._process, ExitStack() as cores:
+            for s in self.services:
+                cores.callback(s.core.close)
 
 
 def _parse_overrides(pairs: list[str]) -> dict[str, dict]:

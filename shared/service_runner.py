@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from proto import keys
 from proto.messages import ServiceStatus
 from proto.topics import QoS
+from shared import service_table
 from shared.bus import Bus, Closeable
 from shared.codec import DecodeError, Frame, decode_envelope, encode
 from shared.rate_limited_log import RateLimitedLog
@@ -281,27 +282,35 @@ class ServiceRunner:
         return 0.0 if hz <= 0 else 1.0 / hz
 
     def await_services(self, stop: threading.Event, poll_s: float = 0.2) -> list[str]:
-        """Wait, up to settings.wait_for_s, for the liveliness of the services the table says
-        this one waits for (its robot's); returns those still missing when it gave up."""
-        wanted = {keys.liveliness(self.robot, name): name for name in self.spec.waits_for}
+        """Before the first tick: wait, up to settings.wait_for_s, for the liveliness of the
+        services the table says this one waits for; returns those still missing when it gave up.
+        A per-robot service counts for this robot only, a multi-robot one (the decoder, which
+        serves every robot under its own name) for any. Inputs are served meanwhile."""
+        wanted = set(self.spec.waits_for)
         if not wanted or self.settings.wait_for_s <= 0:
             return []
+        any_robot = {name for name in wanted if service_table.spec(name).multi_robot}
         deadline = self._clock() + self.settings.wait_for_s
+        next_status = self._clock()
         self._state = "waiting"
-        missing = list(wanted.values())
+        missing = sorted(wanted)
         log.info("waiting up to %.0f s for %s", self.settings.wait_for_s, ", ".join(missing))
         while not stop.is_set():
-            alive = set(self.bus.alive(keys.liveliness_pattern(), timeout_s=1.0))
-            missing = [name for key, name in wanted.items() if key not in alive]
+            alive = {keys.parse_liveliness(k) for k in self.bus.alive(keys.liveliness_pattern(), timeout_s=1.0)}
+            seen = {name for robot, name in alive if robot == self.robot or name in any_robot}
+            missing = sorted(wanted - seen)
             if not missing:
-                log.info("%s alive: starting", ", ".join(wanted.values()))
+                log.info("%s alive: starting", ", ".join(sorted(wanted)))
                 break
             if self._clock() >= deadline:
                 log.warning(
                     "%s not alive after %.0f s: starting without them", ", ".join(missing), self.settings.wait_for_s
                 )
                 break
-            self.publish_status()
+            if self._clock() >= next_status:
+                self.publish_status()
+                next_status = self._clock() + self.settings.status_period_s
+            self.process_pending(limit=self.inbox.capacity)  # a reliable input must not block its sender
             stop.wait(poll_s)
         self._state = "running"
         return missing

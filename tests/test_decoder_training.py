@@ -160,7 +160,8 @@ def test_evaluation_report_has_every_part(dataset, tmp_path):
         ("library", "0.0-0.2"),
         ("library", ">=0.2"),
     ]
-    assert abs(sum(r["share"] for r in terrain) - 1.0) < 1e-9  # the synthetic terrain is all one material
+    assert abs(sum(r["share"] for r in terrain) - 1.0) < 1e-9  # no scenery under the synthetic feet
+    assert sum(r["share"] for r in terrain if r["terrain"] == "generic") == pytest.approx(0.5)  # two feet of four
     for fig in ("histboth.png", "phy_sim.png", "data_curve.png", "friction_observability.png", "report.json"):
         assert (tmp_path / "report" / fig).stat().st_size > 0
     assert json.loads((tmp_path / "report" / "report.json").read_text())["checks"].keys() == report["checks"].keys()
@@ -207,10 +208,14 @@ def test_error_by_terrain_splits_generic_from_library_and_compares_with_the_best
     generic, ice = BY_NAME["generic"].id, BY_NAME["ice"].id
     material = np.array([[generic, generic, generic, ice], [generic, ice, ice, -1]])
     truth = np.array([[0.1, 0.4, 0.8, 0.05], [0.6, 0.07, 0.3, 0.5]], np.float32)
-    ours = truth + 0.05
-    rows = {(r["terrain"], r["friction"]): r for r in error_by_terrain(material, truth, ours, None)}
+    # Each cell's pixels get their own error, so a wrong selection shows in every MAE.
+    error = np.array([[0.01, 0.02, 0.04, 0.08], [0.16, 0.32, 0.64, 1.0]], np.float32)
+    rows = {(r["terrain"], r["friction"]): r for r in error_by_terrain(material, truth, truth + error, truth - error)}
     assert rows["generic", ">=0.2"]["share"] == 3 / 8  # 0.4, 0.8, 0.6
     assert rows["generic", ">=0.2"]["mae_best_constant"] == pytest.approx((0.2 + 0.2 + 0.0) / 3)  # median 0.6
-    assert rows["library", "0.0-0.2"]["mae_ours"] == pytest.approx(0.05)
+    assert rows["generic", ">=0.2"]["mae_ours"] == pytest.approx((0.02 + 0.04 + 0.16) / 3)
+    assert rows["generic", "0.0-0.2"]["mae_baseline"] == pytest.approx(0.01)
+    assert rows["library", "0.0-0.2"]["mae_ours"] == pytest.approx((0.08 + 0.32) / 2)  # ice at 0.05, 0.07
     assert rows["library", ">=0.2"]["share"] == 1 / 8  # ice at 0.3; the scenery foot (-1) is neither
-    assert rows["generic", "0.0-0.2"]["mae_baseline"] is None
+    assert rows["library", ">=0.2"]["mae_baseline"] == pytest.approx(0.64)
+    assert error_by_terrain(material, truth, truth, None)[0]["mae_baseline"] is None

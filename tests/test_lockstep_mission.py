@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from evaluation.lockstep_mission import LockstepMission, _parse_overrides, run_lockstep
-from shared.service_main import load_service
 
 
 def test_overrides_take_json_values_and_plain_strings():
@@ -49,19 +48,15 @@ def test_a_relaunched_simulator_is_a_restart_for_every_reader(tmp_path):
         "trainer": {"checkpoint_path": str(tmp_path / "trainer.pt")},
     }
     mission = LockstepMission(settings)
-    # Every service that reads the simulator's stream, directly or through another service.
-    readers = [s for s in mission.services if s is not mission.simulator]
-    relaunched = None
     try:
         mission.run(4.0)
+        readers = [s for s in mission.services if s is not mission.simulator]
         assert {s.core.status_detail()["restarts"] for s in readers} == {0}
-        _, module = load_service("simulator")
-        relaunched = module.build_core(module.Settings())
-        mission.simulator.core = relaunched  # its stamps start at 0 again, 4 s behind every reader
-        mission.run(4.5)  # simulation time is the newest stamp, so the new stream runs to 4.5 s
+        mission.relaunch("simulator")  # its stamps start at 0 again, 4 s behind every reader
+        # The trainer's ticks, and so its queries, follow the new stream, so it sees the graph's
+        # data time start over in the batches it gets back.
+        mission.run(4.5)
         after = {s.spec.name: s.core.status_detail()["restarts"] for s in readers}
     finally:
         mission.close()
-        if relaunched is not None:
-            relaunched.close()
     assert len(after) == 4 and min(after.values()) >= 1, after

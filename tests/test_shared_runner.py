@@ -359,9 +359,12 @@ WAITING_SPEC = dataclasses.replace(PROBE_SPEC, waits_for=("decoder", "trainer"))
 
 
 def test_the_first_tick_waits_for_the_services_the_table_names():
-    bus, core, runner = _runner(spec=WAITING_SPEC, wait_for_s=30.0, status_period_s=0.05)
-    bus.declare_liveliness(keys.liveliness("r1", "decoder"))
-    bus.declare_liveliness(keys.liveliness("other_robot", "trainer"))  # another robot's does not count
+    bus, core, runner = _runner(spec=WAITING_SPEC, wait_for_s=30.0)
+    # The decoder serves every robot under its own robot name: any robot's decoder counts;
+    # the trainer is per robot: another robot's does not.
+    bus.declare_liveliness(keys.liveliness("robot0", "decoder"))
+    bus.declare_liveliness(keys.liveliness("other_robot", "trainer"))
+    bus.put(keys.key(t.FOOTHOLD, "r1"), encode(_foothold(0)), QoS.RELIABLE)
     stop = threading.Event()
     th = threading.Thread(target=runner.run, args=(stop,))
     th.start()
@@ -371,6 +374,7 @@ def test_the_first_tick_waits_for_the_services_the_table_names():
         status_key = keys.key(WAITING_SPEC.status_topic, "r1")
         states = [decode(p, m.ServiceStatus).state for k, p in bus.published if k == status_key]
         assert states and set(states) == {"waiting"}
+        assert len(core.footholds) == 1, "inputs are served while waiting"
         bus.declare_liveliness(keys.liveliness("r1", "trainer"))
         deadline = time.monotonic() + 5.0
         while core.ticks == 0 and time.monotonic() < deadline:
@@ -384,9 +388,9 @@ def test_the_first_tick_waits_for_the_services_the_table_names():
 
 def test_a_service_waited_for_in_vain_is_started_without_after_wait_for_s():
     bus, core, runner = _runner(spec=WAITING_SPEC, wait_for_s=0.3)
-    bus.declare_liveliness(keys.liveliness("r1", "trainer"))
+    bus.declare_liveliness(keys.liveliness("r1", "decoder"))
     t0 = time.monotonic()
-    assert runner.await_services(threading.Event()) == ["decoder"]
+    assert runner.await_services(threading.Event()) == ["trainer"]
     assert 0.3 <= time.monotonic() - t0 < 3.0
     # 0 waits not at all: the service run alone for debugging starts at once.
     _, _, alone = _runner(spec=WAITING_SPEC, wait_for_s=0.0)

@@ -126,8 +126,19 @@ def test_a_service_waits_only_for_other_services_of_the_table():
     names = {s.name for s in SERVICES}
     for s in SERVICES:
         assert set(s.waits_for) <= names - {s.name}, s.name
-    # The simulator's mission starts once every service that hears it is up.
-    assert set(spec("simulator").waits_for) == names - {"simulator"}
+    # The simulator's mission starts once every service downstream of it is up: those reading what
+    # it or a downstream service writes, or querying what a downstream service serves.
+    downstream, grew = set(), True
+    while grew:
+        heard = {
+            topic for s in SERVICES if s.name == "simulator" or s.name in downstream for topic in (*s.writes, *s.serves)
+        }
+        grew = False
+        for s in SERVICES:
+            if s.name not in downstream and s.name != "simulator" and set((*s.reads, *s.queries)) & heard:
+                downstream.add(s.name)
+                grew = True
+    assert set(spec("simulator").waits_for) == downstream
 
 
 def test_only_the_decoder_hears_every_robot():

@@ -9,10 +9,11 @@ Three tables for the evaluation report (``make eval-decoder``):
   the window at all (the paper's delay of ~20 steps after entering a patch).
 - :func:`error_by_terrain`: test MAE on generic patches, whose friction is drawn independently
   of their stiffness, and on library materials, whose friction and stiffness ranges go together
-  (so stiffness, which height samples show, hints at friction), below and above SLIP_LIMIT;
-  beside each, the MAE of the best constant for that cell: what a predictor told the cell but
-  reading nothing of the window gets. Where a network sits below it, it reads friction from the
-  window beyond what the cell tells, sliding's median or not.
+  (so stiffness, which height samples show, hints at friction), below and above FLAT_SLIP_FRICTION;
+  beside each, the MAE of the best constant for that cell: what a predictor told the cell (kind of
+  terrain and friction band) but reading nothing of the window gets. Where a network sits below
+  it, it reads friction from the window beyond what the cell tells, sliding's median or not; in
+  the narrow 0-0.2 band the constant, told the band, is hard to beat.
 """
 
 from __future__ import annotations
@@ -22,12 +23,12 @@ import numpy as np
 
 from services.decoder.dataset import Episode, WindowSet, interval_index, interval_labels
 from services.decoder.observation import CONTACT_COLUMNS
-from services.simulator.materials import BY_NAME
+from services.simulator.materials import BY_NAME, SCENERY_ID
 
 # Steps of the window in stance on the label's terrain: never, a first touch, one stance, longer.
 CONTACT_BINS = ((0, 1), (1, 5), (5, 15), (15, None))
-# Where the median slip stops changing with friction (slip_by_friction).
-SLIP_LIMIT = 0.2
+# The friction above which the median stance slip stops changing (slip_by_friction on the test split).
+FLAT_SLIP_FRICTION = 0.2
 
 
 def stance_slip(episode: Episode) -> tuple[np.ndarray, np.ndarray]:
@@ -103,8 +104,8 @@ def error_by_terrain(
 ) -> list[dict]:
     generic = material == BY_NAME["generic"].id
     rows = []
-    for kind, of_kind in (("generic", generic), ("library", ~generic & (material >= 0))):
-        for lo, hi in ((0.0, SLIP_LIMIT), (SLIP_LIMIT, None)):
+    for kind, of_kind in (("generic", generic), ("library", ~generic & (material != SCENERY_ID))):
+        for lo, hi in ((0.0, FLAT_SLIP_FRICTION), (FLAT_SLIP_FRICTION, None)):
             sel = of_kind & (truth >= lo) & (truth < (hi if hi is not None else np.inf))
             t = truth[sel]
             n = int(t.size)

@@ -86,7 +86,9 @@ def plot_friction_observability(tables: dict, path: Path) -> None:
         x, [f"{r['terrain']}\nfriction {r['friction']}\n{100 * r['share']:.0f}%" for r in rows], fontsize=7
     )
     terrain.set(ylabel="friction MAE", title="by terrain: generic friction is independent of stiffness")
-    terrain.legend(fontsize=7)
+    tallest = max((r[k] or 0.0) for r in rows for k in ("mae_ours", "mae_baseline", "mae_best_constant"))
+    terrain.set_ylim(0, 1.35 * tallest if tallest > 0 else 1.0)  # room for the legend above the bars
+    terrain.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

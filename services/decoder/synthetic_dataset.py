@@ -14,6 +14,7 @@ import h5py
 import numpy as np
 
 from services.decoder.dataset import CONTROL_DT_S
+from services.simulator.materials import BY_NAME
 from services.simulator.scenarios import DECODER_SCENARIOS
 
 SAMPLES_PER_FOOT = 8
@@ -62,7 +63,9 @@ def _episode(rng: np.random.Generator, steps: int, scenario: str, samples: int) 
         "pattern_xy": rng.normal(0, 0.1, (samples, 2)).astype(f32),
         "gt_friction": friction,
         "gt_stiffness": stiffness,
-        "gt_material": np.zeros((steps, 4), np.int32),
+        # Generic terrain under feet 0 and 2, a library material under the other two, so that
+        # the report's by-terrain table has both kinds.
+        "gt_material": np.tile(np.array([BY_NAME["generic"].id, 0] * 2, np.int32), (steps, 1)),
         "segment_start": segment_start,
     }
 
