@@ -6,12 +6,15 @@ returns envelopes, and stamps what it emits with the time of what it received.
 
 from __future__ import annotations
 
+import logging
 from abc import ABC, abstractmethod
 from collections import OrderedDict, defaultdict
 from dataclasses import dataclass
 
 from proto.messages import Header, Message
 from proto.topics import Topic
+
+log = logging.getLogger(__name__)
 
 # Data time only moves forward, except when its source starts over (a relaunched simulator, a
 # recording replayed again): a stamp this far behind the newest one seen means that, not lateness.
@@ -125,19 +128,30 @@ class InputDelivery:
     It keeps the newest stamp on each input key (topic and robot) and, when a stamp is far
     behind it, calls the core's ``source_restarted`` before stepping: one place decides what a
     restart is, each core what of its state follows data time. The clock moves only once the
-    core has been told, so a hook that raised is called again on the next input. ``max_keys``
-    must exceed the keys a core keeps state for (the decoder: 2 x its 64 robots), else a key
-    forgotten here would hide that source's restart from the core.
+    core has been told, so a hook that raised is called again on the next input. It counts and
+    logs each restart (``restarts``, in every service's status), so the hooks only reset state.
+    ``max_keys`` must exceed the keys a core keeps state for (the decoder: 2 x its 64 robots),
+    else a key forgotten here would hide that source's restart from the core.
     """
 
     def __init__(self, core: ServiceCore, max_keys: int = 1024):
         self.core = core
         self._clocks = StreamClocks(max_keys)
+        self.restarts = 0
 
     def __call__(self, envelope: Envelope) -> list[Envelope]:
         key, stamp = (envelope.topic, envelope.robot), envelope.message.header.stamp_ns
         newest = self._clocks.restarted_from(key, stamp)
         if newest is not None:
             self.core.source_restarted(envelope, newest)
+            self.restarts += 1
+            log.warning(
+                "%s: %s of %s at %d ns is %.1f s behind the newest on its key: its source started over",
+                self.core.name,
+                envelope.topic.name,
+                envelope.robot,
+                stamp,
+                (newest - stamp) / 1e9,
+            )
         self._clocks.note(key, stamp)
         return self.core.step(envelope)

@@ -248,7 +248,12 @@ class ServiceRunner:
         failing = s.window_errors > 0 and 2 * s.window_errors >= s.window_steps
         s.window_steps, s.window_seconds, s.window_start, s.window_errors, s.window_outputs = 0, 0.0, now, 0, 0
         state = self._state if self._state != "running" else ("error" if failing else self.core.state())
-        detail = {"errors": s.errors, "superseded": self.inbox.superseded, "queued": len(self.inbox)}
+        detail = {
+            "errors": s.errors,
+            "superseded": self.inbox.superseded,
+            "queued": len(self.inbox),
+            "restarts": self._deliver.restarts,  # input sources that started over
+        }
         detail.update(self.core.status_detail())
         return ServiceStatus(
             header=self._headers.make(self.spec.status_topic, self._status_stamp()),

@@ -183,7 +183,7 @@ def test_a_source_that_starts_over_restarts_the_robot_instead_of_going_stale(set
     assert stamps[:30] == [p.header.stamp_ns for p, _ in stream]
     assert len(stamps) == 50 and stamps[30:] == [p.header.stamp_ns for p, _ in pairs[:20]]
     assert estimates[30].header.seq == 0  # the restarted robot counts afresh, as an evicted one does
-    assert runner.core.counts["restarts"] == 1 and "started over" in caplog.text
+    assert runner.core.counts["robot_restarts"] == 1 and "started over" in caplog.text
     # The overflowing strays are logged once in the period, not one line each.
     drops = [r for r in caplog.records if "message without its pair dropped" in r.getMessage()]
     assert runner.core.counts["unpaired_dropped"] >= 3 and len(drops) == 1

@@ -231,11 +231,11 @@ def test_runs_in_the_service_runner_over_a_bus():
 
 
 def test_a_camera_that_starts_over_is_served_again(core):
-    restarts = core.status_detail()["restarts"]
     assert _step(core, _frame(60, 50_000_000_000))
+    restarts = _DELIVERIES[core].restarts
     assert _step(core, _frame(0, 0)), "stamps from 0 again: a relaunched source, not stale frames"
     assert _step(core, _frame(1, 200_000_000))
-    assert core.status_detail()["restarts"] == restarts + 1
+    assert _DELIVERIES[core].restarts == restarts + 1
 
 
 def test_versions_count_within_a_training_run_and_a_new_run_is_taken():

@@ -51,12 +51,12 @@ def test_a_relaunched_simulator_is_a_restart_for_every_reader(tmp_path):
     try:
         mission.run(4.0)
         readers = [s for s in mission.services if s is not mission.simulator]
-        assert {s.core.status_detail()["restarts"] for s in readers} == {0}
+        assert {s.deliver.restarts for s in readers} == {0}
         mission.relaunch("simulator")  # its stamps start at 0 again, 4 s behind every reader
         # The trainer's ticks, and so its queries, follow the new stream, so it sees the graph's
         # data time start over in the batches it gets back.
         mission.run(4.5)
-        after = {s.spec.name: s.core.status_detail()["restarts"] for s in readers}
+        after = {s.spec.name: s.deliver.restarts for s in readers}
     finally:
         mission.close()
     assert len(after) == 4 and min(after.values()) >= 1, after

@@ -64,7 +64,7 @@ def test_a_mission_that_starts_over_moves_the_graphs_data_time_back_and_keeps_it
     replay = [m for m in mission if m.header.stamp_ns <= 3_000_000_000]  # the mission again, from the start
     for msg in mission + replay:
         deliver(Envelope(t.DENSE_FEATURES if isinstance(msg, DenseFeatures) else t.FOOTHOLD, "r1", msg))
-    assert core.status_detail()["restarts"] == 2  # features and footholds, each once
+    assert deliver.restarts == 2  # features and footholds, each once
     # Batches carry the new stream's data time, not the first mission's newest stamp.
     assert core.answer(request()).header.stamp_ns == replay[-1].header.stamp_ns
     assert core.status_detail()["nodes"] >= 10  # the first mission's nodes are kept

@@ -66,7 +66,7 @@ class DecoderCore(ServiceCore):
         self.counts = {
             "steps": 0,
             "resets": 0,
-            "restarts": 0,
+            "robot_restarts": 0,
             "stale": 0,
             "unpaired_dropped": 0,
             "bad_input": 0,
@@ -108,14 +108,8 @@ class DecoderCore(ServiceCore):
         # first (the state already follows), or a stray far-future stamp moved only the key's clock.
         if not started_over(newest, stamp):
             return
-        self.counts["restarts"] += 1
-        log.warning(
-            "%s: %s at %d ns is %.1f s behind the window: the stream started over, so does the robot's state",
-            envelope.robot,
-            envelope.topic.name,
-            stamp,
-            (newest - stamp) / 1e9,
-        )
+        self.counts["robot_restarts"] += 1
+        log.info("%s: its window starts over", envelope.robot)
         self._drop(envelope.robot)
 
     def step(self, envelope: Envelope) -> list[Envelope]:

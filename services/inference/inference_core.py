@@ -42,7 +42,6 @@ class InferenceCore(ServiceCore):
         self.headers = HeaderFactory(self.name)
         self.frames = 0
         self.stale_frames = 0
-        self.restarts = 0
         self.gmm_fallbacks = 0
         self.weights_accepted = 0
         self.weights_rejected = 0
@@ -62,12 +61,6 @@ class InferenceCore(ServiceCore):
     def source_restarted(self, envelope: Envelope, newest_ns: int) -> None:
         if envelope.topic != topics.CAMERA:  # weights are told apart by run and version, not by stamp
             return
-        self.restarts += 1
-        log.warning(
-            "frame at %d ns is %.1f s behind the last: the stream started over",
-            envelope.message.header.stamp_ns,
-            (newest_ns - envelope.message.header.stamp_ns) / 1e9,
-        )
         self.last_stamp_ns = -1
         # A replayed or relaunched mission trains a new run that may repeat the old one's id.
         self.model.run_id = None
@@ -150,7 +143,6 @@ class InferenceCore(ServiceCore):
             "model_version": self.model.version,
             "frames": self.frames,
             "stale_frames": self.stale_frames,
-            "restarts": self.restarts,
             "gmm_fallbacks": self.gmm_fallbacks,
             "weights_accepted": self.weights_accepted,
             "weights_rejected": self.weights_rejected,

@@ -38,21 +38,14 @@ class SelfSupervisionCore(ServiceCore):
         self._newest: dict[Topic, int] = {}
         self._stored_ns = max((n.stamp_ns for n in graph.nodes.values()), default=0)
         self._served = 0
-        self.restarts = 0
 
     @property
     def data_time_ns(self) -> int:
         return max(self._newest.values(), default=0) or self._stored_ns
 
     def source_restarted(self, envelope: Envelope, newest_ns: int) -> None:
-        self.restarts += 1
-        log.warning(
-            "%s at %d ns is %.1f s behind the newest: taken as its stream starting over; the graph's "
-            "data time follows it once every input has, its nodes are kept",
-            envelope.topic.name,
-            envelope.message.header.stamp_ns,
-            (newest_ns - envelope.message.header.stamp_ns) / 1e9,
-        )
+        # The graph's data time follows the new stream once every input has started over; its
+        # nodes are kept.
         self._newest.pop(envelope.topic, None)
 
     def step(self, envelope: Envelope) -> list[Envelope]:
@@ -113,7 +106,6 @@ class SelfSupervisionCore(ServiceCore):
             "labelled_pixels": self.graph.labelled_pixel_count(),
             "batches_served": self._served,
             "refused_frames": self.refused_frames,
-            "restarts": self.restarts,
         }
 
     def close(self) -> None:

@@ -96,7 +96,6 @@ class TrainerCore(ServiceCore):
         self.run_id = 0  # the first batch's stamp, or one past the last run's id at this checkpoint
         self.requests = 0
         self.skipped_updates = 0
-        self.restarts = 0
         self.errors = RunningError(config.error_momentum)
         self._stamp_ns = 0
         self._stamps: deque[int] = deque(maxlen=RATE_WINDOW_STEPS)
@@ -200,12 +199,6 @@ class TrainerCore(ServiceCore):
     def source_restarted(self, envelope: Envelope, newest_ns: int) -> None:
         # The graph's data time started over with its mission: the rate is measured on the new
         # one, and the network goes on learning.
-        self.restarts += 1
-        log.warning(
-            "batch at %d ns is %.1f s behind the last: the graph's data time started over",
-            envelope.message.header.stamp_ns,
-            (newest_ns - envelope.message.header.stamp_ns) / 1e9,
-        )
         self._stamp_ns = 0
         self._stamps.clear()
 
@@ -312,7 +305,6 @@ class TrainerCore(ServiceCore):
             "step": self.step_count,
             "model_version": self.version,
             "skipped_updates": self.skipped_updates,
-            "restarts": self.restarts,
             "supervised_error_mean": self.errors.mean,
             "supervised_error_std": self.errors.std,
         }
