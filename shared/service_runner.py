@@ -286,12 +286,17 @@ class ServiceRunner:
         hz = self.settings.tick_hz if self.settings.tick_hz is not None else self.spec.rate_hz
         return 0.0 if hz <= 0 else 1.0 / hz
 
-    def await_services(self, stop: threading.Event, poll_s: float = 0.2) -> list[str]:
-        """Before the first tick: wait, up to settings.wait_for_s, for the liveliness of the
-        services the table says this one waits for; returns those still missing when it gave up.
-        A per-robot service counts for this robot only, a multi-robot one (the decoder, which
-        serves every robot under its own name) for any. Inputs are served meanwhile."""
-        wanted = set(self.spec.waits_for)
+    def await_services(
+        self, stop: threading.Event, names: tuple[str, ...] | None = None, poll_s: float = 0.2
+    ) -> list[str]:
+        """Before it runs: wait, up to settings.wait_for_s, for the liveliness of `names` (by
+        default the services downstream of it, if the table says it waits for them); returns
+        those still missing when it gave up, [] when it did not wait. A per-robot service counts
+        for this robot only, a multi-robot one (the decoder, which serves every robot under its
+        own name) for any. Inputs are served meanwhile."""
+        if names is None:
+            names = service_table.downstream_of(self.spec.name) if self.spec.waits_for_downstream else ()
+        wanted = set(names)
         if not wanted or self.settings.wait_for_s <= 0:
             return []
         any_robot = {name for name in wanted if service_table.spec(name).multi_robot}

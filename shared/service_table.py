@@ -31,10 +31,11 @@ class ServiceSpec:
     multi_robot: bool = False
     # Keeps state under var/<name> that must outlive its process (a store, checkpoints).
     persistent: bool = False
-    # Services whose liveliness its first tick waits for (up to settings.wait_for_s): the
-    # simulator's mission starts once the services that hear it are up, not while they load
-    # their models, so what a mission's first seconds teach does not depend on start-up order.
-    waits_for: tuple[str, ...] = ()
+    # Before it runs, it waits (up to settings.wait_for_s) for the liveliness of the services
+    # downstream of it (downstream_of): the simulator's mission starts once the services that hear
+    # it are up, not while they load their models, so what a mission's first seconds teach does
+    # not depend on start-up order.
+    waits_for_downstream: bool = False
 
     @property
     def status_topic(self) -> Topic:
@@ -51,7 +52,7 @@ SERVICES: tuple[ServiceSpec, ...] = (
         rate_topic=t.PROPRIOCEPTION,
         ticks=True,
         port=7451,
-        waits_for=("decoder", "inference", "self_supervision", "trainer"),
+        waits_for_downstream=True,
     ),
     ServiceSpec(
         name="decoder",
@@ -106,6 +107,19 @@ def unknown_services(names) -> str | None:
     """What is wrong with `names` as service names (None if nothing), for an error message."""
     unknown = sorted(set(names) - set(BY_NAME))
     return f"no such service: {', '.join(unknown)}; services are: {', '.join(BY_NAME)}" if unknown else None
+
+
+def downstream_of(name: str) -> tuple[str, ...]:
+    """The services that read what it or a service downstream of it writes, or query what one
+    serves, in table order."""
+    downstream: set[str] = set()
+    grew = True
+    while grew:
+        heard = {topic for s in SERVICES if s.name == name or s.name in downstream for topic in (*s.writes, *s.serves)}
+        new = {s.name for s in SERVICES if s.name != name and set((*s.reads, *s.queries)) & heard} - downstream
+        downstream |= new
+        grew = bool(new)
+    return tuple(s.name for s in SERVICES if s.name in downstream)
 
 
 def spec(name: str) -> ServiceSpec:

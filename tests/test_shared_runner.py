@@ -355,15 +355,14 @@ def test_status_table_rates_each_service_by_its_rated_output():
     monitor.close()
 
 
-WAITING_SPEC = dataclasses.replace(PROBE_SPEC, waits_for=("decoder", "trainer"))
+# The probe stands in for self-supervision, whose downstream is the trainer and inference.
+WAITING_SPEC = dataclasses.replace(PROBE_SPEC, waits_for_downstream=True)
 
 
-def test_the_first_tick_waits_for_the_services_the_table_names():
+def test_the_first_tick_waits_for_the_services_downstream():
     bus, core, runner = _runner(spec=WAITING_SPEC, wait_for_s=30.0)
-    # The decoder serves every robot under its own robot name: any robot's decoder counts;
-    # the trainer is per robot: another robot's does not.
-    bus.declare_liveliness(keys.liveliness("robot0", "decoder"))
-    bus.declare_liveliness(keys.liveliness("other_robot", "trainer"))
+    bus.declare_liveliness(keys.liveliness("r1", "inference"))
+    bus.declare_liveliness(keys.liveliness("other_robot", "trainer"))  # per robot: another's does not count
     bus.put(keys.key(t.FOOTHOLD, "r1"), encode(_foothold(0)), QoS.RELIABLE)
     stop = threading.Event()
     th = threading.Thread(target=runner.run, args=(stop,))
@@ -388,10 +387,16 @@ def test_the_first_tick_waits_for_the_services_the_table_names():
 
 def test_a_service_waited_for_in_vain_is_started_without_after_wait_for_s():
     bus, core, runner = _runner(spec=WAITING_SPEC, wait_for_s=0.3)
-    bus.declare_liveliness(keys.liveliness("r1", "decoder"))
+    # The decoder serves every robot under its own robot name: any robot's decoder counts; the
+    # trainer is per robot: another robot's does not.
+    bus.declare_liveliness(keys.liveliness("robot0", "decoder"))
+    bus.declare_liveliness(keys.liveliness("other_robot", "trainer"))
     t0 = time.monotonic()
-    assert runner.await_services(threading.Event()) == ["trainer"]
+    assert runner.await_services(threading.Event(), ("decoder", "trainer")) == ["trainer"]
     assert 0.3 <= time.monotonic() - t0 < 3.0
     # 0 waits not at all: the service run alone for debugging starts at once.
     _, _, alone = _runner(spec=WAITING_SPEC, wait_for_s=0.0)
     assert alone.await_services(threading.Event()) == []
+    # A service the table does not mark waits for nothing.
+    _, _, plain = _runner(wait_for_s=30.0)
+    assert plain.await_services(threading.Event()) == []

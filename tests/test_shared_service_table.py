@@ -14,7 +14,7 @@ from proto.topics import ALL_TOPICS, status_topic
 from shared import compose_file
 from shared.launcher import Launcher, service_command
 from shared.service_core import ServiceCore
-from shared.service_table import EXTERNAL_PRODUCERS, SERVICES, spec
+from shared.service_table import EXTERNAL_PRODUCERS, SERVICES, downstream_of
 from shared.settings import ServiceSettings
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -122,23 +122,13 @@ def test_a_rated_output_is_one_the_service_writes():
     assert [s.name for s in SERVICES if s.rate_topic is None] == ["self_supervision"]
 
 
-def test_a_service_waits_only_for_other_services_of_the_table():
-    names = {s.name for s in SERVICES}
-    for s in SERVICES:
-        assert set(s.waits_for) <= names - {s.name}, s.name
-    # The simulator's mission starts once every service downstream of it is up: those reading what
-    # it or a downstream service writes, or querying what a downstream service serves.
-    downstream, grew = set(), True
-    while grew:
-        heard = {
-            topic for s in SERVICES if s.name == "simulator" or s.name in downstream for topic in (*s.writes, *s.serves)
-        }
-        grew = False
-        for s in SERVICES:
-            if s.name not in downstream and s.name != "simulator" and set((*s.reads, *s.queries)) & heard:
-                downstream.add(s.name)
-                grew = True
-    assert set(spec("simulator").waits_for) == downstream
+def test_only_the_simulator_waits_for_its_downstream_which_is_every_other_service():
+    assert [s.name for s in SERVICES if s.waits_for_downstream] == ["simulator"]
+    assert downstream_of("simulator") == ("decoder", "inference", "self_supervision", "trainer")
+    # Footholds, then batches, then weights: the learning loop is downstream of each of its parts.
+    assert downstream_of("decoder") == ("inference", "self_supervision", "trainer")
+    assert downstream_of("trainer") == ("inference", "self_supervision")
+    assert downstream_of("inference") == ("self_supervision", "trainer")
 
 
 def test_only_the_decoder_hears_every_robot():
