@@ -161,7 +161,12 @@ def test_evaluation_report_has_every_part(dataset, tmp_path):
         ("library", ">=0.2"),
     ]
     assert abs(sum(r["share"] for r in terrain) - 1.0) < 1e-9  # no scenery under the synthetic feet
-    assert sum(r["share"] for r in terrain if r["terrain"] == "generic") == pytest.approx(0.5)  # two feet of four
+    # Generic under every foot in each test episode's first third: the windows ending there.
+    episodes = load_split(dataset, "test")
+    first_third = np.concatenate([np.arange(e.steps) < e.steps // 3 for e in episodes])
+    generic_share = first_third[np.arange(0, first_third.size, 3)].mean()  # --stride 3
+    assert sum(r["share"] for r in terrain if r["terrain"] == "generic") == pytest.approx(generic_share)
+    assert 0.2 < generic_share < 0.5
     for fig in ("histboth.png", "phy_sim.png", "data_curve.png", "friction_observability.png", "report.json"):
         assert (tmp_path / "report" / fig).stat().st_size > 0
     assert json.loads((tmp_path / "report" / "report.json").read_text())["checks"].keys() == report["checks"].keys()

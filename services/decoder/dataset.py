@@ -38,6 +38,7 @@ class Episode:
     stiffness: np.ndarray  # (T, 4)
     segment_first: np.ndarray  # (T,) index of the first step of t's segment
     path: Path | None = None  # the recording it was read from
+    material: np.ndarray | None = None  # (T, 4) material id under each foot (evaluation only)
 
     @property
     def steps(self) -> int:
@@ -69,6 +70,7 @@ def load_episode(path: Path) -> Episode:
         stiffness=fields["gt_stiffness"].astype(np.float32),
         segment_first=segment_first,
         path=path,
+        material=fields["gt_material"].astype(np.int16),
     )
 
 

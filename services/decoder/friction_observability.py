@@ -90,13 +90,8 @@ def error_by_contact(stood: np.ndarray, truth: np.ndarray, ours: np.ndarray, bas
 
 
 def terrain_materials(episodes: list[Episode]) -> np.ndarray:
-    """(T, 4): the material id under each foot at every step, in WindowSet order (read again from
-    the recordings: the decoder's observation does not carry it)."""
-    parts = []
-    for e in episodes:
-        with h5py.File(e.path, "r") as f:
-            parts.append(f["gt_material"][()])
-    return np.concatenate(parts)
+    """(T, 4): the material id under each foot at every step, in WindowSet order."""
+    return np.concatenate([e.material for e in episodes])
 
 
 def error_by_terrain(

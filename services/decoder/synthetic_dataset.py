@@ -63,9 +63,11 @@ def _episode(rng: np.random.Generator, steps: int, scenario: str, samples: int) 
         "pattern_xy": rng.normal(0, 0.1, (samples, 2)).astype(f32),
         "gt_friction": friction,
         "gt_stiffness": stiffness,
-        # Generic terrain under feet 0 and 2, a library material under the other two, so that
-        # the report's by-terrain table has both kinds.
-        "gt_material": np.tile(np.array([BY_NAME["generic"].id, 0] * 2, np.int32), (steps, 1)),
+        # Generic terrain under every foot for the first third, then a library material, so that
+        # the report's by-terrain table has both kinds and its windows must be read at their steps.
+        "gt_material": np.where(np.arange(steps)[:, None] < steps // 3, BY_NAME["generic"].id, 0)
+        .repeat(4, axis=1)
+        .astype(np.int32),
         "segment_start": segment_start,
     }
 
