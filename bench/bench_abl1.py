@@ -8,6 +8,7 @@ network trained on the graph it left and scored on the held-out images at each l
 from __future__ import annotations
 
 from evaluation.lockstep_mission import run_lockstep
+from evaluation.mission_report import TARGETS
 
 SECONDS = 60.0
 STEPS = 20
@@ -15,23 +16,25 @@ STEPS = 20
 
 def run() -> list[tuple[str, str, str]]:
     _, ablation = run_lockstep(SECONDS, ablation_steps=STEPS)
-    if ablation is None or ablation.steps[-1:] != [STEPS]:
+    gmm, baseline = (None, None) if ablation is None else (ablation.at_step(STEPS), ablation.at_step(STEPS, "baseline"))
+    if gmm is None:
         raise RuntimeError(f"the mission left no graph to score at step {STEPS}")
-    s = ablation.summary()
+    op, level = TARGETS["iou_gmm_at_step_20"]
 
-    def reached(key: str) -> str:
-        return f"step {s[key]}" if s[key] is not None else f"not by step {STEPS}"
+    def reached(which: str) -> str:
+        step = ablation.first_step_reaching(level, which)
+        return f"step {step}" if step is not None else f"not by step {STEPS}"
 
     where = f"lockstep outdoor mission, {SECONDS:.0f} s, {ablation.images} held-out images"
     return [
         (
             f"abl1: GMM mask IoU at learning step {STEPS} ({where})",
-            ">= 0.8",
-            f"{ablation.iou_gmm[-1]:.3f} (>= 0.8 from {reached('first_step_gmm_iou_0.8')})",
+            f"{op} {level}",
+            f"{gmm:.3f} ({op} {level} from {reached('gmm')})",
         ),
         (
             f"abl1: WVN baseline mask IoU at learning step {STEPS}",
             "(report)",
-            f"{ablation.iou_baseline[-1]:.3f} (>= 0.8: {reached('first_step_baseline_iou_0.8')})",
+            f"{baseline:.3f} ({op} {level}: {reached('baseline')})",
         ),
     ]
