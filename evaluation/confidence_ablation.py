@@ -48,6 +48,7 @@ HOLD_OUTS = {  # which nodes with a truth map are held out and scored, in the re
     "contiguous": "the older half of the nodes with a truth map",
 }
 DEFAULT_STEPS = 40  # the demo's curve
+DEFAULT_HOLD_OUT = "alternate"  # the demo's split
 
 
 @dataclass(frozen=True)
@@ -61,7 +62,7 @@ class AblationCurve:
     frames: list[int]  # frame seq of each scored image
     node_frames: list[int]  # frame seq of every node read, training and held out
     materials: list[int]  # the truth's in-distribution materials: stood on and labelled in training
-    hold_out: str = "alternate"  # which nodes are held out (HOLD_OUTS)
+    hold_out: str = DEFAULT_HOLD_OUT  # which nodes are held out (HOLD_OUTS)
 
     def at_step(self, step: int, which: str = "gmm") -> float | None:
         """IoU of the last weights published at or before `step`; None if the run stopped before it."""
@@ -106,7 +107,7 @@ def run_confidence_ablation(
     *,
     steps: int = DEFAULT_STEPS,
     settings: Mapping[str, dict] | None = None,
-    hold_out: str = "alternate",
+    hold_out: str = DEFAULT_HOLD_OUT,
 ) -> AblationCurve:
     """Train from scratch on the graph at `store_path` for `steps` learning steps.
 
@@ -248,7 +249,7 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--hold-out",
         choices=sorted(HOLD_OUTS),
-        default="alternate",
+        default=DEFAULT_HOLD_OUT,
         help="; ".join(f"{k}: {v}" for k, v in HOLD_OUTS.items()),
     )
     args = parser.parse_args(argv)
@@ -261,7 +262,7 @@ def main(argv=None) -> int:
         raise SystemExit(str(e)) from None
     curve = run_confidence_ablation(store, material_maps, visited, steps=args.steps, hold_out=args.hold_out)
     # The report's own figure is the demo's run (alternate, DEFAULT_STEPS); other runs get their own name.
-    hold_out = "" if args.hold_out == "alternate" else f"_{args.hold_out}"
+    hold_out = "" if args.hold_out == DEFAULT_HOLD_OUT else f"_{args.hold_out}"
     steps = "" if args.steps == DEFAULT_STEPS else f"_{args.steps}steps"
     figure = args.run / f"confidence_ablation{hold_out}{steps}.png"
     plot_ablation(curve, figure)

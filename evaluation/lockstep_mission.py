@@ -69,7 +69,6 @@ class LockstepMission:
             raise
         self._wire()
         self.time_ns = 0
-        self.delivered = 0
 
     def _launch(self, spec: ServiceSpec) -> LockstepService:
         core = self._modules[spec.name].build_core(self._settings[spec.name])
@@ -98,7 +97,7 @@ class LockstepMission:
     def run(self, duration_s: float, observe=None, progress_every_s: float = 10.0) -> None:
         """Step until `duration_s` of simulated time; `observe(envelope)` sees every message."""
         deadline = int(duration_s * 1e9)
-        next_progress = progress_every_s
+        next_progress = self.time_ns / 1e9 + progress_every_s  # a run may carry on from a later time
         wall = time.monotonic()
         while self.time_ns < deadline:
             # Simulation time is the simulator's clock: its tick advances it; the other tickers
@@ -112,7 +111,6 @@ class LockstepMission:
                 if self.time_ns >= s.next_tick_ns or s.next_tick_ns - self.time_ns > s.period_ns:
                     s.next_tick_ns = self.time_ns + s.period_ns
                     self._dispatch(s.core.tick(), observe, asker=s)
-            next_progress = min(next_progress, self.time_ns / 1e9 + progress_every_s)  # time went back
             if self.time_ns / 1e9 >= next_progress:
                 rate = self.time_ns / 1e9 / max(time.monotonic() - wall, 1e-9)
                 print(f"[lockstep] sim {self.time_ns / 1e9:6.1f} s  ({rate:.2f}x real time)", file=sys.stderr)
@@ -129,7 +127,6 @@ class LockstepMission:
                     queue.extend((e, origin) for e in origin.deliver(answer))
                 continue
             received = through_the_wire(envelope)
-            self.delivered += 1
             if observe is not None:
                 observe(received)
             for reader in self.readers[received.topic]:

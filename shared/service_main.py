@@ -25,7 +25,6 @@ from shared.zenoh_config import build_config
 
 log = logging.getLogger(__name__)
 
-EXIT_CANNOT_START = service_table.EXIT_CANNOT_START
 # What restarting cannot mend: a setting that fails validation (pydantic's errors are ValueErrors;
 # so are unreadable checkpoints and a store of another layout), a missing or unreadable file.
 _CANNOT_START = (ValueError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)
@@ -62,7 +61,7 @@ def main(name: str, argv: Sequence[str] | None = None) -> None:
         settings.configure_process()
         config = build_config(spec.port)
     except _CANNOT_START as exc:
-        _cannot_start(name, exc, EXIT_CANNOT_START)
+        _cannot_start(name, exc, service_table.EXIT_CANNOT_START)
     try:
         bus = ZenohBus(config)
     except zenoh.ZError as exc:
@@ -72,7 +71,7 @@ def main(name: str, argv: Sequence[str] | None = None) -> None:
         core = module.build_core(settings)
     except _CANNOT_START as exc:
         bus.close()
-        _cannot_start(name, exc, EXIT_CANNOT_START)
+        _cannot_start(name, exc, service_table.EXIT_CANNOT_START)
     runner = ServiceRunner(core, spec, bus, settings)
     runner.start()
     log.info("%s running for robot %s", name, settings.robot)

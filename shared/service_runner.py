@@ -213,7 +213,7 @@ class ServiceRunner:
                 continue
             self.bus.put(key, encode(env.message), env.topic.qos)
             self.stats.published += 1
-            self.stats.window_outputs += env.topic is self.spec.rate_topic  # topics are module constants
+            self.stats.window_outputs += env.topic == self.spec.rate_topic
             self._note_stamp(env)
 
     def process_pending(self, limit: int | None = None) -> int:

@@ -8,7 +8,7 @@ from pathlib import Path
 import h5py
 
 from proto.arrays import NDArray
-from proto.messages import Header, HeightSamples, Proprioception
+from proto.messages import CONTROL_PERIOD_NS, Header, HeightSamples, Proprioception
 
 PROPRIOCEPTION_FIELDS = [n for n in Proprioception.model_fields if n != "header"]
 
@@ -18,7 +18,7 @@ def episode_messages(
 ) -> Iterator[tuple[Proprioception, HeightSamples]]:
     """One (Proprioception, HeightSamples) pair per recorded control step, stamped t * dt."""
     with h5py.File(path, "r") as f:
-        dt_ns = round(float(f.attrs.get("dt", 0.02)) * 1e9)
+        dt_ns = round(float(f.attrs["dt"]) * 1e9) if "dt" in f.attrs else CONTROL_PERIOD_NS
         arrays = {n: f[n][()] for n in (*PROPRIOCEPTION_FIELDS, "heights")}
         pattern = NDArray.from_numpy(f["pattern_xy"][()])
     stop = arrays["command"].shape[0] if stop is None else stop
