@@ -73,20 +73,24 @@ def stance_steps_on_label(windows: WindowSet, ends: np.ndarray) -> np.ndarray:
     return (same & contact & valid[..., None]).sum(axis=1)
 
 
+def _selected_error(sel: np.ndarray, truth: np.ndarray, ours: np.ndarray, baseline: np.ndarray | None) -> dict:
+    """Share of the (window, foot) pairs selected, and the MAE of ours and of the baseline on them."""
+    n = int(sel.sum())
+
+    def mae(pred: np.ndarray | None) -> float | None:
+        return float(np.abs(pred[sel] - truth[sel]).mean()) if n and pred is not None else None
+
+    return {"share": n / sel.size, "mae_ours": mae(ours), "mae_baseline": mae(baseline)}
+
+
 def error_by_contact(stood: np.ndarray, truth: np.ndarray, ours: np.ndarray, baseline: np.ndarray | None) -> list[dict]:
-    rows = []
-    for lo, hi in CONTACT_BINS:
-        sel = (stood >= lo) & (stood < (hi if hi is not None else np.inf))
-        n = int(sel.sum())
-        rows.append(
-            {
-                "stance_steps": f"{lo}-{hi - 1}" if hi is not None else f">={lo}",
-                "share": n / stood.size,  # of (window, foot) pairs
-                "mae_ours": float(np.abs(ours - truth)[sel].mean()) if n else None,
-                "mae_baseline": float(np.abs(baseline - truth)[sel].mean()) if n and baseline is not None else None,
-            }
-        )
-    return rows
+    return [
+        {
+            "stance_steps": f"{lo}-{hi - 1}" if hi is not None else f">={lo}",
+            **_selected_error((stood >= lo) & (stood < (hi if hi is not None else np.inf)), truth, ours, baseline),
+        }
+        for lo, hi in CONTACT_BINS
+    ]
 
 
 def terrain_materials(episodes: list[Episode]) -> np.ndarray:
@@ -103,15 +107,12 @@ def error_by_terrain(
         for lo, hi in ((0.0, FLAT_SLIP_FRICTION), (FLAT_SLIP_FRICTION, None)):
             sel = of_kind & (truth >= lo) & (truth < (hi if hi is not None else np.inf))
             t = truth[sel]
-            n = int(t.size)
             rows.append(
                 {
                     "terrain": kind,
                     "friction": f"{lo:.1f}-{hi:.1f}" if hi is not None else f">={lo:.1f}",
-                    "share": n / truth.size,  # of (window, foot) pairs
-                    "mae_ours": float(np.abs(ours[sel] - t).mean()) if n else None,
-                    "mae_baseline": float(np.abs(baseline[sel] - t).mean()) if n and baseline is not None else None,
-                    "mae_best_constant": float(np.abs(t - np.median(t)).mean()) if n else None,
+                    **_selected_error(sel, truth, ours, baseline),
+                    "mae_best_constant": float(np.abs(t - np.median(t)).mean()) if t.size else None,
                 }
             )
     return rows
