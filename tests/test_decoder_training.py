@@ -167,6 +167,9 @@ def test_evaluation_report_has_every_part(dataset, tmp_path):
     generic_share = first_third[np.arange(0, first_third.size, 3)].mean()  # --stride 3
     assert sum(r["share"] for r in terrain if r["terrain"] == "generic") == pytest.approx(generic_share)
     assert 0.2 < generic_share < 0.5
+    spread = observability["error_by_foot_spread"]
+    assert [r["true_spread"] for r in spread] == ["0", "0-0.2", "0.2-0.5", ">=0.5"]
+    assert abs(sum(r["share"] for r in spread) - 1.0) < 1e-9
     for fig in ("histboth.png", "phy_sim.png", "data_curve.png", "friction_observability.png", "report.json"):
         assert (tmp_path / "report" / fig).stat().st_size > 0
     assert json.loads((tmp_path / "report" / "report.json").read_text())["checks"].keys() == report["checks"].keys()
@@ -224,3 +227,23 @@ def test_error_by_terrain_splits_generic_from_library_and_compares_with_the_best
     assert rows["library", ">=0.2"]["share"] == 1 / 8  # ice at 0.3; the scenery foot (-1) is neither
     assert rows["library", ">=0.2"]["mae_baseline"] == pytest.approx(0.64)
     assert error_by_terrain(material, truth, truth, None)[0]["mae_baseline"] is None
+
+
+def test_error_by_foot_spread_bands_windows_by_how_far_apart_the_feet_frictions_are():
+    from services.decoder.friction_observability import error_by_foot_spread
+
+    truth = np.array(
+        [[0.5, 0.5, 0.5, 0.5], [0.1, 0.2, 0.1, 0.1], [0.1, 0.9, 0.1, 0.9], [0.3, 0.3, 0.6, 0.6]], np.float32
+    )
+    ours = truth + np.array([0.01, 0.02, 0.04, 0.08], np.float32)[:, None]  # each window its own error
+    same_for_all_feet = np.repeat(truth.mean(axis=1, keepdims=True), 4, axis=1)
+    rows = {r["true_spread"]: r for r in error_by_foot_spread(truth, ours, same_for_all_feet)}
+    assert [rows[k]["share"] for k in ("0", "0-0.2", "0.2-0.5", ">=0.5")] == [0.25, 0.25, 0.25, 0.25]
+    assert rows[">=0.5"]["mae_ours"] == pytest.approx(0.04)
+    assert rows["0.2-0.5"]["mae_ours"] == pytest.approx(0.08)
+    assert rows[">=0.5"]["mean_true_spread"] == pytest.approx(0.8)
+    assert rows[">=0.5"]["mean_spread_ours"] == pytest.approx(0.8)
+    assert rows[">=0.5"]["mean_spread_baseline"] == 0.0  # one estimate for all feet tells none apart
+    assert rows[">=0.5"]["mae_baseline"] == pytest.approx(0.4)
+    assert rows["0"]["mae_baseline"] == pytest.approx(0.0)
+    assert error_by_foot_spread(truth, ours, None)[0]["mean_spread_baseline"] is None

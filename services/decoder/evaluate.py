@@ -3,7 +3,7 @@
 Writes ``report.json`` and the figures ``histboth.png`` (MAE per label interval, ours against
 the baseline), ``phy_sim.png`` (per-foot estimates in the whiteboard and foam scenarios),
 ``friction_observability.png`` (stance-foot slip per friction interval, friction error by steps
-stood on the label's terrain and by kind of terrain) and, when ``data_curve.json`` exists (``python -m services.decoder.data_curve``), ``data_curve.png``.
+stood on the label's terrain, by kind of terrain and by how far apart the feet's frictions are) and, when ``data_curve.json`` exists (``python -m services.decoder.data_curve``), ``data_curve.png``.
 It also refreshes each model card's test-metrics section.
 """
 
@@ -28,6 +28,7 @@ from services.decoder.dataset import (
 )
 from services.decoder.friction_observability import (
     error_by_contact,
+    error_by_foot_spread,
     error_by_terrain,
     slip_by_friction,
     stance_steps_on_label,
@@ -213,6 +214,9 @@ def evaluate(args: argparse.Namespace) -> dict:
                 truth["friction"],
                 pred["friction"],
                 pred.get("baseline_friction"),
+            ),
+            "error_by_foot_spread": error_by_foot_spread(
+                truth["friction"], pred["friction"], pred.get("baseline_friction")
             ),
         }
         plot_friction_observability(report["friction_observability"], args.out / "friction_observability.png")

@@ -14,6 +14,10 @@ Three tables for the evaluation report (``make eval-decoder``):
   terrain and friction band) but reading nothing of the window gets. Where a network sits below
   it, it reads friction from the window beyond what the cell tells, sliding's median or not; in
   the narrow 0-0.2 band the constant, told the band, is hard to beat.
+- :func:`error_by_foot_spread`: test MAE by how far apart the four feet's true frictions are,
+  with the spread (largest minus smallest) each network predicts. The paper's baseline "predicts
+  the same estimate for all feet" (Sec. IV-A, figure realfric); a predicted spread near the
+  true one shows a network tells the feet apart.
 """
 
 from __future__ import annotations
@@ -27,6 +31,8 @@ from services.simulator.materials import BY_NAME, SCENERY_ID
 
 # Steps of the window in stance on the label's terrain: never, a first touch, one stance, longer.
 CONTACT_BINS = ((0, 1), (1, 5), (5, 15), (15, None))
+# Bands of the spread of the four feet's true frictions: one friction under all feet, then apart.
+SPREAD_BANDS = (("0", 0.0, 1e-6), ("0-0.2", 1e-6, 0.2), ("0.2-0.5", 0.2, 0.5), (">=0.5", 0.5, np.inf))
 # The friction above which the median stance slip stops changing (slip_by_friction on the test split).
 FLAT_SLIP_FRICTION = 0.2
 
@@ -115,4 +121,29 @@ def error_by_terrain(
                     "mae_best_constant": float(np.abs(t - np.median(t)).mean()) if t.size else None,
                 }
             )
+    return rows
+
+
+def _foot_spread(values: np.ndarray) -> np.ndarray:
+    """(N,) largest minus smallest of each row of (N, 4) per-foot values."""
+    return values.max(axis=1) - values.min(axis=1)
+
+
+def error_by_foot_spread(truth: np.ndarray, ours: np.ndarray, baseline: np.ndarray | None) -> list[dict]:
+    """Rows per SPREAD_BANDS band of the windows' true friction spread over the feet; truth and
+    predictions are (N, 4)."""
+    true_spread = _foot_spread(truth)
+    rows = []
+    for label, lo, hi in SPREAD_BANDS:
+        windows = (true_spread >= lo) & (true_spread < hi)
+        spreads = {
+            key: float(_foot_spread(pred[windows]).mean()) if windows.any() and pred is not None else None
+            for key, pred in (
+                ("mean_true_spread", truth),
+                ("mean_spread_ours", ours),
+                ("mean_spread_baseline", baseline),
+            )
+        }
+        selected = np.repeat(windows[:, None], truth.shape[1], axis=1)
+        rows.append({"true_spread": label, **_selected_error(selected, truth, ours, baseline), **spreads})
     return rows

@@ -48,10 +48,14 @@ def plot_histboth(intervals: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def _fmt(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f}"
+
+
 def plot_friction_observability(tables: dict, path: Path) -> None:
     """Stance-foot slip speed per friction interval, the friction MAE by time stood on the label,
-    and by kind of terrain against the best constant."""
-    fig, (slip, error, terrain) = plt.subplots(1, 3, figsize=(16, 3.8))
+    by kind of terrain against the best constant, and the spread over the feet each network predicts."""
+    fig, (slip, error, terrain, feet) = plt.subplots(1, 4, figsize=(21, 3.8))
     rows = tables["slip_by_friction"]
     x = np.arange(len(rows))
     for key, label in (("slip_median_m_s", "median"), ("slip_p90_m_s", "90th percentile")):
@@ -89,6 +93,29 @@ def plot_friction_observability(tables: dict, path: Path) -> None:
     tallest = max((r[k] or 0.0) for r in rows for k in ("mae_ours", "mae_baseline", "mae_best_constant"))
     terrain.set_ylim(0, 1.35 * tallest if tallest > 0 else 1.0)  # room for the legend above the bars
     terrain.legend(fontsize=7, loc="upper left")
+    rows = tables["error_by_foot_spread"]
+    x = np.arange(len(rows))
+    for offset, key, label, color in (
+        (-w, "mean_spread_ours", "ours", "C0"),
+        (0.0, "mean_spread_baseline", "baseline", "C1"),
+        (w, "mean_true_spread", "truth", "0.45"),
+    ):
+        if any(r[key] is not None for r in rows):
+            feet.bar(x + offset, [r[key] if r[key] is not None else np.nan for r in rows], w, label=label, color=color)
+    feet.set_xticks(
+        x,
+        [
+            f"{r['true_spread']}\n{100 * r['share']:.0f}%\nMAE {_fmt(r['mae_ours'])} / {_fmt(r['mae_baseline'])}"
+            for r in rows
+        ],
+        fontsize=7,
+    )
+    feet.set(
+        xlabel="true spread (% of windows; MAE ours / baseline)",
+        ylabel="friction spread over the 4 feet",
+        title="telling the feet apart",
+    )
+    feet.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
