@@ -170,6 +170,7 @@ def test_evaluation_report_has_every_part(dataset, tmp_path):
     spread = observability["error_by_foot_spread"]
     assert [r["true_spread"] for r in spread] == ["0", "0-0.2", "0.2-0.5", ">=0.5"]
     assert abs(sum(r["share"] for r in spread) - 1.0) < 1e-9
+    assert -1.0 <= observability["shared_error"]["error_correlation"] <= 1.0
     for fig in ("histboth.png", "phy_sim.png", "data_curve.png", "friction_observability.png", "report.json"):
         assert (tmp_path / "report" / fig).stat().st_size > 0
     assert json.loads((tmp_path / "report" / "report.json").read_text())["checks"].keys() == report["checks"].keys()
@@ -247,3 +248,15 @@ def test_error_by_foot_spread_bands_windows_by_how_far_apart_the_feet_frictions_
     assert rows[">=0.5"]["mae_baseline"] == pytest.approx(0.4)
     assert rows["0"]["mae_baseline"] == pytest.approx(0.0)
     assert error_by_foot_spread(truth, ours, None)[0]["mean_spread_baseline"] is None
+
+
+def test_shared_error_is_the_correlation_of_signed_errors_and_the_error_of_the_average():
+    from services.decoder.friction_observability import shared_error
+
+    truth = np.zeros((2, 4), np.float32)
+    ours = np.array([[0.1, -0.1, 0.2, 0.0], [0.3, 0.0, -0.2, 0.1]], np.float32)
+    assert shared_error(truth, ours, ours)["error_correlation"] == pytest.approx(1.0)
+    opposite = shared_error(truth, ours, -ours)
+    assert opposite["error_correlation"] == pytest.approx(-1.0)
+    assert opposite["mae_of_the_average"] == pytest.approx(0.0)  # opposite errors cancel
+    assert shared_error(truth, ours, None) is None

@@ -30,6 +30,7 @@ from services.decoder.friction_observability import (
     error_by_contact,
     error_by_foot_spread,
     error_by_terrain,
+    shared_error,
     slip_by_friction,
     stance_steps_on_label,
     terrain_materials,
@@ -218,6 +219,7 @@ def evaluate(args: argparse.Namespace) -> dict:
             "error_by_foot_spread": error_by_foot_spread(
                 truth["friction"], pred["friction"], pred.get("baseline_friction")
             ),
+            "shared_error": shared_error(truth["friction"], pred["friction"], pred.get("baseline_friction")),
         }
         plot_friction_observability(report["friction_observability"], args.out / "friction_observability.png")
     report["scenarios"] = scenario_series(checkpoints, args)

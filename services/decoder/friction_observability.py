@@ -18,6 +18,9 @@ Three tables for the evaluation report (``make eval-decoder``):
   with the spread (largest minus smallest) each network predicts. The paper's baseline "predicts
   the same estimate for all feet" (Sec. IV-A, figure realfric); a predicted spread near the
   true one shows a network tells the feet apart.
+- :func:`shared_error`: how much of the two networks' error is the same error: the correlation
+  of their signed errors and the MAE of their average. Error that both make on the same
+  windows is in the data, not in either architecture.
 """
 
 from __future__ import annotations
@@ -147,3 +150,13 @@ def error_by_foot_spread(truth: np.ndarray, ours: np.ndarray, baseline: np.ndarr
         selected = np.repeat(windows[:, None], truth.shape[1], axis=1)
         rows.append({"true_spread": label, **_selected_error(selected, truth, ours, baseline), **spreads})
     return rows
+
+
+def shared_error(truth: np.ndarray, ours: np.ndarray, baseline: np.ndarray | None) -> dict | None:
+    if baseline is None:
+        return None
+    e_ours, e_base = (ours - truth).ravel(), (baseline - truth).ravel()
+    return {
+        "error_correlation": float(np.corrcoef(e_ours, e_base)[0, 1]),
+        "mae_of_the_average": float(np.abs(0.5 * (e_ours + e_base)).mean()),
+    }
