@@ -29,17 +29,27 @@ def plot_training_curve(history: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def _grouped_bars(ax, rows: list[dict], series: tuple[tuple[str, str, str], ...]) -> np.ndarray:
+    """One group of bars per row, one bar per (key, label, colour) series (a series of None alone
+    is left out, a single None drawn as a gap); returns the groups' x positions."""
+    x = np.arange(len(rows))
+    w = 0.8 / len(series)
+    for i, (key, label, color) in enumerate(series):
+        if any(r[key] is not None for r in rows):
+            values = [r[key] if r[key] is not None else np.nan for r in rows]
+            ax.bar(x + (i - (len(series) - 1) / 2) * w, values, w, label=label, color=color)
+    return x
+
+
+OURS_BASELINE = (("mae_ours", "ours", "C0"), ("mae_baseline", "baseline", "C1"))
+
+
 def plot_histboth(intervals: dict, path: Path) -> None:
     """Paper figure `histboth`: MAE per label interval, ours against the baseline."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
     for ax, name in zip(axes, ("friction", "stiffness"), strict=True):
         rows = intervals[name]
-        x = np.arange(len(rows))
-        w = 0.4
-        ax.bar(x - w / 2, [r["mae_ours"] if r["mae_ours"] is not None else 0 for r in rows], w, label="ours")
-        ax.bar(
-            x + w / 2, [r["mae_baseline"] if r["mae_baseline"] is not None else 0 for r in rows], w, label="baseline"
-        )
+        x = _grouped_bars(ax, rows, OURS_BASELINE)
         ax.set_xticks(x, [r["interval"] for r in rows], rotation=45, fontsize=7)
         ax.set(xlabel=f"true {name}", ylabel="MAE", title=f"{name}: test MAE per interval")
         ax.legend()
@@ -64,11 +74,7 @@ def plot_friction_observability(tables: dict, path: Path) -> None:
     slip.set(xlabel="true friction", ylabel="stance foot speed (m/s)", title="slip: the plainest sign of friction")
     slip.legend()
     rows = tables["error_by_contact"]
-    x = np.arange(len(rows))
-    w = 0.4
-    for offset, key, label in ((-w / 2, "mae_ours", "ours"), (w / 2, "mae_baseline", "baseline")):
-        if any(r[key] is not None for r in rows):
-            error.bar(x + offset, [r[key] if r[key] is not None else np.nan for r in rows], w, label=label)
+    x = _grouped_bars(error, rows, OURS_BASELINE)
     error.set_xticks(x, [f"{r['stance_steps']} steps\n{100 * r['share']:.0f}%" for r in rows], fontsize=7)
     error.set(
         xlabel="steps of the window stood on the label's terrain (% of foot-windows)",
@@ -77,15 +83,8 @@ def plot_friction_observability(tables: dict, path: Path) -> None:
     )
     error.legend()
     rows = tables["error_by_terrain"]
-    x = np.arange(len(rows))
-    w = 0.27
-    for offset, key, label in (
-        (-w, "mae_ours", "ours"),
-        (0.0, "mae_baseline", "baseline"),
-        (w, "mae_best_constant", "best constant for the cell (reads no window)"),
-    ):
-        if any(r[key] is not None for r in rows):
-            terrain.bar(x + offset, [r[key] if r[key] is not None else np.nan for r in rows], w, label=label)
+    constant = ("mae_best_constant", "best constant for the cell (reads no window)", "C2")
+    x = _grouped_bars(terrain, rows, (*OURS_BASELINE, constant))
     terrain.set_xticks(
         x, [f"{r['terrain']}\nfriction {r['friction']}\n{100 * r['share']:.0f}%" for r in rows], fontsize=7
     )
@@ -94,14 +93,12 @@ def plot_friction_observability(tables: dict, path: Path) -> None:
     terrain.set_ylim(0, 1.35 * tallest if tallest > 0 else 1.0)  # room for the legend above the bars
     terrain.legend(fontsize=7, loc="upper left")
     rows = tables["error_by_foot_spread"]
-    x = np.arange(len(rows))
-    for offset, key, label, color in (
-        (-w, "mean_spread_ours", "ours", "C0"),
-        (0.0, "mean_spread_baseline", "baseline", "C1"),
-        (w, "mean_true_spread", "truth", "0.45"),
-    ):
-        if any(r[key] is not None for r in rows):
-            feet.bar(x + offset, [r[key] if r[key] is not None else np.nan for r in rows], w, label=label, color=color)
+    spreads = (
+        ("mean_spread_ours", "ours", "C0"),
+        ("mean_spread_baseline", "baseline", "C1"),
+        ("mean_true_spread", "truth", "0.45"),
+    )
+    x = _grouped_bars(feet, rows, spreads)
     feet.set_xticks(
         x,
         [
