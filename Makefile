@@ -40,7 +40,7 @@ lint: install
 
 # The decoder's data, training and report. The defaults are a smaller run than the shipped checkpoints,
 # whose model cards (models/decoder/*.md) give the commands that made them (11 sim-hours, resumed runs,
-# lr 3e-4 at the end); paper scale is DATASET_HOURS="--train-hours 18.3 --val-hours 1 --test-hours 5"
+# lr 1e-4 at the end); paper scale is DATASET_HOURS="--train-hours 18.3 --val-hours 1 --test-hours 5"
 # (about 2 wall-hours here) and TRAIN_FLAGS= (up to 100 epochs or until validation is flat).
 DATASET_HOURS ?= --train-hours 3.5 --val-hours 0.5 --test-hours 1
 TRAIN_FLAGS ?= --stride 10 --val-stride 10 --patience 6 --max-minutes 38
