@@ -149,14 +149,36 @@ def test_robots_have_separate_windows(setup):
         estimates = outputs(bus, topics.DECODER_ESTIMATE, robot)
         assert [e.header.stamp_ns for e in estimates] == [p.header.stamp_ns for p, _ in pairs[:steps]]
         assert [e.header.seq for e in estimates] == list(range(steps))
-    # Windows are bounded by the number of robots one decoder keeps: the least recent goes.
-    runner.core.params = dataclasses.replace(runner.core.params, max_robots=2)
-    feed(bus, runner, [next(episode_messages(setup["episode"], 5, 6))], robot="robot0")  # first, yet heard last
+    # Windows are bounded by the number of robots one decoder keeps. While both kept robots are
+    # heard, a third is refused: its messages are dropped and the two windows go on.
+    runner.core.params = dataclasses.replace(runner.core.params, max_robots=2, evict_after_messages=6)
+    later = list(episode_messages(setup["episode"], 5, 12))
+    feed(bus, runner, later[:1], robot="robot0")  # first, yet heard last
+    feed(bus, runner, pairs[:2], robot="robot2")
+    assert set(runner.core.robots) == {"robot0", "robot1"} and runner.core.counts["robots_refused"] == 4
+    assert outputs(bus, topics.DECODER_ESTIMATE, "robot2") == []
+    # Once the least recent has gone unheard for evict_after_messages, a newcomer takes its place.
+    feed(bus, runner, later[1:4], robot="robot0")  # robot1 now unheard for 6 + 4 refused messages
     feed(bus, runner, pairs[:2], robot="robot2")
     assert set(runner.core.robots) == {"robot0", "robot2"} and runner.core.counts["robots_evicted"] == 1
-    # An evicted robot's counts go with it: back, it counts from 0, as after a restart.
+    assert len(runner.core.robots["robot0"].window) == 9 and len(runner.core.robots["robot2"].window) == 2
+    # An evicted robot's counts go with it: back (robot0 silent long enough), it counts from 0, as after a restart.
+    feed(bus, runner, pairs[2:6], robot="robot2")
     feed(bus, runner, pairs[:1], robot="robot1")
     assert outputs(bus, topics.DECODER_ESTIMATE, "robot1")[-1].header.seq == 0
+
+
+def test_one_robot_too_many_does_not_thrash_the_kept_windows(setup):
+    bus, runner = make_runner(setup, min_valid_steps=10)
+    runner.core.params = dataclasses.replace(runner.core.params, max_robots=2, evict_after_messages=16)
+    for pair in episode_messages(setup["episode"], 0, 30):  # three robots in turn, every step
+        for robot in ("robot0", "robot1", "robot2"):
+            feed(bus, runner, [pair], robot=robot)
+    for robot in ("robot0", "robot1"):
+        estimates = outputs(bus, topics.DECODER_ESTIMATE, robot)
+        assert len(estimates) == 30 and estimates[-1].valid
+    assert outputs(bus, topics.DECODER_ESTIMATE, "robot2") == []
+    assert runner.core.counts["robots_evicted"] == 0 and runner.core.counts["robots_refused"] == 60
 
 
 def _restamped(pair, stamp_ns):

@@ -42,7 +42,10 @@ class CoreParams:
     label_period_steps: int = 5
     foot_radius_m: float = 0.02
     max_pending: int = 8  # unpaired stamps kept per robot and kind
-    max_robots: int = 64  # robots with a window; one more evicts the one heard from least recently
+    max_robots: int = 64  # robots with a window; a newcomer beyond them takes the least recent one's place...
+    # ...only if that one has gone unheard for this many messages (4 control steps of a full fleet);
+    # otherwise the newcomer is refused, so one robot too many cannot thrash every window.
+    evict_after_messages: int = 512
 
 
 @dataclass
@@ -52,6 +55,7 @@ class _Robot:
     stream: TwinStream | None  # the compiled twin's copy of the window; None with the torch twin
     proprio: dict[int, Proprioception] = field(default_factory=dict)
     heights: dict[int, HeightSamples] = field(default_factory=dict)
+    heard_at: int = 0  # the decoder's message count when this robot was last heard
 
 
 class DecoderCore(ServiceCore):
@@ -62,7 +66,9 @@ class DecoderCore(ServiceCore):
         self.params = params
         self.headers = HeaderFactory(self.name)
         self.robots: OrderedDict[str, _Robot] = OrderedDict()
-        self._log = RateLimitedLog(log)  # a flood of unpaired messages (a fast replay) logs a line every 5 s
+        self._messages = 0  # messages stepped: the clock of robot idleness, the same in a replay
+        # A flood of one kind of bad input (a fast replay, a wrong height pattern) logs a line every 5 s.
+        self._log = RateLimitedLog(log)
         self.counts = {
             "steps": 0,
             "resets": 0,
@@ -72,28 +78,37 @@ class DecoderCore(ServiceCore):
             "bad_input": 0,
             "labels": 0,
             "robots_evicted": 0,
+            "robots_refused": 0,
         }
 
-    def _robot(self, robot: str) -> _Robot:
-        """The robot's state, kept in order of last use, so the least recent is first to evict."""
-        if robot in self.robots:
+    def _robot(self, robot: str) -> _Robot | None:
+        """The robot's state, kept in order of last use, so the least recent is first to evict;
+        None for a newcomer refused because every kept robot is still heard."""
+        self._messages += 1
+        r = self.robots.get(robot)
+        if r is not None:
             self.robots.move_to_end(robot)
         else:
             if len(self.robots) >= self.params.max_robots:
-                idle = next(iter(self.robots))
-                self._drop(idle)
-                if not self.counts["robots_evicted"]:  # once: a fleet that keeps changing names does so often
-                    log.warning(
-                        "%s: %d robots, the most one decoder keeps: %s evicted", robot, len(self.robots) + 1, idle
+                idle, least_recent = next(iter(self.robots.items()))
+                if self._messages - least_recent.heard_at <= self.params.evict_after_messages:
+                    self.counts["robots_refused"] += 1
+                    self._log.warning(
+                        "robot refused",
+                        f"{robot}: {self.params.max_robots} robots are kept and all still heard: its messages dropped",
                     )
+                    return None
+                self._drop(idle)
                 self.counts["robots_evicted"] += 1
+                self._log.warning("robot evicted", f"{robot}: {idle}, unheard the longest, evicted for it")
             p = self.params
-            self.robots[robot] = _Robot(
+            r = self.robots[robot] = _Robot(
                 HistoryWindow(self.estimator.history, p.period_ns, p.gap_factor),
                 StableContactFilter(p.contact_window, p.contact_min, p.label_period_steps),
                 self.estimator.stream() if isinstance(self.estimator, StreamingTwin) else None,
             )
-        return self.robots[robot]
+        r.heard_at = self._messages
+        return r
 
     def _drop(self, robot: str) -> None:
         """Forget a robot's state and its sequence counts: if it comes back, it starts afresh."""
@@ -115,16 +130,16 @@ class DecoderCore(ServiceCore):
     def step(self, envelope: Envelope) -> list[Envelope]:
         msg = envelope.message
         r = self._robot(envelope.robot)
+        if r is None:
+            return []
         stamp = msg.header.stamp_ns
         newest = r.window.newest_stamp_ns
         if newest is not None and stamp <= newest:
             self.counts["stale"] += 1
-            log.warning(
-                "%s: %s at %d ns is not newer than the window (%d ns): dropped",
-                envelope.robot,
-                envelope.topic.name,
-                stamp,
-                newest,
+            self._log.warning(
+                "stale",
+                f"{envelope.robot}: {envelope.topic.name} at {stamp} ns is not newer than the window "
+                f"({newest} ns): dropped",
             )
             return []
         pending = r.proprio if isinstance(msg, Proprioception) else r.heights
@@ -156,11 +171,10 @@ class DecoderCore(ServiceCore):
         o_p, o_g = observation(live_fields(proprio, heights))
         if o_g.shape[-1] != self.estimator.extero_dim:
             self.counts["bad_input"] += 1
-            log.warning(
-                "%s: %d height samples, the decoder was trained on %d: step dropped",
-                robot,
-                o_g.shape[-1],
-                self.estimator.extero_dim,
+            self._log.warning(
+                "height samples",
+                f"{robot}: {o_g.shape[-1]} height samples, the decoder was trained on {self.estimator.extero_dim}: "
+                "step dropped",
             )
             return []
         stamp = proprio.header.stamp_ns
@@ -168,7 +182,7 @@ class DecoderCore(ServiceCore):
         if admitted is Admit.RESET:
             self.counts["resets"] += 1
             r.contacts.reset()
-            log.warning("%s: gap in the input stream before %d ns: history window reset", robot, stamp)
+            self._log.warning("gap", f"{robot}: gap in the input stream before {stamp} ns: history window reset")
         self.counts["steps"] += 1
         est = self._estimate(r, admitted, o_p, o_g)
         valid = len(r.window) >= min(self.params.min_valid_steps, r.window.history)
