@@ -95,6 +95,20 @@ def test_filter_bank_features_and_separation_of_simulator_textures():
         fb(np.zeros((10, 10), np.uint8))
 
 
+@pytest.mark.parametrize(("resize", "crop", "out"), [(225, 225, 45), (120, 101, 37), (64, 25, 4)])
+def test_filter_bank_takes_any_size_the_settings_accept(resize, crop, out):
+    settings = Settings(resize=resize, crop=crop, resolution=out)
+    features = build_extractor(settings)(np.tile(render("gravel", 0), (2, 2, 1))[:200, :260])
+    assert features.shape == (features.shape[0], out, out) and np.isfinite(features).all()
+
+
+def test_filter_bank_refuses_sizes_below_its_blur_radius():
+    with pytest.raises(ValueError, match="crop 24 must exceed"):
+        build_extractor(Settings(resize=24, crop=24, resolution=8))  # the service cannot start
+    with pytest.raises(ValueError, match="out 3 must exceed"):  # below what the settings allow anyway
+        FilterBankExtractor(resize=64, crop=64, out=3)
+
+
 def _tiny_dinov2(patch=14, dim=64, depth=2, pos_grid=4):
     torch.manual_seed(0)
     net = Dinov2Backbone(patch_size=patch, embed_dim=dim, depth=depth, mlp_hidden=4 * dim, pos_grid=pos_grid)

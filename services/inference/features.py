@@ -105,8 +105,12 @@ class FeatureExtractor(ABC):
         """(1, 3, crop, crop) in [0, 1] -> (1, feature_dim, out, out)."""
 
 
+def _blur_radius(sigma: float) -> int:
+    return max(1, int(round(3 * sigma)))
+
+
 def _gaussian_kernel(sigma: float) -> torch.Tensor:
-    r = max(1, int(round(3 * sigma)))
+    r = _blur_radius(sigma)
     t = torch.arange(-r, r + 1, dtype=torch.float32)
     k = torch.exp(-0.5 * (t / sigma) ** 2)
     return k / k.sum()
@@ -163,6 +167,12 @@ class FilterBankExtractor(FeatureExtractor):
 
     def __init__(self, resize: int = 224, crop: int = 224, out: int = 56):
         super().__init__(resize, crop, out)
+        # Reflect padding needs each blur's radius below the size it pads.
+        for size, sigma, what in ((crop, 2 * self.DOG_SIGMAS[-1], "crop"), (out, self.CONTEXT_SIGMA, "out")):
+            if size <= _blur_radius(sigma):
+                raise ValueError(
+                    f"{what} {size} must exceed {_blur_radius(sigma)}, the filter bank's blur radius there"
+                )
         self.feature_dim = 3 + 8 + len(self.DOG_SIGMAS)
         # Sobel derivatives and their 45-degree combinations give four orientations.
         sobel = torch.tensor([[-1.0, 0.0, 1.0], [-2.0, 0.0, 2.0], [-1.0, 0.0, 1.0]]) / 8.0
@@ -182,7 +192,8 @@ class FilterBankExtractor(FeatureExtractor):
         lab = rgb_to_lab(x)
         lum = lab[:, :1] / 100.0
         fine = self._oriented_energy(lum)
-        coarse = F.interpolate(self._oriented_energy(F.avg_pool2d(lum, 2)), scale_factor=2.0, mode="nearest")
+        # To the crop's own size: an odd crop loses a row and column to the 2x pooling.
+        coarse = F.interpolate(self._oriented_energy(F.avg_pool2d(lum, 2)), size=lum.shape[-2:], mode="nearest")
         blurred = [_blur(lum, s) for s in (*self.DOG_SIGMAS, 2 * self.DOG_SIGMAS[-1])]
         dog = torch.cat([(a - b) ** 2 for a, b in zip(blurred[:-1], blurred[1:], strict=True)], dim=1)
         energy = self._pool(torch.cat((fine, coarse, dog), dim=1))
