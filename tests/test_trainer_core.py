@@ -114,17 +114,21 @@ def test_training_learns_the_materials_and_publishes_versioned_weights(tmp_path,
 
 
 def test_resumes_from_the_last_checkpoint(tmp_path, graph_core):
-    core = trainer(tmp_path, checkpoint_every=4, publish_every=4)
+    core = trainer(tmp_path, checkpoint_every=4, publish_every=2)
     train(core, graph_core, 8)
     state = {k: v.clone() for k, v in core.net.state_dict().items()}
     seed_next = core.requests
-    train(core, graph_core, 2)  # after the checkpoint: lost by a crash
-    resumed = trainer(tmp_path, checkpoint_every=4, publish_every=4)
-    assert resumed.step_count == 8 and resumed.version == 2 and resumed.requests == seed_next
+    lost = train(core, graph_core, 2)  # after the checkpoint: lost by a crash, its version 5 already out
+    assert [e.message.version for e in lost if e.topic == t.WEIGHTS] == [5]
+    resumed = trainer(tmp_path, checkpoint_every=4, publish_every=2, learning_rate=3e-4, weight_decay=0.0)
+    assert resumed.step_count == 8 and resumed.requests == seed_next
     assert resumed.run_id == core.run_id, "a resumed run is the same run"
     assert all(torch.equal(resumed.net.state_dict()[k], v) for k, v in state.items())
+    # This run's settings, not the checkpoint's optimizer state, set the step size.
+    assert [(g["lr"], g["weight_decay"]) for g in resumed.optimizer.param_groups] == [(3e-4, 0.0)]
     out = train(resumed, graph_core, 4)
-    assert [e.message.version for e in out if e.topic == t.WEIGHTS] == [3]
+    # Versions 5 and 6 may have reached inference from the lost steps: the resumed run goes on past them.
+    assert [e.message.version for e in out if e.topic == t.WEIGHTS] == [7, 8]
     resumed.close()  # close checkpoints what it has
     # a crash while writing leaves a partial temporary file, never a partial checkpoint
     (tmp_path / "ckpt.pt.tmp").write_bytes(b"\x80partial")

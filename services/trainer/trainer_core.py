@@ -117,6 +117,9 @@ class TrainerCore(ServiceCore):
             errors = RunningError(self.config.error_momentum, state["error_mean"], state["error_second_moment"], True)
             self._build(net)
             self.optimizer.load_state_dict(state["optimizer"])
+            # Adam's saved state keeps the old run's lr and weight decay; the settings say this run's.
+            for group in self.optimizer.param_groups:
+                group["lr"], group["weight_decay"] = self.config.learning_rate, self.config.weight_decay
             counters = state["run_id"], state["step"], state["version"], state["requests"]
         except Exception as exc:  # whatever the file holds, the trainer starts and the file is kept
             self.net = self.optimizer = None
@@ -127,6 +130,9 @@ class TrainerCore(ServiceCore):
             return
         self.errors = errors
         self.run_id, self.step_count, self.version, self.requests = counters
+        # Versions published after this checkpoint, before a crash, reached inference with other
+        # weights; new ones count on past the most there can have been (one checkpoint period's).
+        self.version += -(-self.config.checkpoint_every // self.config.publish_every)
         last = last_run_id(path)
         if last is None or last < self.run_id:  # a checkpoint from before the record was kept
             record_run_id(path, self.run_id)
