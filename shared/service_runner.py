@@ -158,7 +158,12 @@ class ServiceRunner:
     def _reject(self, key: str, reason: str) -> None:
         self.stats.rejected += 1
         self.stats.last_error = reason[:500]
-        self._log.warning(f"reject:{key}", f"rejected payload on {key}: {reason}")
+        # One log period per topic, not per key: a stream of robot names must not grow the log's table.
+        try:
+            topic = keys.topic_of(key)[1].name
+        except keys.KeyError_:
+            topic = "an unknown key"
+        self._log.warning(f"reject:{topic}", f"rejected payload on {key}: {reason}")
 
     def _timed(self, fn, *args):
         with self._core_lock:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections import OrderedDict
 
 import zenoh
 
@@ -21,6 +22,11 @@ _PUBLISHER_QOS = {
         reliability=zenoh.Reliability.BEST_EFFORT, congestion_control=zenoh.CongestionControl.DROP, express=True
     ),
 }
+
+
+# Publishers kept, one per key written, least recently used undeclared beyond it: a decoder serving
+# 64 robots writes 128 keys, and a stream of robot names must not grow the session without end.
+MAX_PUBLISHERS = 512
 
 
 def _frame_of(sample_or_query) -> Frame:
@@ -44,7 +50,7 @@ class _Undeclare:
 class ZenohBus(Bus):
     def __init__(self, config: zenoh.Config):
         self._session = zenoh.open(config)
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishers: OrderedDict[str, zenoh.Publisher] = OrderedDict()
         self._entities: list[_Undeclare] = []
         self._lock = threading.Lock()
         self._closed = False
@@ -54,13 +60,14 @@ class ZenohBus(Bus):
         return self._session
 
     def put(self, key: str, frame: Frame, qos: QoS) -> None:
-        pub = self._publishers.get(key)
-        if pub is None:
-            with self._lock:
-                pub = self._publishers.get(key)
-                if pub is None:
-                    pub = self._session.declare_publisher(key, **_PUBLISHER_QOS[qos])
-                    self._publishers[key] = pub
+        with self._lock:
+            pub = self._publishers.get(key)
+            if pub is not None:
+                self._publishers.move_to_end(key)
+            else:
+                pub = self._publishers[key] = self._session.declare_publisher(key, **_PUBLISHER_QOS[qos])
+                if len(self._publishers) > MAX_PUBLISHERS:
+                    self._publishers.popitem(last=False)[1].undeclare()
         # The array bytes go as the payload, untouched; the msgpack body rides in the attachment.
         pub.put(frame[0], attachment=frame[1])
 
@@ -114,7 +121,7 @@ class ZenohBus(Bus):
         self._closed = True  # callbacks stop delivering before we undeclare
         with self._lock:
             entities, self._entities = self._entities, []
-            publishers, self._publishers = list(self._publishers.values()), {}
+            publishers, self._publishers = list(self._publishers.values()), OrderedDict()
         for e in entities:
             e.close()
         for p in publishers:

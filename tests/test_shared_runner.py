@@ -70,6 +70,16 @@ def test_bad_payloads_are_rejected_counted_and_the_service_carries_on():
     assert status.rejected == 2 and status.state == "running"
 
 
+def test_rejections_log_once_a_period_per_topic_whatever_the_robot(caplog):
+    bus, core, runner = _runner(spec=dataclasses.replace(PROBE_SPEC, multi_robot=True))
+    with caplog.at_level("WARNING"):
+        for i in range(20):  # a stream of robot names, each with a bad payload
+            bus.put(keys.key(t.FOOTHOLD, f"r{i}"), Frame(b"", b"garbage"), QoS.RELIABLE)
+        runner.process_pending()
+    assert runner.stats.rejected == 20
+    assert len([r for r in caplog.records if "rejected payload" in r.getMessage()]) == 1
+
+
 def test_a_core_exception_is_contained():
     bus, core, runner = _runner(ProbeCore(fail_on_foot=2))
     key = keys.key(t.FOOTHOLD, "r1")

@@ -66,6 +66,23 @@ def test_every_message_type_crosses_two_real_peers(two_peers):
         assert decode(got[key], type(msg), key) == msg
 
 
+def test_publishers_beyond_the_bound_are_undeclared_and_declared_again_when_used(two_peers, monkeypatch):
+    from shared import zenoh_bus
+
+    monkeypatch.setattr(zenoh_bus, "MAX_PUBLISHERS", 3)
+    a, b = two_peers
+    got: list[str] = []
+    b.subscribe("ptp/**", lambda k, p: got.append(k))
+    time.sleep(0.5)
+    robots = [f"r{i}" for i in range(5)]
+    for robot in robots:
+        a.put(keys.key(t.DECODER_ESTIMATE, robot), encode(sample(m.DecoderEstimate, 0)), QoS.RELIABLE)
+    assert list(a._publishers) == [keys.key(t.DECODER_ESTIMATE, r) for r in robots[-3:]]
+    a.put(keys.key(t.DECODER_ESTIMATE, "r0"), encode(sample(m.DecoderEstimate, 1)), QoS.RELIABLE)  # evicted: again
+    assert wait_for(lambda: len(got) == 6, 5.0), got
+    assert got[-1] == keys.key(t.DECODER_ESTIMATE, "r0") and len(a._publishers) == 3
+
+
 def test_ptp_command_and_release_reach_the_simulators_keys_over_zenoh(monkeypatch, capsys):
     from shared import ptp_command
     from shared.loopback_peers import peer_env
