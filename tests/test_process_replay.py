@@ -37,7 +37,8 @@ def test_decoder_replay_matches_reference(tmp_path):
         else:
             assert isinstance(ref, m.FootholdLabel) and out.foot == ref.foot
             np.testing.assert_allclose(out.position_world, ref.position_world, atol=1e-6, equal_nan=False)
-            assert abs(out.friction - ref.friction) < 1e-4
+            assert abs(out.friction - ref.friction) < 1e-4 and abs(out.stiffness - ref.stiffness) < 1e-3
+            assert out.radius == ref.radius
             labels += 1
     assert labels > 0
 
