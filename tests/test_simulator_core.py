@@ -75,6 +75,27 @@ def test_no_camera_topics_when_the_camera_is_off():
     runner.core.close()
 
 
+def test_no_camera_frame_shows_the_restart_pose_under_the_step_that_fell():
+    import pybullet as pb
+
+    bus, runner = make_runner(scenario="foam", camera_width=32, camera_height=32)
+    sim = runner.core.sim
+    runner.run_ticks(10)  # the next tick is a camera tick
+    pb.resetBasePositionAndOrientation(
+        sim.robot.body, [0.5, 0.3, 0.3], pb.getQuaternionFromEuler([3.0, 0, 0]), physicsClientId=sim.client
+    )
+    runner.run_ticks(1)  # upside down: this step falls and the robot restarts
+    assert sim.falls == 1 and len(outputs(bus, topics.CAMERA)) == 1  # only the frame of tick 0
+    assert runner.core.status_detail()["frames_skipped_on_restart"] == 1
+    runner.run_ticks(10)
+    (_, frame) = outputs(bus, topics.CAMERA)  # the next camera tick captures again, at the restart pose
+    pose = next(p for p in outputs(bus, topics.POSE) if p.header.stamp_ns == frame.header.stamp_ns)
+    centre = np.asarray(frame.camera.T_world_camera).reshape(4, 4)[:3, 3]
+    assert np.linalg.norm(centre[:2] - np.asarray(pose.pose.position[:2])) < 0.5
+    runner.close()
+    runner.core.close()
+
+
 def test_operator_command_overrides_and_invalid_commands_are_rejected():
     bus, runner = make_runner(scenario="random", seed=2, camera=False)
     key = keys.key(topics.COMMAND, "robot0")

@@ -83,6 +83,12 @@ class Simulation:
     def stamp_ns(self) -> int:
         return self.steps * CONTROL_PERIOD_NS
 
+    @property
+    def restarted(self) -> bool:
+        """The last step ended in a fall or a relocation: the state is the restart pose, not the
+        one that step's messages describe."""
+        return self._new_segment
+
     def _restart(self, xy: tuple[float, float], yaw: float) -> None:
         self.robot.reset(xy, yaw)
         self.controller.reset()

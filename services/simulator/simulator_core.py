@@ -59,6 +59,7 @@ class SimulatorCore(ServiceCore):
         self.commands_received = 0
         self.commands_rejected = 0
         self.frames = 0
+        self.frames_skipped = 0
         self._camera_every = max(1, round(1.0 / (camera.rate_hz * CONTROL_DT))) if camera.enabled else 0
 
     def step(self, envelope: Envelope) -> list[Envelope]:
@@ -88,7 +89,11 @@ class SimulatorCore(ServiceCore):
         r = self.sim.step(self.override)
         out = self._control_step_messages(r)
         if self._camera_every and (self.sim.steps - 1) % self._camera_every == 0:
-            out += self._camera_messages(r)
+            # A capture now would see the restart pose under this step's stamp and pose: skipped.
+            if self.sim.restarted:
+                self.frames_skipped += 1
+            else:
+                out += self._camera_messages(r)
         return out
 
     def _envelope(self, topic, message_type, stamp_ns: int, **fields) -> Envelope:
@@ -160,6 +165,7 @@ class SimulatorCore(ServiceCore):
             "falls": s.falls,
             "relocations": s.relocations,
             "frames": self.frames,
+            "frames_skipped_on_restart": self.frames_skipped,
             "commands": self.commands_received,
             "commands_rejected": self.commands_rejected,
             "override": "none" if self.override is None else ",".join(f"{v:.2f}" for v in self.override),
