@@ -257,8 +257,8 @@ class DenseFeatures(Message):
     @model_validator(mode="after")
     def _shapes(self) -> DenseFeatures:
         self.features.expect(ndim=3, dtypes=("float16", "float32"), finite=True)
-        if self.features.shape[1:] != (self.camera.height, self.camera.width):
-            raise ValueError("features must be (C, camera.height, camera.width)")
+        if self.features.shape[1:] != (self.camera.height, self.camera.width) or self.features.shape[0] < 1:
+            raise ValueError("features must be (C >= 1, camera.height, camera.width)")
         return self
 
 

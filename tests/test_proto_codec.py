@@ -227,6 +227,9 @@ def test_non_finite_features_and_error_statistics_are_rejected():
     values.flat[3] = np.nan
     with pytest.raises(ValueError, match="NaN or inf"):
         m.DenseFeatures(**{**dict(features), "features": NDArray.from_numpy(values)})
+    no_channels = np.zeros((0, *values.shape[1:]), values.dtype)
+    with pytest.raises(ValueError, match="C >= 1"):
+        m.DenseFeatures(**{**dict(features), "features": NDArray.from_numpy(no_channels)})
     weights = sample(m.ModelWeights)
     with pytest.raises(ValueError):
         m.ModelWeights(**{**dict(weights), "supervised_error_std": float("inf")})

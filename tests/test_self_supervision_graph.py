@@ -120,6 +120,11 @@ def test_node_count_is_bounded_by_the_eviction_policy(make_graph, eviction):
     assert gone not in g.nodes
 
 
+def test_an_unknown_eviction_policy_is_refused(make_graph):
+    with pytest.raises(ValueError, match="eviction must be one of"):
+        make_graph(eviction="newest")
+
+
 def test_foothold_count_is_bounded(make_graph):
     g = make_graph(max_footholds=3)
     for i in range(5):

@@ -180,6 +180,8 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
         with pytest.raises(StoreError, match=str(path)):
             GraphStore(path)
         assert path.read_bytes() == before, f"{path.name} was changed"
+        wal = path.with_name(path.name + "-wal")  # nor was anything written beside it, to land later
+        assert not wal.exists() or wal.stat().st_size == 0, f"{wal.name} holds writes"
     # A store of this version opens again, with what it held.
     good = tmp_path / "good.sqlite"
     graph = MissionGraph(GraphStore(good), **GRAPH)
@@ -192,3 +194,23 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
     reopened = MissionGraph(GraphStore(good), **GRAPH)
     assert len(reopened.nodes) == nodes > 0
     reopened.close()
+
+
+def test_a_write_whose_commit_fails_is_rolled_back_and_the_store_goes_on(tmp_path):
+    import sqlite3
+
+    import numpy as np
+    import pytest
+
+    from services.self_supervision.graph_store import Footprint
+
+    store = GraphStore(tmp_path / "g.sqlite")
+    # A label of a node that does not exist, its foreign key checked only at COMMIT: the commit fails.
+    store._db.execute("PRAGMA defer_foreign_keys=ON")
+    orphan = [(12345, Footprint(np.array([0, 1]), 0.5, 3.0))]
+    with pytest.raises(sqlite3.IntegrityError):
+        store.add_foothold(1, 0, (0.0, 0.0, 0.0), 0.5, 3.0, 0.02, orphan, [])
+    assert not store._db.in_transaction
+    store.add_foothold(2, 1, (1.0, 0.0, 0.0), 0.4, 2.0, 0.02, [], [])  # the next write goes through
+    assert [f.stamp_ns for f in store.load_footholds()] == [2]
+    store.close()

@@ -72,10 +72,19 @@ def test_ground_truth_maps_agree_with_patch_ids(foam_view):
 
 def test_robot_body_is_hidden_from_the_onboard_camera(foam_view):
     sim, cap, _ = foam_view
-    assert not (cap.body_ids == sim.robot.body).any()
+    outside = onboard_camera.look_at(sim.state.position + np.array([-1.0, -1.0, 0.8]), sim.state.position)
+
+    def robot_seen_from_outside() -> bool:
+        return bool((onboard_camera.capture(sim.client, cap.intrinsics, outside).body_ids == sim.robot.body).any())
+
     sim.robot.set_visible(True)
-    eye = sim.state.position + np.array([-1.0, -1.0, 0.8])
-    behind = onboard_camera.capture(sim.client, cap.intrinsics, onboard_camera.look_at(eye, sim.state.position))
-    assert (behind.body_ids == sim.robot.body).any(), "a visible robot must show from outside"
-    # The onboard camera hides it again itself.
-    assert not (sim.capture(64, 64).body_ids == sim.robot.body).any()
+    assert robot_seen_from_outside(), "a visible robot must show from outside"
+    sim.capture(64, 64)  # the onboard camera hides it itself
+    assert not robot_seen_from_outside()
+
+
+def test_look_at_straight_down_is_a_rotation():
+    T = onboard_camera.look_at(np.array([1.0, 2.0, 5.0]), np.array([1.0, 2.0, 0.0]))
+    R = T[:3, :3]
+    assert np.isfinite(T).all() and np.allclose(R.T @ R, np.eye(3)) and np.isclose(np.linalg.det(R), 1.0)
+    assert np.allclose(R[:, 2], [0.0, 0.0, -1.0])  # it looks down

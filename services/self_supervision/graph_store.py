@@ -167,10 +167,13 @@ class GraphStore:
         self._db.execute("BEGIN IMMEDIATE")
         try:
             yield self._db
+            self._db.execute("COMMIT")
         except BaseException:
-            self._db.execute("ROLLBACK")
+            # Also after a failed COMMIT (disk full, I/O error): left open, the transaction would
+            # make every later BEGIN fail.
+            if self._db.in_transaction:
+                self._db.execute("ROLLBACK")
             raise
-        self._db.execute("COMMIT")
 
     # --- writes: one transaction each --------------------------------------------------------
 

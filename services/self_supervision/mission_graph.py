@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -98,6 +98,8 @@ class MissionGraph:
     ):
         if d_main <= 0 or d_reproj <= 0 or max_nodes < 1 or max_footholds < 1:
             raise ValueError("d_main, d_reproj must be > 0 and max_nodes, max_footholds >= 1")
+        if eviction not in get_args(Eviction):
+            raise ValueError(f"eviction must be one of {get_args(Eviction)}, got {eviction!r}")
         self.store = store
         self.d_main = d_main
         self.d_reproj = d_reproj

@@ -90,6 +90,8 @@ def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     """T_world_camera (OpenCV axes) of a camera at `eye` looking at `target`, world z up in the image."""
     forward = (target - eye) / np.linalg.norm(target - eye)
     right = np.cross(forward, [0.0, 0.0, 1.0])
+    if np.linalg.norm(right) < 1e-9:  # looking straight up or down: world +y is up in the image
+        right = np.cross(forward, [0.0, 1.0, 0.0])
     right /= np.linalg.norm(right)
     T = np.eye(4)
     T[:3, :3] = np.column_stack([right, np.cross(forward, right), forward])
