@@ -175,13 +175,16 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
     other = tmp_path / "other.sqlite"
     with sqlite3.connect(other) as db:
         db.execute("CREATE TABLE nodes (id INTEGER PRIMARY KEY, stamp_ns INTEGER)")
+
+    def contents(path):  # the file and its WAL: a write may land in the WAL first
+        wal = path.with_name(path.name + "-wal")
+        return path.read_bytes(), wal.read_bytes() if wal.exists() else None
+
     for path in (corrupt, newer, other):
-        before = path.read_bytes()
+        before = contents(path)
         with pytest.raises(StoreError, match=str(path)):
             GraphStore(path)
-        assert path.read_bytes() == before, f"{path.name} was changed"
-        wal = path.with_name(path.name + "-wal")  # nor was anything written beside it, to land later
-        assert not wal.exists() or wal.stat().st_size == 0, f"{wal.name} holds writes"
+        assert contents(path) == before, f"{path.name} was changed"
     # A store of this version opens again, with what it held.
     good = tmp_path / "good.sqlite"
     graph = MissionGraph(GraphStore(good), **GRAPH)
