@@ -27,6 +27,7 @@ from evaluation.range_error import friction_range_error
 from proto import messages as m
 from proto.messages import FOOT_NAMES
 from services.decoder.stable_contact import MIN_IN, WINDOW, stable_contact
+from services.decoder.twin_estimator import PHYSICAL_RANGE
 from shared.service_core import Envelope
 
 KEEP = 64  # frames / stamps kept while waiting for their partner message
@@ -61,6 +62,13 @@ class SampleFrame:
     confidence: np.ndarray
     truth_in_distribution: np.ndarray
     iou: float
+
+
+def scored_prediction(pred: np.ndarray, truth: np.ndarray, parameter: str) -> np.ndarray:
+    """The prediction as scored: where it is not a number, the physical value farthest from the
+    truth, so a broken network cannot drop out of an error's mean (or sit inside a range)."""
+    lo, hi = PHYSICAL_RANGE[parameter]
+    return np.where(np.isfinite(pred), pred, np.where(truth - lo < hi - truth, hi, lo))
 
 
 def iou(mask: np.ndarray, truth: np.ndarray) -> float:
@@ -228,8 +236,9 @@ class MissionScorer:
         confident = pred.confidence.to_numpy().astype(bool)
         baseline = pred.confidence_baseline.to_numpy().astype(bool)
         terrain = confident & (material >= 0)
-        friction, truth = pred.friction.to_numpy(), gt.friction.to_numpy()[idx]
-        stiffness, stiffness_truth = pred.stiffness.to_numpy(), gt.stiffness.to_numpy()[idx]
+        truth, stiffness_truth = gt.friction.to_numpy()[idx], gt.stiffness.to_numpy()[idx]
+        friction = scored_prediction(pred.friction.to_numpy(), truth, "friction")
+        stiffness = scored_prediction(pred.stiffness.to_numpy(), stiffness_truth, "stiffness")
 
         def confident_error(p: np.ndarray, t: np.ndarray) -> tuple[float, np.ndarray]:
             sel = terrain & np.isfinite(t)

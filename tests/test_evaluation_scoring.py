@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from evaluation.confidence_ablation import AblationCurve, run_confidence_ablation
-from evaluation.mission_scorer import MissionScorer, iou
+from evaluation.mission_scorer import MissionScorer, iou, scored_prediction
 from evaluation.range_error import friction_range_error
 from proto import messages as m
 from proto import topics as t
@@ -26,6 +26,16 @@ def test_range_error_follows_the_paper():
     truth = np.array([0.05, 0.05, 0.9, 0.9, 0.9])
     pred = np.array([0.1, 0.5, 0.6, 0.2, 1.0])
     np.testing.assert_allclose(friction_range_error(pred, truth), [0.0, 0.3, 0.0, 0.1, 0.0])
+
+
+def test_a_prediction_that_is_not_a_number_scores_the_worst_error():
+    truth = np.array([0.05, 0.9, 0.9])
+    pred = np.array([np.nan, np.inf, 0.95])
+    np.testing.assert_allclose(friction_range_error(pred, truth), [0.8, 0.3, 0.0])  # never inside a range
+    np.testing.assert_allclose(scored_prediction(pred, truth, "friction"), [1.0, 0.0, 0.95])
+    np.testing.assert_allclose(
+        scored_prediction(np.array([np.nan, np.nan]), np.array([2.0, 8.0]), "stiffness"), [10, 1]
+    )
 
 
 def test_iou():
