@@ -72,14 +72,16 @@ def learning_loop(workdir: Path) -> list[tuple[str, str, str]]:
         g = feeder.feed([*frames, *footholds])
         _say(f"graph: {g.node_count} nodes, {g.supervised_node_count} supervised, {g.labelled_pixels} labelled px")
         runner.run_ticks(3)  # warm-up: first network, first allocations
+        before = core.status_detail()["step"]
         t0 = time.perf_counter()
         runner.run_ticks(LOOP_STEPS)
         elapsed = time.perf_counter() - t0
-        rate = LOOP_STEPS / elapsed
-        _say(
-            f"learning loop: {LOOP_STEPS} steps in {elapsed:.2f} s = {rate:.1f} Hz "
-            f"({core.status_detail()['step']} steps in all)"
-        )
+        # Training steps, not ticks: a tick whose query got no batch trains nothing.
+        trained = core.status_detail()["step"] - before
+        if trained != LOOP_STEPS:
+            raise RuntimeError(f"learning loop: {trained} training steps in {LOOP_STEPS} ticks")
+        rate = trained / elapsed
+        _say(f"learning loop: {trained} training steps in {elapsed:.2f} s = {rate:.1f} Hz")
         pixels = settings.batch_pixels
         rows.append(
             (

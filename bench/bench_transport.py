@@ -19,14 +19,16 @@ from shared.codec import Frame, decode, encode
 from shared.loopback_peers import free_port, peer, service_process
 from shared.zenoh_bus import ZenohBus
 
-SIZES = {"200 B": 200, "100 KB": 100_000, "1 MB": 1_000_000, "3 MB": 3_000_000}
-BURST = {"200 B": 4000, "100 KB": 2000, "1 MB": 600, "3 MB": 250}
+# Frame sizes on the wire; the smallest is a 1-pixel image, the message's own fields alone.
+SIZES = {"0.5 KB": 0, "100 KB": 100_000, "1 MB": 1_000_000, "3 MB": 3_000_000}
+BURST = {"0.5 KB": 4000, "100 KB": 2000, "1 MB": 600, "3 MB": 250}
 ROUNDS = 7
-PINGS = {"200 B": 300, "100 KB": 200, "1 MB": 100, "3 MB": 50}
+PINGS = {"0.5 KB": 300, "100 KB": 200, "1 MB": 100, "3 MB": 50}
+BODY_BYTES = 460  # about what a CameraFrame's fields take beside its image
 
 
 def _frame(nbytes: int) -> m.CameraFrame:
-    side = max(1, int(math.sqrt(max(nbytes - 600, 3) / 3)))
+    side = max(1, int(math.sqrt(max(nbytes - BODY_BYTES, 3) / 3)))
     img = np.random.default_rng(0).integers(0, 256, (side, side, 3), dtype=np.uint8)
     cam = m.CameraModel(
         width=side, height=side, fx=100, fy=100, cx=side / 2, cy=side / 2, T_world_camera=list(np.eye(4).ravel())
@@ -76,11 +78,16 @@ class _Side:
         return self.done.get(timeout=60)
 
 
+def wire_bytes(msg: m.CameraFrame) -> int:
+    payload, attachment = encode(msg)
+    return len(payload) + len(attachment)
+
+
 def _measure(side: _Side, label: str) -> tuple[float, float]:
     msg = _frame(SIZES[label])
-    # Raw sends the frame's image bytes as they are; ptp encodes the whole message every time
+    # Raw sends as many bytes as ptp's frame holds; ptp encodes the whole message every time
     # (the image rides uncopied beside the msgpack body) and the peer decodes and validates it.
-    raw = msg.image.data
+    raw = msg.image.data + bytes(wire_bytes(msg) - len(msg.image.data))
     for _ in range(5):
         side.send("ping", msg, raw)
         side.receive()
@@ -113,7 +120,8 @@ def run() -> list[tuple[str, str, str]]:
         time.sleep(1.0)
         sides = {mode: _Side(bus, mode) for mode in ("raw", "ptp")}
         print(f"{'payload':>8} {'mode':>4} {'msg/s':>9} {'MB/s':>8} {'p50 RTT ms':>11}", file=sys.stderr)
-        for label, nbytes in SIZES.items():
+        for label, size in SIZES.items():
+            nbytes = wire_bytes(_frame(size))
             # Rounds interleave raw and ptp, so each round's ratio compares neighbours in time;
             # timings here swing 2x from run to run, so the median ratio is what is reported.
             rounds = {"raw": [], "ptp": []}
@@ -127,7 +135,7 @@ def run() -> list[tuple[str, str, str]]:
                 print(
                     f"{label:>8} {mode:>4} {rate:>9.0f} {rate * nbytes / 1e6:>8.1f} {rtt * 1e3:>11.3f}", file=sys.stderr
                 )
-            target = ">= 0.8x raw" if nbytes >= 1_000_000 else "(report)"
+            target = ">= 0.8x raw" if size >= 1_000_000 else "(report)"
             rows.append(
                 (
                     f"transport {label}: ptp/raw throughput (median of {ROUNDS} paired rounds)",
