@@ -258,7 +258,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"{store} does not exist: is {args.run} a `make demo` run folder?")
     try:
         material_maps, visited = run_folder.load_material_maps(args.run)
-    except FileNotFoundError as e:
+    except (FileNotFoundError, ValueError) as e:
         raise SystemExit(str(e)) from None
     curve = run_confidence_ablation(store, material_maps, visited, steps=args.steps, hold_out=args.hold_out)
     # The report's own figure is the demo's run (alternate, DEFAULT_STEPS); other runs get their own name.

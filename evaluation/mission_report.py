@@ -15,6 +15,7 @@ import numpy as np  # noqa: E402
 from evaluation.confidence_ablation import HOLD_OUTS, AblationCurve, plot_ablation  # noqa: E402
 from evaluation.mission_scorer import MissionScorer  # noqa: E402
 from proto.messages import FOOT_NAMES  # noqa: E402
+from shared.atomic_file import replaced_on_success  # noqa: E402
 from shared.service_table import SERVICES  # noqa: E402
 
 TARGETS = {
@@ -23,6 +24,20 @@ TARGETS = {
     "friction_error_confident": ("<=", 0.05),
     "iou_gmm_at_step_20": (">=", 0.8),
 }
+
+
+def _json_value(value):
+    """Plain JSON: numpy scalars as numbers, and a NaN or inf (a frame without confident pixels)
+    as null, which JSON readers other than Python's accept."""
+    if isinstance(value, dict):
+        return {k: _json_value(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_value(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
 
 
 def _met(op: str, target: float, value) -> bool | None:
@@ -169,14 +184,16 @@ def write_report(
         "targets": targets,
         "frames": [f.__dict__ for f in scorer.frames],
     }
-    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    with replaced_on_success(out / "report.json") as tmp:
+        tmp.write_text(json.dumps(_json_value(report), indent=1, allow_nan=False))
     _plot_iou(scorer, out / "iou_vs_step.png")
     _plot_decoder(scorer, out / "decoder_online.png")
     _plot_frames(scorer, out / "sample_frames.png")
     _plot_rates(scorer, facts, out / "service_rates.png")
     if ablation:
         plot_ablation(ablation, out / "confidence_ablation.png")
-    (out / "report.md").write_text(_markdown(report, scorer))
+    with replaced_on_success(out / "report.md") as tmp:
+        tmp.write_text(_markdown(report, scorer))
     return report
 
 

@@ -24,6 +24,7 @@ from proto import keys
 from proto import topics as t
 from proto.messages import Header, Message, TrainingBatchRequest
 from proto.topics import Topic
+from shared.atomic_file import replaced_on_success
 from shared.bus import InMemoryBus
 from shared.codec import encode, through_the_wire
 from shared.mcap_recording import McapRecorder, read_recording
@@ -79,9 +80,9 @@ def replay_through(service: str, recording: Path, settings_overrides: dict | Non
         return published
 
 
-def fixture(service: str, kind: str) -> Path:
+def fixture(service: str, kind: str, folder: Path = FIXTURES) -> Path:
     """The replay fixture of `service`: kind 'input' or 'reference'."""
-    return FIXTURES / f"{service}_{kind}.mcap"
+    return folder / f"{service}_{kind}.mcap"
 
 
 def record_decoder_inputs(path: Path, seconds: float, seed: int) -> None:
@@ -99,13 +100,14 @@ def record_decoder_inputs(path: Path, seconds: float, seed: int) -> None:
     runner.close()
 
 
-def record_mission_inputs(services: tuple[str, ...], seconds: float, seed: int) -> None:
-    """What each of `services` reads, from one lockstep mission at MISSION_SETTINGS."""
+def record_mission_inputs(services: tuple[str, ...], seconds: float, seed: int, folder: Path) -> None:
+    """What each of `services` reads, from one lockstep mission at MISSION_SETTINGS, into `folder`."""
     from evaluation.lockstep_mission import LockstepMission
 
     bus = InMemoryBus()
     recorders = [
-        McapRecorder(bus, fixture(name, "input"), [keys.pattern(t) for t in spec(name).reads]) for name in services
+        McapRecorder(bus, fixture(name, "input", folder), [keys.pattern(t) for t in spec(name).reads])
+        for name in services
     ]
     with tempfile.TemporaryDirectory(prefix="ptp-replay-") as state:
         mission = LockstepMission(
@@ -131,13 +133,20 @@ def replay_settings(service: str, state: Path) -> dict:
     return {**MISSION_SETTINGS.get(service, {}), **store}
 
 
-def record_reference(service: str) -> None:
-    bus = InMemoryBus()
-    recorder = McapRecorder(bus, fixture(service, "reference"))
-    with tempfile.TemporaryDirectory(prefix="ptp-replay-") as state:
-        for key, frame in replay_through(service, fixture(service, "input"), replay_settings(service, Path(state))):
+def record_reference(service: str, folder: Path = FIXTURES) -> None:
+    """`service`'s reference from its input in `folder`; the old reference stays until the new one
+    is whole (re-record one service's reference alone after a change meant to alter it)."""
+    target = fixture(service, "reference", folder)
+    with (
+        replaced_on_success(target) as tmp,
+        tempfile.TemporaryDirectory(prefix="ptp-replay-") as state,
+    ):
+        published = replay_through(service, fixture(service, "input", folder), replay_settings(service, Path(state)))
+        bus = InMemoryBus()
+        recorder = McapRecorder(bus, tmp)
+        for key, frame in published:
             bus.put(key, frame, keys.topic_of(key)[1].qos)
-    recorder.close()
+        recorder.close()
 
 
 def main(argv=None) -> None:
@@ -146,11 +155,16 @@ def main(argv=None) -> None:
     parser.add_argument("--seconds", type=float, default=6.0)
     parser.add_argument("--seed", type=int, default=11)
     args = parser.parse_args(argv)
+    # Every fixture is recorded aside and moved in only once all are: a failure leaves the old set.
     FIXTURES.mkdir(parents=True, exist_ok=True)
-    record_decoder_inputs(fixture("decoder", "input"), args.seconds, args.seed)
-    record_mission_inputs(MISSION_REPLAYED, args.seconds, args.seed)
-    for service in ("decoder", *MISSION_REPLAYED):
-        record_reference(service)
+    with tempfile.TemporaryDirectory(prefix="ptp-fixtures-", dir=FIXTURES.parent) as staging:
+        folder = Path(staging)
+        record_decoder_inputs(fixture("decoder", "input", folder), args.seconds, args.seed)
+        record_mission_inputs(MISSION_REPLAYED, args.seconds, args.seed, folder)
+        for service in ("decoder", *MISSION_REPLAYED):
+            record_reference(service, folder)
+        for recorded in sorted(folder.glob("*.mcap")):
+            recorded.replace(FIXTURES / recorded.name)
     print(f"wrote {FIXTURES}")
 
 

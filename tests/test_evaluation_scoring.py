@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from evaluation.confidence_ablation import AblationCurve, run_confidence_ablation
+from evaluation.mission_report import _json_value
 from evaluation.mission_scorer import MissionScorer, iou, scored_prediction
 from evaluation.range_error import friction_range_error
 from proto import messages as m
@@ -161,3 +163,16 @@ def test_ablation_holds_out_every_second_node_or_the_older_half_never_the_newest
     assert [n.id for n in held_out_nodes(nodes[:2], 1, "alternate")] == [], "the newest stays in the graph"
     with pytest.raises(ValueError):
         run_confidence_ablation(Path("unused.sqlite"), {}, set(), hold_out="random")
+
+
+def test_the_mission_report_writes_plain_json():
+    value = {
+        "iou": np.float32(0.5),
+        "frames": [{"error": float("nan")}, {"error": np.float64(np.inf)}],
+        "n": np.int64(3),
+    }
+    assert json.loads(json.dumps(_json_value(value), allow_nan=False)) == {
+        "iou": 0.5,
+        "frames": [{"error": None}, {"error": None}],
+        "n": 3,
+    }

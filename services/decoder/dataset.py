@@ -82,7 +82,9 @@ def _episode_order(path: Path) -> tuple[str, int, str]:
 
 
 def split_files(root: Path, split: str) -> list[Path]:
-    return sorted((Path(root) / split).glob("*.h5"), key=_episode_order)
+    # A dot-name is a recording still being written (shared.atomic_file), or one a crash left.
+    files = [p for p in (Path(root) / split).glob("*.h5") if not p.name.startswith(".")]
+    return sorted(files, key=_episode_order)
 
 
 def load_split(root: Path, split: str, max_hours: float | None = None) -> list[Episode]:

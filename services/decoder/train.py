@@ -24,6 +24,7 @@ from services.decoder.dataset import LABEL_FIELDS, WindowSet, label_weights, loa
 from services.decoder.model_card import write_card
 from services.decoder.physical_decoder import MODEL_CLASSES, Checkpoint, DecoderConfig
 from services.decoder.report_figures import plot_training_curve
+from shared.atomic_file import write_replacing
 
 KIND = {"friction": "twin", "stiffness": "twin", "baseline": "baseline"}
 
@@ -97,9 +98,7 @@ def validate(model, loss_fn: WeightedLoss, windows: WindowSet, ends: np.ndarray,
 
 
 def save_atomic(obj: dict, path: Path) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save(obj, tmp)
-    tmp.replace(path)
+    write_replacing(path, lambda f: torch.save(obj, f))
 
 
 def train(args: argparse.Namespace) -> dict:

@@ -18,6 +18,7 @@ import os
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -26,6 +27,7 @@ import pybullet
 from proto.messages import Proprioception
 from services.simulator.scenarios import DECODER_SCENARIOS, SCENARIOS
 from services.simulator.simulation import CONTROL_DT, Simulation
+from shared.atomic_file import replaced_on_success
 
 PTP_VERSION = "0.1.0"  # pyproject.toml's (a test keeps them equal); the image does not install the package
 # Seed ranges per split: disjoint, so no test terrain or command sequence is seen in training.
@@ -87,9 +89,7 @@ def write_episode(root: str, episode: Episode) -> dict[str, float | int | str]:
             if float(f.attrs["sim_seconds"]) >= episode.seconds - 1e-6:
                 return {"file": episode.relative_path, "falls": int(f.attrs["falls"]), "skipped": 1}
     data = record_episode(episode)
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = path + ".tmp"
-    with h5py.File(tmp, "w") as f:
+    with replaced_on_success(Path(path)) as tmp, h5py.File(tmp, "w") as f:
         f.attrs.update(
             seed=episode.seed,
             scenario=episode.scenario,
@@ -109,7 +109,6 @@ def write_episode(root: str, episode: Episode) -> dict[str, float | int | str]:
                     compression_opts=4 if chunked else None,
                     shuffle=chunked,
                 )
-    os.replace(tmp, path)
     return {"file": episode.relative_path, "falls": int(data["falls"]), "skipped": 0}
 
 

@@ -11,27 +11,13 @@ from typing import Any
 
 import torch
 
+from shared.atomic_file import write_replacing
+
 log = logging.getLogger(__name__)
 
 
-def _replace_durably(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    # The rename is durable only once the directory entry is.
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
-
-
 def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    _replace_durably(path, lambda f: torch.save(state, f))
+    write_replacing(path, lambda f: torch.save(state, f), durable=True)
 
 
 def _run_id_path(path: Path) -> Path:
@@ -52,7 +38,7 @@ def last_run_id(path: Path) -> int | None:
 
 
 def record_run_id(path: Path, run_id: int) -> None:
-    _replace_durably(_run_id_path(path), lambda f: f.write(f"{run_id}\n".encode()))
+    write_replacing(_run_id_path(path), lambda f: f.write(f"{run_id}\n".encode()), durable=True)
 
 
 def set_aside(path: Path) -> Path:

@@ -1,0 +1,41 @@
+"""Files replaced whole: written beside their final name and renamed over it only once complete,
+so a crash mid-write leaves the previous file (or none), never a partial one."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import BinaryIO
+
+
+@contextmanager
+def replaced_on_success(path: Path, *, durable: bool = False) -> Iterator[Path]:
+    """Yields a temporary path beside ``path`` to write; once the block ends without an error it
+    replaces ``path`` (with ``durable``, its bytes and the rename are on disk when this returns).
+    On an error the temporary file is removed and ``path`` is left as it was."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # The final name's own suffix last: numpy adds ".npz" to a name without it.
+    tmp = path.with_name(f".tmp.{path.name}")
+    try:
+        yield tmp
+        if durable:
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    if durable:  # the rename is durable only once the directory entry is
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+
+
+def write_replacing(path: Path, write: Callable[[BinaryIO], object], *, durable: bool = False) -> None:
+    """``write(file)`` into a file that then replaces ``path`` whole."""
+    with replaced_on_success(path, durable=durable) as tmp, open(tmp, "wb") as f:
+        write(f)
