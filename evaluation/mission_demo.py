@@ -12,6 +12,7 @@ import json
 import sys
 import threading
 import time
+import traceback
 from collections import defaultdict
 from datetime import UTC, datetime
 from pathlib import Path
@@ -211,12 +212,22 @@ def confidence_ablation(out: Path, scorer: MissionScorer) -> AblationCurve | Non
     if not store.exists() or not scorer.visited:
         print("no Mission Graph or no material stood on: skipping the abl1 ablation", file=sys.stderr)
         return None
+    # Saved first, every frame's map kept: a rerun (or the debugging of a failed run) splits the
+    # nodes again, and takes the truth's materials from the training ones.
+    run_folder.save_material_maps(out, scorer.material_maps, scorer.visited)
     print("abl1: a fresh visual network trained on the mission's graph, IoU per learning step", flush=True)
-    curve = run_confidence_ablation(store, scorer.material_maps, set(scorer.visited))
-    # Every node's map: a rerun splits the nodes again, and takes the truth's materials from the training ones.
-    maps = {seq: scorer.material_maps[seq] for seq in curve.node_frames if seq in scorer.material_maps}
-    run_folder.save_material_maps(out, maps, scorer.visited)
-    return curve
+    return run_confidence_ablation(store, scorer.material_maps, set(scorer.visited))
+
+
+def after_the_mission(name: str, stage, failed: dict[str, str]):
+    """An evaluation stage after the mission: a failure is reported (and in the report), not
+    allowed to lose the mission's scores."""
+    try:
+        return stage()
+    except Exception as exc:  # whatever it is, the report is still written
+        failed[name] = f"{type(exc).__name__}: {exc}"[:500]
+        print(f"{name} failed, the report is written without it:\n{traceback.format_exc()}", file=sys.stderr)
+        return None
 
 
 def main(argv=None) -> int:
@@ -231,13 +242,14 @@ def main(argv=None) -> int:
     out = args.out or ROOT / "runs" / datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
     print(f"ptp demo: {args.scenario} mission for {args.duration:.0f} s of simulated time; report in {out}", flush=True)
     scorer, facts = run_mission(out, duration_s=args.duration, scenario=args.scenario, seed=args.seed)
-    ablation = confidence_ablation(out, scorer)
+    failed = facts["stages_failed"] = {}
+    ablation = after_the_mission("abl1", lambda: confidence_ablation(out, scorer), failed)
     scenarios = None
     if not args.no_scenarios:
         from evaluation.decoder_scenarios import run_decoder_scenarios
 
         print("decoder scenarios: whiteboard and foam (simulator + decoder cores, in process)", flush=True)
-        scenarios = run_decoder_scenarios(out)
+        scenarios = after_the_mission("decoder scenarios", lambda: run_decoder_scenarios(out), failed)
     from evaluation.mission_report import write_report
 
     report = write_report(out, scorer, facts, scenarios, ablation)

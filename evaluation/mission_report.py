@@ -216,6 +216,11 @@ def _markdown(report: dict, scorer: MissionScorer) -> str:
         f"{f['real_time_factor']:.2f}); {report['training_steps']} learning steps, "
         f"{report['weights_versions']} weight versions, {report['footholds_seen']} foothold labels.",
         "",
+        *[
+            line
+            for name, why in f.get("stages_failed", {}).items()
+            for line in (f"**{name} failed** and is left out: `{why}`", "")
+        ],
         "## Targets",
         "",
         "| metric | target | measured | met |",

@@ -176,3 +176,14 @@ def test_the_mission_report_writes_plain_json():
         "frames": [{"error": None}, {"error": None}],
         "n": 3,
     }
+
+
+def test_a_stage_after_the_mission_that_fails_is_recorded_and_the_demo_goes_on(capsys):
+    from evaluation.mission_demo import after_the_mission
+
+    failed: dict[str, str] = {}
+    assert after_the_mission("abl1", lambda: 1 / 0, failed) is None
+    assert failed == {"abl1": "ZeroDivisionError: division by zero"}
+    assert "abl1 failed, the report is written without it" in capsys.readouterr().err
+    assert after_the_mission("decoder scenarios", lambda: {"whiteboard": 1}, failed) == {"whiteboard": 1}
+    assert list(failed) == ["abl1"]
