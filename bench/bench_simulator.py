@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 
+from proto import topics
 from services.simulator import service
 from services.simulator.dataset_recorder import Episode, record_episode
 from services.simulator.materials import BY_NAME
@@ -19,15 +20,21 @@ def _log(msg: str) -> None:
     print(f"bench_simulator: {msg}", file=sys.stderr, flush=True)
 
 
-def _rtf(camera: bool, sim_seconds: float) -> float:
+def _rtf(camera: bool, sim_seconds: float) -> tuple[float, float | None]:
+    """Real-time factor, and with the camera the median extra time of a tick that renders a frame
+    (against the median of the ticks beside it in the same run, which render none)."""
     core = service.build_core(service.Settings(scenario="outdoor", seed=0, camera=camera))
     steps = int(sim_seconds / CONTROL_DT)
+    ticks: dict[bool, list[float]] = {True: [], False: []}
     t0 = time.perf_counter()
     for _ in range(steps):
-        core.tick()
+        t = time.perf_counter()
+        out = core.tick()
+        ticks[any(e.topic == topics.CAMERA for e in out)].append(time.perf_counter() - t)
     wall = time.perf_counter() - t0
     core.close()
-    return sim_seconds / wall
+    frame_s = float(np.median(ticks[True]) - np.median(ticks[False])) if ticks[True] else None
+    return sim_seconds / wall, frame_s
 
 
 def _tracking_error(vx: float, sim_seconds: float = 20.0) -> float:
@@ -41,11 +48,11 @@ def _tracking_error(vx: float, sim_seconds: float = 20.0) -> float:
 
 def run() -> list[tuple[str, str, str]]:
     rows = []
-    rtf_plain = _rtf(camera=False, sim_seconds=20.0)
+    rtf_plain, _ = _rtf(camera=False, sim_seconds=20.0)
     _log(f"outdoor core, no camera: {rtf_plain:.1f}x real time")
-    rtf_camera = _rtf(camera=True, sim_seconds=10.0)
-    _log(f"outdoor core, camera 224x224 at 5 Hz: {rtf_camera:.1f}x real time")
-    frame_ms = 1000 * (1 / rtf_camera - 1 / rtf_plain) / 5.0
+    rtf_camera, frame_s = _rtf(camera=True, sim_seconds=10.0)
+    frame_ms = 1000 * frame_s
+    _log(f"outdoor core, camera 224x224 at 5 Hz: {rtf_camera:.1f}x real time, {frame_ms:.1f} ms per frame")
     rows += [
         (
             "simulator real-time factor, no camera (outdoor, 1 core)",
@@ -53,7 +60,7 @@ def run() -> list[tuple[str, str, str]]:
             f"{rtf_plain:.1f}x",
         ),
         ("simulator real-time factor, camera 224^2 at 5 Hz", ">= 1", f"{rtf_camera:.1f}x"),
-        ("onboard frame render + truth maps", "20-40 ms", f"{frame_ms:.0f} ms"),
+        ("onboard frame render + truth maps (a camera tick's median extra time)", "20-40 ms", f"{frame_ms:.0f} ms"),
     ]
 
     seconds = 300.0
