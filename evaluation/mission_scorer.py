@@ -135,6 +135,7 @@ class MissionScorer:
     material_maps: OrderedDict[int, np.ndarray] = field(default_factory=OrderedDict)
 
     def __post_init__(self) -> None:
+        self._step_unknown: dict[int, list] = {}  # version -> frames scored before its step was known
         self._gt_feet: OrderedDict[int, m.GroundTruthFeet] = OrderedDict()
         self._contacts: OrderedDict[int, list[bool]] = OrderedDict()
         self._estimates: OrderedDict[int, m.DecoderEstimate] = OrderedDict()
@@ -175,10 +176,11 @@ class MissionScorer:
             _bounded_put(self._predictions, msg.frame_seq, msg)
             self._match_frame(msg.frame_seq)
         elif isinstance(msg, m.ModelWeights):
-            self.weights_step[msg.version] = msg.step
+            self._version_step(msg.version, msg.step)
         elif isinstance(msg, m.TrainingStats):
             self.training.append(msg)
-            self.weights_step.setdefault(msg.model_version, msg.step)
+            if msg.model_version not in self.weights_step:
+                self._version_step(msg.model_version, msg.step)
         elif isinstance(msg, m.GraphStats):
             self.graph = msg
         elif isinstance(msg, m.ServiceStatus):
@@ -257,7 +259,7 @@ class MissionScorer:
         target = np.array([label_mean.get(int(i), np.nan) for i in ids])[where.ravel()].reshape(material.shape)
         sel = confident & np.isfinite(target)
         label_err = float(np.abs(friction[sel] - target[sel]).mean()) if sel.any() else float("nan")
-        step = self.weights_step.get(pred.model_version, 0)
+        step = self.weights_step.get(pred.model_version, 0)  # mended by _version_step if not yet known
         score = FrameScore(
             stamp_ns=stamp,
             frame_seq=seq,
@@ -273,9 +275,10 @@ class MissionScorer:
             in_distribution_fraction=float(truth_id.mean()),
         )
         self.frames.append(score)
+        scored = [score]
         if stamp - self._last_sample_ns >= self.sample_every_s * 1e9 and pred.model_version > 0:
             self._last_sample_ns = stamp
-            self.samples.append(
+            scored.append(
                 SampleFrame(
                     seq,
                     step,
@@ -286,6 +289,16 @@ class MissionScorer:
                     score.iou_gmm,
                 )
             )
+            self.samples.append(scored[-1])
+        if pred.model_version not in self.weights_step:
+            # The prediction came before its weights message reached us (real time): the step
+            # is filled in when it does.
+            self._step_unknown.setdefault(pred.model_version, []).extend(scored)
+
+    def _version_step(self, version: int, step: int) -> None:
+        self.weights_step[version] = step
+        for frame in self._step_unknown.pop(version, []):
+            frame.training_step = step
 
     def trained_frames(self) -> list[FrameScore]:
         return [f for f in self.frames if f.model_version > 0]

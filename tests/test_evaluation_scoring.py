@@ -104,13 +104,14 @@ def test_scorer_matches_by_stamp_and_seq_and_scores_against_visited_materials():
         model_version=1,
         threshold=0.1,
     )
-    s.observe(_env(t.WEIGHTS, sample(m.ModelWeights).model_copy(update={"version": 1, "step": 2})))
     for topic, msg in ((t.DENSE_PREDICTION, pred), (t.GT_IMAGE, gt_img), (t.CAMERA, frame)):
         s.observe(_env(topic, msg))
     assert len(s.frames) == 1
     f = s.frames[0]
     assert abs(f.iou_gmm - 6 / 7) < 1e-6 and f.iou_baseline == 0.0
-    assert f.training_step == 2
+    # The weights' message came after the prediction made with them: the frame's step follows it.
+    s.observe(_env(t.WEIGHTS, sample(m.ModelWeights).model_copy(update={"version": 1, "step": 2})))
+    assert f.training_step == 2 and s.samples[0].training_step == 2
     assert abs(f.friction_error - 0.1) < 1e-6 and f.friction_range_error == 0.0
     assert s.floor_pixels == {(1, np.float32(0.8).item()): 6, (2, np.float32(0.8).item()): 1}
     assert s.vision_summary()["friction_appearance_floor"] == 0.0  # one friction per material
