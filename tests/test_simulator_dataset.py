@@ -65,8 +65,21 @@ def test_recorder_writes_the_agreed_format_with_disjoint_split_seeds(tmp_path):
         assert f["segment_start"][0] == 1
         stance = f["foot_contact"][:].astype(bool)
         assert np.abs(f["heights"][:, :, :6][stance]).mean() < 0.03
-    # A second run keeps complete files rather than re-simulating them.
+    # A second run keeps complete files rather than re-simulating them...
     assert dataset_recorder.run(args)["recording"]["sim_hours_per_wall_hour"] == 0.0
+    # ...but records again one it cannot read.
+    (tmp_path / on_disk["splits"]["val"]["files"][0]).write_bytes(b"a crash left this")
+    rerun = dataset_recorder.run(args)["recording"]
+    assert rerun["sim_hours_per_wall_hour"] > 0.0
+    with h5py.File(tmp_path / on_disk["splits"]["val"]["files"][0]) as f:
+        assert f.attrs["sim_seconds"] == 7.2
+
+
+@pytest.mark.parametrize("flag", ["--episode-seconds", "--scenario-seconds"])
+def test_recorder_refuses_episodes_shorter_than_one_control_step(flag, capsys):
+    with pytest.raises(SystemExit):
+        dataset_recorder.parse_args([flag, "0.005"])
+    assert "one control step" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -84,10 +84,15 @@ def record_episode(episode: Episode) -> dict[str, np.ndarray | float | int]:
 
 def write_episode(root: str, episode: Episode) -> dict[str, float | int | str]:
     path = os.path.join(root, episode.relative_path)
+    # An episode already recorded at this length is kept (a grown dataset keeps its episodes); one of
+    # another length, or a file that cannot be read, is recorded again, so the manifest tells the truth.
     if os.path.exists(path):
-        with h5py.File(path, "r") as f:
-            if float(f.attrs["sim_seconds"]) >= episode.seconds - 1e-6:
-                return {"file": episode.relative_path, "falls": int(f.attrs["falls"]), "skipped": 1}
+        try:
+            with h5py.File(path, "r") as f:
+                if abs(float(f.attrs["sim_seconds"]) - episode.seconds) < 1e-6:
+                    return {"file": episode.relative_path, "falls": int(f.attrs["falls"]), "skipped": 1}
+        except (OSError, KeyError, ValueError) as exc:
+            print(f"{path}: unreadable ({type(exc).__name__}: {exc}), recorded again", file=sys.stderr)
     data = record_episode(episode)
     with replaced_on_success(Path(path)) as tmp, h5py.File(tmp, "w") as f:
         f.attrs.update(
@@ -171,9 +176,8 @@ def run(args: argparse.Namespace) -> dict:
             "sim_hours_per_wall_hour": recorded_s / wall if wall > 0 else 0.0,
         },
     }
-    os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "manifest.json"), "w") as f:
-        json.dump(manifest, f, indent=1)
+    with replaced_on_success(Path(args.out) / "manifest.json") as tmp:
+        tmp.write_text(json.dumps(manifest, indent=1))
     return manifest
 
 
@@ -190,8 +194,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--scenario-seconds", type=float, default=120.0, help="length of the whiteboard and foam episodes")
     p.add_argument("--workers", type=int, default=2)
     args = p.parse_args(argv)
-    if min(args.train_hours, args.val_hours, args.test_hours) < 0 or args.episode_seconds <= 0 or args.workers < 1:
-        p.error("hours must be >= 0, episode seconds > 0 and workers >= 1")
+    shortest = min(args.episode_seconds, args.scenario_seconds)
+    if min(args.train_hours, args.val_hours, args.test_hours) < 0 or shortest < CONTROL_DT or args.workers < 1:
+        p.error(f"hours must be >= 0, episode and scenario seconds >= {CONTROL_DT} (one control step), workers >= 1")
     return args
 
 
