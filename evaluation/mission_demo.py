@@ -29,6 +29,7 @@ from services.simulator.scenarios import SCENARIOS
 from shared import service_logging
 from shared.codec import DecodeError, decode_envelope
 from shared.launcher import Launcher
+from shared.service_core import started_over
 from shared.service_table import SERVICES
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
@@ -61,6 +62,9 @@ class MissionObserver:
         self.sent_at: dict[tuple[str, int], float] = {}
         self.latency_ms: dict[str, list[float]] = defaultdict(list)
         self.sim_time_s = 0.0
+        # Set when the simulator starts over (a restarted process: stamps and frame seqs from 0):
+        # scores keyed by stamp and seq would mix the two runs, so scoring ends there.
+        self.simulator_restarted_at_s: float | None = None
         self.rejected = 0
         self._subs = [bus.subscribe(keys.pattern(topic), self._callback(topic)) for topic in SCORED_TOPICS]
         self._subs.append(bus.subscribe(keys.status_pattern(), self._on_status))
@@ -75,8 +79,12 @@ class MissionObserver:
                 return
             msg = envelope.message
             with self.lock:
-                self.arrivals[topic.name].append(now)
                 stamp = msg.header.stamp_ns
+                if topic is t.PROPRIOCEPTION and started_over(round(self.sim_time_s * 1e9), stamp):
+                    self.simulator_restarted_at_s = self.sim_time_s
+                if self.simulator_restarted_at_s is not None:
+                    return
+                self.arrivals[topic.name].append(now)
                 if topic in (t.PROPRIOCEPTION, t.CAMERA):
                     self.sent_at[(topic.name, msg.header.seq if topic is t.CAMERA else stamp)] = now
                     self.sim_time_s = max(self.sim_time_s, stamp / 1e9)
@@ -168,6 +176,13 @@ def run_mission(
             if now > deadline:
                 print(f"mission stopped at the wall-clock limit ({deadline - wall_start:.0f} s)", file=sys.stderr)
                 break
+            if observer.simulator_restarted_at_s is not None:
+                print(
+                    f"mission stopped: the simulator started over at {observer.simulator_restarted_at_s:.1f} s "
+                    f"(see {out / 'logs'}); the report scores the mission up to there",
+                    file=sys.stderr,
+                )
+                break
             if any(p.given_up for p in launcher.processes):
                 names = ", ".join(p.spec.name for p in launcher.processes if p.given_up)
                 print(f"mission stopped: {names} cannot start (see {out / 'logs'})", file=sys.stderr)
@@ -199,6 +214,7 @@ def run_mission(
         },
         "restarts": {p.spec.name: p.restarts for p in launcher.processes},
         "cannot_start": [p.spec.name for p in launcher.processes if p.given_up],
+        "simulator_restarted_at_s": observer.simulator_restarted_at_s,
         "rejected_by_observer": observer.rejected,
         "service_status": {n: st.model_dump(mode="json") for n, st in scorer.status.items()},
     }

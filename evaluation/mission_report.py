@@ -221,6 +221,14 @@ def _markdown(report: dict, scorer: MissionScorer) -> str:
             for name, why in f.get("stages_failed", {}).items()
             for line in (f"**{name} failed** and is left out: `{why}`", "")
         ],
+        *(
+            [
+                f"**The simulator started over at {f['simulator_restarted_at_s']:.1f} s**: the mission is scored up to there.",
+                "",
+            ]
+            if f.get("simulator_restarted_at_s") is not None
+            else []
+        ),
         "## Targets",
         "",
         "| metric | target | measured | met |",

@@ -188,3 +188,20 @@ def test_a_stage_after_the_mission_that_fails_is_recorded_and_the_demo_goes_on(c
     assert "abl1 failed, the report is written without it" in capsys.readouterr().err
     assert after_the_mission("decoder scenarios", lambda: {"whiteboard": 1}, failed) == {"whiteboard": 1}
     assert list(failed) == ["abl1"]
+
+
+def test_scoring_ends_where_the_simulator_starts_over():
+    from evaluation.mission_demo import MissionObserver
+    from proto import keys
+    from shared.bus import InMemoryBus
+    from shared.codec import encode
+
+    bus, scorer = InMemoryBus(), MissionScorer()
+    observer = MissionObserver(bus, scorer)
+    proprio = sample(m.Proprioception)
+    for stamp_s in (*np.arange(0.0, 5.0, 0.5), 0.0, 0.5):  # a relaunched simulator counts from 0 again
+        msg = proprio.model_copy(update={"header": _h(int(stamp_s * 1e9))})
+        bus.put(keys.key(t.PROPRIOCEPTION, "robot0"), encode(msg), t.PROPRIOCEPTION.qos)
+    assert observer.simulator_restarted_at_s == 4.5 and observer.sim_time_s == 4.5
+    assert len(observer.arrivals[t.PROPRIOCEPTION.name]) == 10  # the new run's messages are not scored
+    observer.close()
