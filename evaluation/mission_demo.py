@@ -259,7 +259,10 @@ def main(argv=None) -> int:
     print(f"ptp demo: {args.scenario} mission for {args.duration:.0f} s of simulated time; report in {out}", flush=True)
     scorer, facts = run_mission(out, duration_s=args.duration, scenario=args.scenario, seed=args.seed)
     failed = facts["stages_failed"] = {}
-    ablation = after_the_mission("abl1", lambda: confidence_ablation(out, scorer), failed)
+    if facts["simulator_restarted_at_s"] is None:
+        ablation = after_the_mission("abl1", lambda: confidence_ablation(out, scorer), failed)
+    else:  # the graph may hold frames of both runs under the same seqs, which abl1 reads truth by
+        ablation, failed["abl1"] = None, "the simulator started over: the Mission Graph mixes both runs"
     scenarios = None
     if not args.no_scenarios:
         from evaluation.decoder_scenarios import run_decoder_scenarios

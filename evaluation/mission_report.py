@@ -177,7 +177,7 @@ def write_report(
         "vision": vision,
         "graph": scorer.graph.model_dump(mode="json", exclude={"header"}) if scorer.graph else None,
         "training_steps": scorer.training[-1].step if scorer.training else 0,
-        "weights_versions": max(scorer.weights_step),
+        "weights_versions": sum(1 for v in scorer.weights_step if v > 0),  # seen (a resumed run skips some)
         "footholds_seen": scorer.footholds,
         "scenarios": scenarios,
         "confidence_ablation": {**ablation.summary(), "curve": asdict(ablation)} if ablation else None,

@@ -25,9 +25,8 @@ import numpy as np
 
 from evaluation.range_error import friction_range_error
 from proto import messages as m
-from proto.messages import FOOT_NAMES
+from proto.messages import FOOT_NAMES, PHYSICAL_RANGE
 from services.decoder.stable_contact import MIN_IN, WINDOW, stable_contact
-from services.decoder.twin_estimator import PHYSICAL_RANGE
 from shared.service_core import Envelope
 
 KEEP = 64  # frames / stamps kept while waiting for their partner message
@@ -135,7 +134,8 @@ class MissionScorer:
     material_maps: OrderedDict[int, np.ndarray] = field(default_factory=OrderedDict)
 
     def __post_init__(self) -> None:
-        self._step_unknown: dict[int, list] = {}  # version -> frames scored before its step was known
+        self._step_unknown: dict[int, list] = {}  # version -> frames scored before its weights message
+        self._weights_seen = {0}  # versions whose weights message came (0: the untrained network)
         self._gt_feet: OrderedDict[int, m.GroundTruthFeet] = OrderedDict()
         self._contacts: OrderedDict[int, list[bool]] = OrderedDict()
         self._estimates: OrderedDict[int, m.DecoderEstimate] = OrderedDict()
@@ -179,8 +179,8 @@ class MissionScorer:
             self._version_step(msg.version, msg.step)
         elif isinstance(msg, m.TrainingStats):
             self.training.append(msg)
-            if msg.model_version not in self.weights_step:
-                self._version_step(msg.model_version, msg.step)
+            # A step or more after the version's own: a stand-in until its weights message comes.
+            self.weights_step.setdefault(msg.model_version, msg.step)
         elif isinstance(msg, m.GraphStats):
             self.graph = msg
         elif isinstance(msg, m.ServiceStatus):
@@ -248,7 +248,10 @@ class MissionScorer:
 
         friction_error, sel = confident_error(friction, truth)
         stiffness_error, _ = confident_error(stiffness, stiffness_truth)
-        range_err = float(friction_range_error(friction[sel], truth[sel]).mean()) if sel.any() else float("nan")
+        # From the raw prediction: range_error places a non-number in no range (the farthest
+        # physical value could lie inside one).
+        raw = pred.friction.to_numpy()
+        range_err = float(friction_range_error(raw[sel], truth[sel]).mean()) if sel.any() else float("nan")
         if pred.model_version > 0:
             pairs, counts = np.unique(np.stack((material[sel], truth[sel]), axis=1), axis=0, return_counts=True)
             for (mid, value), n in zip(pairs.tolist(), counts.tolist(), strict=True):
@@ -290,13 +293,14 @@ class MissionScorer:
                 )
             )
             self.samples.append(scored[-1])
-        if pred.model_version not in self.weights_step:
+        if pred.model_version not in self._weights_seen:
             # The prediction came before its weights message reached us (real time): the step
             # is filled in when it does.
             self._step_unknown.setdefault(pred.model_version, []).extend(scored)
 
     def _version_step(self, version: int, step: int) -> None:
         self.weights_step[version] = step
+        self._weights_seen.add(version)
         for frame in self._step_unknown.pop(version, []):
             frame.training_step = step
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.decoder.twin_estimator import PHYSICAL_RANGE
+from proto.messages import PHYSICAL_RANGE
 
 FRICTION_RANGES = {"WB": (0.0, 0.2), "GROUND": (0.3, 1.0)}
 SCENE_SPLIT = 0.25

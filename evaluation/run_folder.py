@@ -44,5 +44,5 @@ def load_material_maps(run: Path) -> tuple[dict[int, np.ndarray], set[int]]:
     try:
         with np.load(path) as saved:
             return {int(k): saved[k] for k in saved.files if k != "visited"}, set(saved["visited"].tolist())
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
+    except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as e:
         raise ValueError(f"{path} cannot be read ({type(e).__name__}: {e})") from None

@@ -24,6 +24,7 @@ CONTROL_PERIOD_NS = 20_000_000  # proprioception's stamp step: the robot's 50 Hz
 
 FRICTION_MIN, FRICTION_MAX = 0.0, 1.0
 STIFFNESS_MIN, STIFFNESS_MAX = 1.0, 10.0
+PHYSICAL_RANGE = {"friction": (FRICTION_MIN, FRICTION_MAX), "stiffness": (STIFFNESS_MIN, STIFFNESS_MAX)}
 
 
 def _finite(x: float) -> float:

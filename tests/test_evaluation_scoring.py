@@ -116,6 +116,18 @@ def test_scorer_matches_by_stamp_and_seq_and_scores_against_visited_materials():
     assert s.floor_pixels == {(1, np.float32(0.8).item()): 6, (2, np.float32(0.8).item()): 1}
     assert s.vision_summary()["friction_appearance_floor"] == 0.0  # one friction per material
     assert len(s.samples) == 1
+    # A network gone wrong (NaN) on GROUND-like 0.4, where the farthest physical value, 1.0, lies
+    # inside GROUND's range: it must still err by the most a prediction can, not by nothing.
+    nan_pred = pred.model_copy(
+        update={"header": _h(60), "frame_seq": 8, "friction": NDArray.from_numpy(np.full((4, 4), np.nan, np.float32))}
+    )
+    gt_04 = gt_img.model_copy(
+        update={"header": _h(60), "frame_seq": 8, "friction": NDArray.from_numpy(np.where(material >= 0, 0.4, np.nan))}
+    )
+    frame_8 = frame.model_copy(update={"header": _h(60, seq=8)})
+    for topic, msg in ((t.DENSE_PREDICTION, nan_pred), (t.GT_IMAGE, gt_04), (t.CAMERA, frame_8)):
+        s.observe(_env(topic, msg))
+    assert s.frames[1].friction_range_error == pytest.approx(0.3) and s.frames[1].friction_error == pytest.approx(0.6)
 
 
 def test_appearance_floor_is_the_spread_of_truth_within_each_material():

@@ -120,7 +120,8 @@ def test_resumes_from_the_last_checkpoint(tmp_path, graph_core):
     seed_next = core.requests
     lost = train(core, graph_core, 2)  # after the checkpoint: lost by a crash, its version 5 already out
     assert [e.message.version for e in lost if e.topic == t.WEIGHTS] == [5]
-    resumed = trainer(tmp_path, checkpoint_every=4, publish_every=2, learning_rate=3e-4, weight_decay=0.0)
+    # Resumed with other settings: the skip is the crashed run's (2 versions per checkpoint), not 4 // 4.
+    resumed = trainer(tmp_path, checkpoint_every=4, publish_every=4, learning_rate=3e-4, weight_decay=0.0)
     assert resumed.step_count == 8 and resumed.requests == seed_next
     assert resumed.run_id == core.run_id, "a resumed run is the same run"
     assert all(torch.equal(resumed.net.state_dict()[k], v) for k, v in state.items())
@@ -128,10 +129,10 @@ def test_resumes_from_the_last_checkpoint(tmp_path, graph_core):
     assert [(g["lr"], g["weight_decay"]) for g in resumed.optimizer.param_groups] == [(3e-4, 0.0)]
     out = train(resumed, graph_core, 4)
     # Versions 5 and 6 may have reached inference from the lost steps: the resumed run goes on past them.
-    assert [e.message.version for e in out if e.topic == t.WEIGHTS] == [7, 8]
+    assert [e.message.version for e in out if e.topic == t.WEIGHTS] == [7]
     resumed.close()  # close checkpoints what it has
     # a crash while writing leaves a partial temporary file, never a partial checkpoint
-    (tmp_path / "ckpt.pt.tmp").write_bytes(b"\x80partial")
+    (tmp_path / ".tmp.ckpt.pt").write_bytes(b"\x80partial")
     assert trainer(tmp_path).step_count == 12
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from proto.messages import PHYSICAL_RANGE
 from services.decoder.dataset import (
     FRICTION_EDGES,
     STIFFNESS_EDGES,
@@ -43,7 +44,7 @@ from services.decoder.report_figures import (
     plot_histboth,
     plot_phy_sim,
 )
-from services.decoder.twin_estimator import PHYSICAL_RANGE, clamped
+from services.decoder.twin_estimator import clamped
 from services.simulator.scenarios import DECODER_SCENARIOS
 
 NAMES = ("friction", "stiffness", "baseline")

@@ -8,10 +8,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from proto.messages import FRICTION_MAX, FRICTION_MIN, STIFFNESS_MAX, STIFFNESS_MIN
+from proto.messages import PHYSICAL_RANGE
 from services.decoder.physical_decoder import Checkpoint, PhysicalDecoder
-
-PHYSICAL_RANGE = {"friction": (FRICTION_MIN, FRICTION_MAX), "stiffness": (STIFFNESS_MIN, STIFFNESS_MAX)}
 
 
 def clamped(parameter: str, values) -> np.ndarray:

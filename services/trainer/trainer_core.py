@@ -121,6 +121,7 @@ class TrainerCore(ServiceCore):
             for group in self.optimizer.param_groups:
                 group["lr"], group["weight_decay"] = self.config.learning_rate, self.config.weight_decay
             counters = state["run_id"], state["step"], state["version"], state["requests"]
+            ahead = int(state.get("versions_ahead", self._versions_ahead()))  # older checkpoints: this run's
         except Exception as exc:  # whatever the file holds, the trainer starts and the file is kept
             self.net = self.optimizer = None
             aside = set_aside(path)
@@ -131,8 +132,8 @@ class TrainerCore(ServiceCore):
         self.errors = errors
         self.run_id, self.step_count, self.version, self.requests = counters
         # Versions published after this checkpoint, before a crash, reached inference with other
-        # weights; new ones count on past the most there can have been (one checkpoint period's).
-        self.version += -(-self.config.checkpoint_every // self.config.publish_every)
+        # weights; new ones count on past the most the run that wrote it could publish.
+        self.version += ahead
         last = last_run_id(path)
         if last is None or last < self.run_id:  # a checkpoint from before the record was kept
             record_run_id(path, self.run_id)
@@ -150,11 +151,17 @@ class TrainerCore(ServiceCore):
                 "step": self.step_count,
                 "run_id": self.run_id,
                 "version": self.version,
+                "versions_ahead": self._versions_ahead(),
                 "requests": self.requests,
                 "error_mean": self.errors.mean,
                 "error_second_moment": self.errors.second_moment,
             },
         )
+
+    def _versions_ahead(self) -> int:
+        """The most versions this run can publish after a checkpoint at this step, before its next."""
+        c, p = self.config.checkpoint_every, self.config.publish_every
+        return (self.step_count // c + 1) * c // p - self.step_count // p
 
     def _build(self, net: VisualNetwork) -> None:
         self.net = net
