@@ -78,3 +78,23 @@ def test_a_fall_is_detected_counted_and_the_robot_reset_in_a_new_segment():
     assert r.segment_start and r.state.rotation[2, 2] > 0.95
     np.testing.assert_allclose(r.state.position[:2], [0.0, 0.0], atol=0.05)
     sim.close()
+
+
+def test_no_joint_velocity_kick_at_the_start_or_after_a_restart(monkeypatch):
+    sim = Simulation(_flat_ground((0.5, 0.0, 0.0)))
+    sent: list[np.ndarray] = []
+    apply = sim.robot.apply
+    monkeypatch.setattr(sim.robot, "apply", lambda q, dq: (sent.append(np.asarray(dq)), apply(q, dq)))
+    sim.step()  # the first step from the standing pose
+    first = np.abs(sent[0]).max()
+    pb.resetBasePositionAndOrientation(
+        sim.robot.body, [3.0, 0.0, 0.3], pb.getQuaternionFromEuler([3.0, 0, 0]), physicsClientId=sim.client
+    )
+    sim.step()  # falls: the robot restarts
+    sent.clear()
+    sim.step()
+    after_restart = np.abs(sent[0]).max()
+    walking = max(np.abs(v).max() for v in sent[1:])
+    assert first < 1.0 and after_restart < 1.0, (first, after_restart)  # was ~22 rad/s on every hip
+    assert walking > 0  # the trot's own target velocities still go through
+    sim.close()

@@ -92,7 +92,9 @@ class Simulation:
     def _restart(self, xy: tuple[float, float], yaw: float) -> None:
         self.robot.reset(xy, yaw)
         self.controller.reset()
-        self._previous_target = self.robot.standing_joints.copy()
+        # The controller's first target, not the standing pose: its nominal feet sit 2.5 cm aft, and
+        # a target velocity from the standing pose would kick every hip at ~20 rad/s on each restart.
+        self._previous_target: np.ndarray | None = None
         self._new_segment = True
         self.state = self.robot.state()
 
@@ -118,7 +120,8 @@ class Simulation:
         measured = np.array([*st.linear_velocity_base[:2], st.angular_velocity_base[2]])
         for _ in range(SUBSTEPS):
             target = self.controller.advance(PHYSICS_DT, measured)
-            self.robot.apply(target, (target - self._previous_target) / PHYSICS_DT)
+            previous = target if self._previous_target is None else self._previous_target
+            self.robot.apply(target, (target - previous) / PHYSICS_DT)
             self._previous_target = target
             pb.stepSimulation(physicsClientId=self.client)
         self.steps += 1
