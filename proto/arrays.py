@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 DType = Literal["uint8", "uint16", "int16", "int32", "int64", "float16", "float32", "float64", "bool"]
+_ITEMSIZE = {name: np.dtype(name).itemsize for name in get_args(DType)}  # looked up on every array decoded
 
 # Bounds keep a malformed or hostile payload from allocating unbounded memory.
 MAX_ARRAY_BYTES = 64 * 1024 * 1024
@@ -34,7 +35,7 @@ class NDArray(BaseModel):
         for d in self.shape:
             if d < 0 or d > MAX_DIM:
                 raise ValueError(f"dimension {d} outside [0, {MAX_DIM}]")
-        expected = math.prod(self.shape) * np.dtype(self.dtype).itemsize
+        expected = math.prod(self.shape) * _ITEMSIZE[self.dtype]
         if expected != len(self.data):
             raise ValueError(f"data has {len(self.data)} bytes but shape {self.shape} x {self.dtype} needs {expected}")
         return self

@@ -42,6 +42,8 @@ class DecodeError(ValueError):
 
 
 _SCALARS = (int, float, str, bool, bytes, type(None))
+# Exact types, for the per-field test below: a scalar field is taken as it is, without a call.
+_SCALAR_TYPES = frozenset(_SCALARS)
 
 
 def _tree(value: Any, arrays: list[tuple[list, NDArray]]) -> Any:
@@ -53,12 +55,14 @@ def _tree(value: Any, arrays: list[tuple[list, NDArray]]) -> Any:
         arrays.append((ref, value))
         return {_ND: ref}
     if isinstance(value, BaseModel):
-        return {k: _tree(v, arrays) for k, v in value.__dict__.items()}
-    if isinstance(value, (list, tuple)):
-        return [_tree(v, arrays) for v in value]
-    if isinstance(value, dict):
-        return {k: _tree(v, arrays) for k, v in value.items()}
-    return value
+        items = value.__dict__.items()
+    elif isinstance(value, dict):
+        items = value.items()
+    elif isinstance(value, (list, tuple)):
+        return [v if type(v) in _SCALAR_TYPES else _tree(v, arrays) for v in value]
+    else:
+        return value
+    return {k: v if type(v) in _SCALAR_TYPES else _tree(v, arrays) for k, v in items}
 
 
 def encode(message: Message) -> Frame:
