@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from proto.arrays import NDArray
 
@@ -27,13 +27,8 @@ STIFFNESS_MIN, STIFFNESS_MAX = 1.0, 10.0
 PHYSICAL_RANGE = {"friction": (FRICTION_MIN, FRICTION_MAX), "stiffness": (STIFFNESS_MIN, STIFFNESS_MAX)}
 
 
-def _finite(x: float) -> float:
-    if not math.isfinite(x):
-        raise ValueError("value must be finite")
-    return x
-
-
-Finite = Annotated[float, AfterValidator(_finite)]
+# Checked in pydantic-core, not a Python call per value: proprioception alone carries ~60 floats.
+Finite = Annotated[float, Field(allow_inf_nan=False)]
 Friction = Annotated[float, Field(ge=FRICTION_MIN, le=FRICTION_MAX)]
 Stiffness = Annotated[float, Field(ge=STIFFNESS_MIN, le=STIFFNESS_MAX)]
 Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
@@ -299,7 +294,7 @@ class ModelWeights(Message):
     supervised_error_mean: Finite = Field(
         description="running mean of reconstruction error on supervised pixels (WVN baseline)"
     )
-    supervised_error_std: Annotated[float, Field(ge=0), AfterValidator(_finite)] = Field(
+    supervised_error_std: Annotated[float, Field(ge=0, allow_inf_nan=False)] = Field(
         description="running std of the same"
     )
     architecture: dict[str, int] = Field(description="feature_dim and hidden sizes")
