@@ -56,8 +56,11 @@ class Header(BaseModel):
 class Message(BaseModel):
     """Base of every message: unknown fields are errors, not silently dropped data."""
 
-    # JSON (MCAP recordings, `ptp echo`) carries bytes as base64 so it round-trips.
-    model_config = ConfigDict(extra="forbid", frozen=True, ser_json_bytes="base64", val_json_bytes="base64")
+    # JSON (MCAP recordings) carries bytes as base64 and NaN / inf as themselves, so it round-trips
+    # (a status detail may be NaN: a loss before the first step).
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, ser_json_bytes="base64", val_json_bytes="base64", ser_json_inf_nan="constants"
+    )
 
     header: Header
 

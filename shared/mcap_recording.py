@@ -7,18 +7,25 @@ publish_time the message's header stamp (simulation time).
 from __future__ import annotations
 
 import json
+import logging
+import os
 import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
 from mcap.reader import make_reader
+from mcap.records import Channel as McapChannel
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 from proto import keys
 from proto.messages import Message
 from shared.bus import Bus
 from shared.codec import DecodeError, Frame, decode_envelope, encode
+
+log = logging.getLogger(__name__)
 
 
 class McapRecorder:
@@ -81,14 +88,54 @@ class RecordingError(ValueError):
     """A file that is not a ptp MCAP recording."""
 
 
+_MCAP_MAGIC = b"\x89MCAP0\r\n"  # opens and closes a finished MCAP file
+
+
+def _finished(f) -> bool:
+    f.seek(0, os.SEEK_END)
+    if f.tell() < 2 * len(_MCAP_MAGIC):
+        return False
+    f.seek(-len(_MCAP_MAGIC), os.SEEK_END)
+    finished = f.read() == _MCAP_MAGIC
+    f.seek(0)
+    return finished
+
+
+def _records_of_an_unfinished_file(path: Path, f):
+    """(log_time, topic, data) of every message in the chunks written whole, in write order: a
+    recorder killed before it finished its file (power cut, SIGKILL) loses only its last chunk."""
+    channels: dict[int, str] = {}
+    n = 0
+    try:
+        for record in StreamReader(f).records:
+            if isinstance(record, McapChannel):
+                channels[record.id] = record.topic
+            elif isinstance(record, McapMessage):
+                n += 1
+                yield record.log_time, channels[record.channel_id], record.data
+    except Exception as exc:  # the cut-off tail: struct.error, EndOfFile, a bad CRC...
+        if not n:
+            raise RecordingError(f"{path}: not an MCAP file, or a truncated one: {type(exc).__name__}: {exc}") from None
+    log.warning("%s was not finished (its recorder was killed?): read %d messages of its whole chunks", path, n)
+
+
+def _records(path: Path, f):
+    if not _finished(f):
+        yield from _records_of_an_unfinished_file(path, f)
+        return
+    for _schema, channel, record in make_reader(f).iter_messages(log_time_order=True):
+        yield record.log_time, channel.topic, record.data
+
+
 def read_recording(path: Path):
     """(log_time_ns, key, message) in log-time order; RecordingError for a file that is not one."""
     with open(path, "rb") as f:
         try:
-            reader = make_reader(f)
-            for _schema, channel, record in reader.iter_messages(log_time_order=True):
-                _robot, topic = keys.topic_of(channel.topic)
-                yield record.log_time, channel.topic, topic.message.model_validate_json(record.data)
+            for log_time, key, data in _records(path, f):
+                _robot, topic = keys.topic_of(key)
+                yield log_time, key, topic.message.model_validate_json(data)
+        except RecordingError:
+            raise
         except ValueError as exc:  # keys.KeyError_ and pydantic's errors among them
             raise RecordingError(f"{path}: not a ptp recording: {exc}") from None
         except Exception as exc:  # the MCAP reader raises struct.error and its own types on a foreign file

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
+import signal
 import sys
 import threading
 import time
@@ -32,6 +34,8 @@ def _summary(message: m.Message) -> dict:
             return [walk(v) for v in value]
         if isinstance(value, bytes):
             return f"<{len(value)} bytes>"
+        if isinstance(value, float) and not math.isfinite(value):
+            return None  # plain JSON for other tools (jq reads no NaN)
         return value
 
     return walk(message.model_dump())
@@ -41,9 +45,11 @@ def cmd_status(args) -> None:
     from shared.status_monitor import StatusMonitor
 
     monitor = StatusMonitor()
-    time.sleep(args.wait)
-    print(monitor.table())
-    monitor.close()
+    try:
+        time.sleep(args.wait)
+        print(monitor.table())
+    finally:  # its Zenoh session would keep the process alive
+        monitor.close()
 
 
 def cmd_echo(args) -> None:
@@ -77,14 +83,18 @@ def cmd_record(args) -> None:
     bus = ZenohBus(build_config())
     recorder = McapRecorder(bus, args.out, [args.key])
     print(f"recording {args.key} to {args.out}; Ctrl-C to stop", file=sys.stderr)
+    # A SIGTERM (kill, timeout, docker stop) ends it as Ctrl-C does: the file is finished, readable.
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         end = time.monotonic() + args.duration if args.duration else None
         while end is None or time.monotonic() < end:
             time.sleep(0.5)
     except KeyboardInterrupt:
         pass
-    recorder.close()
-    bus.close()
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the file short
+        recorder.close()
+        bus.close()
     print(f"{recorder.count} messages written ({recorder.skipped} undecodable skipped)", file=sys.stderr)
 
 
@@ -92,10 +102,14 @@ def cmd_replay(args) -> None:
     from shared.mcap_recording import replay
 
     bus = ZenohBus(build_config())
-    time.sleep(0.5)  # let subscribers connect before the first message
-    n = replay(bus, args.recording, speed=None if args.fast else args.speed)
-    bus.close()
-    print(f"{n} messages replayed", file=sys.stderr)
+    try:
+        time.sleep(0.5)  # let subscribers connect before the first message
+        n = replay(bus, args.recording, speed=None if args.fast else args.speed)
+        print(f"{n} messages replayed", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("replay stopped", file=sys.stderr)
+    finally:
+        bus.close()
 
 
 def _send(topic, message: m.Message, robot: str) -> str:
@@ -127,6 +141,13 @@ def cmd_release(args) -> None:
     print(f"sent a release on {key}: the robot follows its scenario's schedule again", file=sys.stderr)
 
 
+def _positive(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text}: must be a positive number")
+    return value
+
+
 def main(argv=None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["up"]:  # the launcher parses its own options, before or after the names
@@ -138,7 +159,7 @@ def main(argv=None) -> None:
     sub = parser.add_subparsers(dest="cmd", required=True)
     sub.add_parser("up", help="start services (all, or those named; ptp up --help)")  # run above
     p = sub.add_parser("status", help="every service's liveliness, rate and rejected count")
-    p.add_argument("--wait", type=float, default=1.5, help="seconds to listen for status messages")
+    p.add_argument("--wait", type=_positive, default=1.5, help="seconds to listen for status messages")
     p.set_defaults(fn=cmd_status)
     p = sub.add_parser("echo", help="decode and print a key expression")
     p.add_argument("key", help=f"key expression, e.g. {keys.pattern(t.FOOTHOLD)} or {keys.everything()}")
@@ -152,7 +173,7 @@ def main(argv=None) -> None:
     p.set_defaults(fn=cmd_record)
     p = sub.add_parser("replay", help="publish an MCAP recording back in time order")
     p.add_argument("recording", type=Path)
-    p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument("--speed", type=_positive, default=1.0, help="times real time (--fast: as fast as possible)")
     p.add_argument("--fast", action="store_true", help="as fast as possible")
     p.set_defaults(fn=cmd_replay)
     p = sub.add_parser("command", help="send a velocity command (operator override)")

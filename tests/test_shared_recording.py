@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 from mcap.reader import make_reader
 
 from proto import keys
 from proto import messages as m
-from proto.topics import ALL_TOPICS
+from proto import topics as t
+from proto.topics import ALL_TOPICS, status_topic
 from shared.bus import InMemoryBus
 from shared.codec import decode_envelope, encode
 from shared.mcap_recording import McapRecorder, read_recording, replay
@@ -86,3 +88,57 @@ def test_a_file_that_is_not_a_recording_is_one_error_line(tmp_path, monkeypatch,
         assert exit_info.value.code == 2
         err = capsys.readouterr().err
         assert err.startswith("ptp replay: error:") and str(path) in err and "Traceback" not in err
+
+
+def test_an_unfinished_recording_gives_back_its_whole_chunks(tmp_path):
+    path = tmp_path / "killed.mcap"
+    bus = InMemoryBus()
+    recorder = McapRecorder(bus, path)
+    sent = []
+    for i in range(300):  # about 5 MB of base64 images: several of the writer's 1 MB chunks
+        msg = sample(m.CameraFrame, i, size=64)
+        bus.put(keys.key(t.CAMERA, "robot0"), encode(msg), t.CAMERA.qos)
+        sent.append(msg)
+    recorder.close()
+    whole = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(whole[: len(whole) * 2 // 3])  # killed mid-write: no footer, a chunk cut short
+    back = [msg for _t, _k, msg in read_recording(cut)]
+    assert 0 < len(back) < len(sent) and back == sent[: len(back)]
+
+
+def test_a_status_whose_detail_is_not_a_number_round_trips(tmp_path):
+    status = sample(m.ServiceStatus).model_copy(update={"detail": {"loss_total": float("nan"), "rate": float("inf")}})
+    path = tmp_path / "status.mcap"
+    bus = InMemoryBus()
+    recorder = McapRecorder(bus, path)
+    topic = status_topic(status.service)
+    bus.put(keys.key(topic, "robot0"), encode(status), topic.qos)
+    recorder.close()
+    ((_, _, back),) = read_recording(path)
+    assert math.isnan(back.detail["loss_total"]) and back.detail["rate"] == math.inf
+
+
+def test_ptp_record_stopped_by_sigterm_leaves_a_finished_file(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from shared.loopback_peers import free_port, peer_env
+
+    out = tmp_path / "rec.mcap"
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "shared.ptp_command", "record", str(out)],
+        cwd=root,
+        env={**os.environ, "PYTHONPATH": str(root), **peer_env(free_port(), [])},
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert "recording" in proc.stderr.readline()
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(20) == 0
+    assert out.read_bytes().endswith(b"\x89MCAP0\r\n")  # finished: footer and closing magic
+    assert list(read_recording(out)) == []
