@@ -60,7 +60,7 @@ def main(name: str, argv: Sequence[str] | None = None) -> None:
         service_logging.configure(name, settings.log_level)
         settings.configure_process()
         config = build_config(spec.port)
-    except _CANNOT_START as exc:
+    except (*_CANNOT_START, zenoh.ZError) as exc:  # a ZError here: a missing ZENOH_CONFIG, a malformed endpoint
         _cannot_start(name, exc, service_table.EXIT_CANNOT_START)
     try:
         bus = ZenohBus(config)

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import time
+from pathlib import Path
 
 import pytest
 
 from proto import keys
 from shared.launcher import Launcher
 from shared.loopback_peers import free_port, peer, peer_env, service_process
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
@@ -80,3 +84,17 @@ def test_settings_come_from_defaults_env_and_cli(monkeypatch):
     assert Settings(_cli_parse_args=["--contact-min", "2"]).contact_min == 2
     with pytest.raises(ValueError):
         Settings(_cli_parse_args=["--contact-min", "-1"])
+
+
+def test_a_missing_zenoh_config_file_is_a_service_that_cannot_start(tmp_path):
+    import subprocess
+    import sys
+
+    from shared.service_table import EXIT_CANNOT_START
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "ZENOH_CONFIG": str(tmp_path / "missing.json5")}
+    done = subprocess.run(
+        [sys.executable, "-m", "services.decoder"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == EXIT_CANNOT_START  # the launcher does not restart it
+    assert "decoder: cannot start" in done.stderr and "Traceback" not in done.stderr
