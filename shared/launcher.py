@@ -100,7 +100,8 @@ class Launcher:
         log_dir: Path | None = None,
     ):
         specs = [spec(n) for n in names] if names else list(SERVICES)
-        base_env = {**os.environ, **(env or {}), "PYTHONPATH": str(ROOT)}
+        # PTP_LAUNCHER_PID: a service stops when this process dies, however it dies (service_main).
+        base_env = {**os.environ, **(env or {}), "PYTHONPATH": str(ROOT), "PTP_LAUNCHER_PID": str(os.getpid())}
         self.processes = [ManagedProcess(s, base_env, log_dir) for s in specs]
         self._stop = threading.Event()
 

@@ -9,8 +9,10 @@ another copy running) exits 1 before anything is loaded, and is restarted with b
 
 from __future__ import annotations
 
+import ctypes
 import importlib
 import logging
+import os
 import signal
 import sys
 import threading
@@ -42,6 +44,19 @@ def _cannot_start(name: str, exc: BaseException, code: int):
     raise SystemExit(code)
 
 
+def _stop_with_the_launcher() -> None:
+    """Under a launcher (PTP_LAUNCHER_PID), have the kernel send SIGTERM when the launcher dies,
+    even by SIGKILL: an orphaned service would hold its port, and the next launcher's copy would
+    restart forever on "address in use"."""
+    launcher = os.environ.get("PTP_LAUNCHER_PID")
+    if not launcher or not sys.platform.startswith("linux"):
+        return
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    if os.getppid() != int(launcher):  # it died before we asked
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def main(name: str, argv: Sequence[str] | None = None) -> None:
     spec, module = load_service(name)
     args = list(sys.argv[1:] if argv is None else argv)
@@ -55,6 +70,7 @@ def main(name: str, argv: Sequence[str] | None = None) -> None:
     # From the start: a signal while models load stops the service once they have loaded.
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
+    _stop_with_the_launcher()
     try:
         settings = module.Settings(_cli_parse_args=args, _cli_prog_name=f"python -m {spec.module}")
         service_logging.configure(name, settings.log_level)

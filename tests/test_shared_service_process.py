@@ -98,3 +98,41 @@ def test_a_missing_zenoh_config_file_is_a_service_that_cannot_start(tmp_path):
     )
     assert done.returncode == EXIT_CANNOT_START  # the launcher does not restart it
     assert "decoder: cannot start" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_services_stop_when_their_launcher_is_killed(tmp_path):
+    import re
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT), **peer_env(free_port(), [])}
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "shared.ptp_command", "up", "decoder"],
+        cwd=ROOT,
+        env=env,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    started = None
+    for line in launcher.stderr:
+        started = re.search(r"started decoder \(pid (\d+)\)", line)
+        if started:
+            break
+    assert started, "the launcher started the decoder"
+    child = int(started.group(1))
+    time.sleep(1.0)
+    launcher.kill()  # SIGKILL: no chance to stop its children itself
+    launcher.wait(10)
+
+    def gone() -> bool:
+        try:
+            return Path(f"/proc/{child}/status").read_text().split("State:")[1].split()[0] in ("Z", "X")
+        except FileNotFoundError:
+            return True
+
+    deadline = time.monotonic() + 30
+    while not gone() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    if not gone():
+        os.kill(child, signal.SIGKILL)  # not left behind for the tests after this one
+        raise AssertionError("the orphaned decoder kept running")
