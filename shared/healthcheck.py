@@ -1,16 +1,53 @@
-"""Container health check: exit 0 when the named service's liveliness token is visible.
+"""Container health check: exit 0 when the named service is alive and working.
 
 python -m shared.healthcheck <service> [robot]
+
+Alive: its liveliness token is visible (its Zenoh session is up). Working: a status message of
+it arrives within STATUS_WAIT_S and does not say ``error`` (a core failing on what it handles, or
+stuck so that no status comes, is unhealthy though its session lives). The robot defaults to the
+one the service itself reads from PTP_<SERVICE>_ROBOT, else robot0.
 """
 
 from __future__ import annotations
 
+import os
 import sys
+import threading
 
 from proto import keys
+from proto.topics import status_topic
+from shared.codec import DecodeError, decode
 from shared.service_table import spec
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
+
+STATUS_WAIT_S = 2.5  # status comes every second by default; the container allows the check 5 s
+
+
+def check(bus: ZenohBus, service: str, robot: str) -> tuple[bool, str]:
+    """(healthy, why) of `service` for `robot` on `bus`."""
+    topic = status_topic(service)
+    heard = threading.Event()
+    state: list[str] = []
+
+    def on_status(key: str, frame) -> None:
+        try:
+            state.append(decode(frame, topic.message, key).state)
+        except DecodeError:
+            return
+        heard.set()
+
+    sub = bus.subscribe(keys.key(topic, robot), on_status)
+    try:
+        if keys.liveliness(robot, service) not in bus.alive(keys.liveliness_pattern(), 2.0):
+            return False, "not alive (no liveliness token)"
+        if not heard.wait(STATUS_WAIT_S):
+            return False, f"alive, but no status in {STATUS_WAIT_S} s (stuck?)"
+        if state[-1] == "error":
+            return False, "alive, but its status says error (its log says why)"
+        return True, f"alive, {state[-1]}"
+    finally:
+        sub.close()
 
 
 def main() -> int:
@@ -18,14 +55,14 @@ def main() -> int:
         print(__doc__.strip(), file=sys.stderr)
         return 2
     service = spec(sys.argv[1]).name  # an unknown name exits with the list of services
-    robot = sys.argv[2] if len(sys.argv) > 2 else "robot0"
+    robot = sys.argv[2] if len(sys.argv) > 2 else os.environ.get(f"PTP_{service.upper()}_ROBOT", "robot0")
     bus = ZenohBus(build_config())
     try:
-        alive = keys.liveliness(robot, service) in bus.alive(keys.liveliness_pattern(), 2.0)
+        healthy, why = check(bus, service, robot)
     finally:
         bus.close()
-    print(f"{service}: {'alive' if alive else 'not alive'}")
-    return 0 if alive else 1
+    print(f"{service} ({robot}): {why}")
+    return 0 if healthy else 1
 
 
 if __name__ == "__main__":

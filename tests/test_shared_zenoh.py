@@ -170,3 +170,37 @@ def test_publisher_carries_on_when_a_subscriber_process_is_killed():
             proc.kill()
         publisher.close()
         live.close()
+
+
+def test_healthcheck_wants_a_live_session_and_a_status_that_is_not_error(two_peers):
+    from shared.healthcheck import check
+
+    a, b = two_peers
+    assert check(a, "self_supervision", "r1") == (False, "not alive (no liveliness token)")
+    token = b.declare_liveliness(keys.liveliness("r1", "self_supervision"))  # a session, but no working core
+    time.sleep(0.3)
+    healthy, why = check(a, "self_supervision", "r1")
+    assert not healthy and "no status" in why
+    token.close()
+    runner = ServiceRunner(ProbeCore(), PROBE_SPEC, b, ServiceSettings(robot="r1", status_period_s=0.2))
+    runner.start()
+    stop = threading.Event()
+    th = threading.Thread(target=runner.run, args=(stop,))
+    th.start()
+    try:
+        assert wait_for(lambda: check(a, "self_supervision", "r1")[0], 10.0)
+        status_key = keys.key(t.status_topic("self_supervision"), "r1")
+        failing = sample(m.ServiceStatus).model_copy(update={"service": "self_supervision", "state": "error"})
+        stop.set()  # the runner stops publishing its own status; one that says error comes instead
+        th.join(2.0)
+        publisher = threading.Thread(
+            target=lambda: [(b.put(status_key, encode(failing), QoS.RELIABLE), time.sleep(0.2)) for _ in range(20)]
+        )
+        publisher.start()
+        healthy, why = check(a, "self_supervision", "r1")
+        publisher.join()
+        assert not healthy and "error" in why
+    finally:
+        stop.set()
+        th.join(2.0)
+        runner.close()
