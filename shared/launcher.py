@@ -23,6 +23,7 @@ from shared.service_table import EXIT_CANNOT_START, SERVICES, ServiceSpec, spec
 log = logging.getLogger("launcher")
 ROOT = Path(__file__).resolve().parents[1]
 STOP_GRACE_S = 5.0
+MAX_LOG_BYTES = 64 * 1024 * 1024  # a service log is set aside (as <name>.log.1) when it starts beyond this
 
 
 def service_command(s: ServiceSpec) -> list[str]:
@@ -48,7 +49,10 @@ class ManagedProcess:
         out = None
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
-            self._log_file = open(self.log_dir / f"{self.spec.name}.log", "ab")  # noqa: SIM115 - lives with the process
+            path = self.log_dir / f"{self.spec.name}.log"
+            if path.exists() and path.stat().st_size > MAX_LOG_BYTES:  # one old log kept beside it
+                path.replace(path.with_name(path.name + ".1"))
+            self._log_file = open(path, "ab")  # noqa: SIM115 - lives with the process
             out = self._log_file
         self.proc = subprocess.Popen(cmd, cwd=ROOT, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None)
         self.started_at = time.monotonic()

@@ -59,9 +59,11 @@ class McapRecorder:
         try:
             envelope = decode_envelope(key, frame)
         except DecodeError:
-            self.skipped += 1
+            with self._lock:  # samples arrive on several Zenoh threads
+                self.skipped += 1
             return
         topic, message = envelope.topic, envelope.message
+        data = message.model_dump_json().encode()  # the costly part, outside the lock
         with self._lock:
             if self._file.closed:
                 return
@@ -72,7 +74,7 @@ class McapRecorder:
                 log_time=self._last_log_time,
                 publish_time=message.header.stamp_ns,
                 sequence=message.header.seq % 2**32,
-                data=message.model_dump_json().encode(),
+                data=data,
             )
             self.count += 1
 

@@ -41,7 +41,11 @@ def test_service_stops_cleanly_within_2_s(tmp_path, signum):
         watcher.close()
 
 
-def test_launcher_restarts_a_crashing_service_with_back_off(tmp_path):
+def test_launcher_restarts_a_crashing_service_with_back_off(tmp_path, monkeypatch):
+    from shared import launcher as launcher_module
+
+    monkeypatch.setattr(launcher_module, "MAX_LOG_BYTES", 5000)
+    (tmp_path / "decoder.log").write_bytes(b"an old run's lines\n" * 500)  # beyond the cap: set aside at start
     taken = free_port()
     holder = peer(taken, [])  # the decoder's listen port is taken: its session cannot open, exit 1
     launcher = Launcher(["decoder"], env=peer_env(taken, []), log_dir=tmp_path)
@@ -55,6 +59,7 @@ def test_launcher_restarts_a_crashing_service_with_back_off(tmp_path):
         assert p.backoff_s >= 4.0 and not p.given_up  # doubled after each crash
         log = (tmp_path / "decoder.log").read_text()
         assert "decoder: cannot start" in log and "is another decoder running?" in log
+        assert "an old run's lines" not in log and (tmp_path / "decoder.log.1").read_bytes().count(b"old run") == 500
     finally:
         launcher.request_stop()
         th.join(10)
