@@ -3,7 +3,7 @@
 python -m shared.healthcheck <service> [robot]
 
 Alive: its liveliness token is visible (its Zenoh session is up). Working: a status message of
-it arrives within STATUS_WAIT_S and does not say ``error`` (a core failing on what it handles, or
+it arrives within STATUS_WAIT_S (or 2.5 of its status periods) and does not say ``error`` (a core failing on what it handles, or
 stuck so that no status comes, is unhealthy though its session lives). The robot defaults to the
 one the service itself reads from PTP_<SERVICE>_ROBOT, else robot0.
 """
@@ -22,10 +22,12 @@ from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
 
 STATUS_WAIT_S = 2.5  # status comes every second by default; the container allows the check 5 s
+STATUS_PERIODS_WAITED = 2.5  # a service set to a slower status period is waited for as long
 
 
-def check(bus: ZenohBus, service: str, robot: str) -> tuple[bool, str]:
+def check(bus: ZenohBus, service: str, robot: str, status_period_s: float = 1.0) -> tuple[bool, str]:
     """(healthy, why) of `service` for `robot` on `bus`."""
+    wait_s = max(STATUS_WAIT_S, STATUS_PERIODS_WAITED * status_period_s)
     topic = status_topic(service)
     heard = threading.Event()
     state: list[str] = []
@@ -41,8 +43,8 @@ def check(bus: ZenohBus, service: str, robot: str) -> tuple[bool, str]:
     try:
         if keys.liveliness(robot, service) not in bus.alive(keys.liveliness_pattern(), 2.0):
             return False, "not alive (no liveliness token)"
-        if not heard.wait(STATUS_WAIT_S):
-            return False, f"alive, but no status in {STATUS_WAIT_S} s (stuck?)"
+        if not heard.wait(wait_s):
+            return False, f"alive, but no status in {wait_s:g} s (stuck?)"
         if state[-1] == "error":
             return False, "alive, but its status says error (its log says why)"
         return True, f"alive, {state[-1]}"
@@ -55,10 +57,12 @@ def main() -> int:
         print(__doc__.strip(), file=sys.stderr)
         return 2
     service = spec(sys.argv[1]).name  # an unknown name exits with the list of services
-    robot = sys.argv[2] if len(sys.argv) > 2 else os.environ.get(f"PTP_{service.upper()}_ROBOT", "robot0")
+    prefix = f"PTP_{service.upper()}_"  # what the service itself reads
+    robot = sys.argv[2] if len(sys.argv) > 2 else os.environ.get(prefix + "ROBOT", "robot0")
+    period = float(os.environ.get(prefix + "STATUS_PERIOD_S", 1.0))
     bus = ZenohBus(build_config())
     try:
-        healthy, why = check(bus, service, robot)
+        healthy, why = check(bus, service, robot, period)
     finally:
         bus.close()
     print(f"{service} ({robot}): {why}")

@@ -49,6 +49,8 @@ class ManagedProcess:
         out = None
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
+            if self._log_file is not None:  # the last run's: a service restarting for days must not run out of files
+                self._log_file.close()
             path = self.log_dir / f"{self.spec.name}.log"
             if path.exists() and path.stat().st_size > MAX_LOG_BYTES:  # one old log kept beside it
                 path.replace(path.with_name(path.name + ".1"))

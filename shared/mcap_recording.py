@@ -33,7 +33,9 @@ class McapRecorder:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = Writer(self._file)
+        # Chunks of 256 KB: a recorder killed before it finishes its file loses at most its last one
+        # (a status-only recording fills one in minutes, not in the hour a 1 MB chunk would take).
+        self._writer = Writer(self._file, chunk_size=256 * 1024)
         self._writer.start(profile="", library="ptp")
         self._schemas: dict[type, int] = {}
         self._channels: dict[str, int] = {}

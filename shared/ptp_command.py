@@ -80,19 +80,20 @@ def cmd_echo(args) -> None:
 def cmd_record(args) -> None:
     from shared.mcap_recording import McapRecorder
 
-    bus = ZenohBus(build_config())
-    recorder = McapRecorder(bus, args.out, [args.key])
-    print(f"recording {args.key} to {args.out}; Ctrl-C to stop", file=sys.stderr)
     # A SIGTERM (kill, timeout, docker stop) ends it as Ctrl-C does: the file is finished, readable.
     signal.signal(signal.SIGTERM, signal.default_int_handler)
+    bus = ZenohBus(build_config())
+    recorder = McapRecorder(bus, args.out, [args.key])
     try:
+        print(f"recording {args.key} to {args.out}; Ctrl-C to stop", file=sys.stderr, flush=True)
         end = time.monotonic() + args.duration if args.duration else None
         while end is None or time.monotonic() < end:
             time.sleep(0.5)
     except KeyboardInterrupt:
         pass
     finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the file short
+        for signum in (signal.SIGINT, signal.SIGTERM):  # a second one must not cut the file short
+            signal.signal(signum, signal.SIG_IGN)
         recorder.close()
         bus.close()
     print(f"{recorder.count} messages written ({recorder.skipped} undecodable skipped)", file=sys.stderr)

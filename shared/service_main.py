@@ -48,13 +48,14 @@ def _stop_with_the_launcher() -> None:
     """Under a launcher (PTP_LAUNCHER_PID), have the kernel send SIGTERM when the launcher dies,
     even by SIGKILL: an orphaned service would hold its port, and the next launcher's copy would
     restart forever on "address in use"."""
-    launcher = os.environ.get("PTP_LAUNCHER_PID")
-    if not launcher or not sys.platform.startswith("linux"):
+    launcher = os.environ.get("PTP_LAUNCHER_PID", "")
+    if not launcher.isdigit() or not sys.platform.startswith("linux"):
         return
     pr_set_pdeathsig = 1
-    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
-    if os.getppid() != int(launcher):  # it died before we asked
-        os.kill(os.getpid(), signal.SIGTERM)
+    if ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM) != 0:
+        log.warning("cannot ask to stop with the launcher (prctl: errno %d)", ctypes.get_errno())
+    if os.getppid() != int(launcher):  # it died before we asked: nothing to run for
+        raise SystemExit(0)
 
 
 def main(name: str, argv: Sequence[str] | None = None) -> None:

@@ -95,7 +95,7 @@ def test_an_unfinished_recording_gives_back_its_whole_chunks(tmp_path):
     bus = InMemoryBus()
     recorder = McapRecorder(bus, path)
     sent = []
-    for i in range(300):  # about 5 MB of base64 images: several of the writer's 1 MB chunks
+    for i in range(300):  # about 5 MB of base64 images: many of the writer's 256 KB chunks
         msg = sample(m.CameraFrame, i, size=64)
         bus.put(keys.key(t.CAMERA, "robot0"), encode(msg), t.CAMERA.qos)
         sent.append(msg)

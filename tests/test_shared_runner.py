@@ -80,6 +80,17 @@ def test_rejections_log_once_a_period_per_topic_whatever_the_robot(caplog):
     assert len([r for r in caplog.records if "rejected payload" in r.getMessage()]) == 1
 
 
+def test_a_status_detail_not_yet_known_is_text_so_status_stays_plain_json():
+    class NoLossYet(ProbeCore):
+        def status_detail(self):
+            return {"loss_total": float("nan"), "steps": 0}
+
+    _bus, _core, runner = _runner(NoLossYet())
+    detail = runner.status().detail
+    assert detail["loss_total"] == "nan" and detail["steps"] == 0
+    assert "NaN" not in runner.status().model_dump_json()
+
+
 def test_a_core_exception_is_contained():
     bus, core, runner = _runner(ProbeCore(fail_on_foot=2))
     key = keys.key(t.FOOTHOLD, "r1")
