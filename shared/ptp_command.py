@@ -114,11 +114,17 @@ def cmd_replay(args) -> None:
 
 
 def _send(topic, message: m.Message, robot: str) -> str:
+    """Put `message` on the simulator's key for `robot`; a ValueError when no simulator runs there."""
     key = keys.key(topic, robot)
     bus = ZenohBus(build_config())
-    time.sleep(0.5)  # let the simulator's subscriber match before the one message goes out
-    bus.put(key, encode(message), topic.qos)
-    bus.close()
+    try:
+        # Its liveliness token also gives the simulator's subscriber the time to match.
+        if keys.liveliness(robot, "simulator") not in bus.alive(keys.liveliness_pattern(), 2.0):
+            raise ValueError(f"no simulator is running for {robot} (`ptp status` lists what runs): nothing sent")
+        time.sleep(0.2)
+        bus.put(key, encode(message), topic.qos)
+    finally:
+        bus.close()
     return key
 
 

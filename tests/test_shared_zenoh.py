@@ -97,9 +97,14 @@ def test_ptp_command_and_release_reach_the_simulators_keys_over_zenoh(monkeypatc
     for key, value in peer_env(free_port(), [listen]).items():
         monkeypatch.setenv(key, value)
     try:
+        with pytest.raises(SystemExit) as no_simulator:  # nobody would hear it: one error line, nothing sent
+            ptp_command.main(["command", "0.4", "0", "0.1"])
+        assert no_simulator.value.code == 2 and "no simulator is running for robot0" in capsys.readouterr().err
+        token = simulator_side.declare_liveliness(keys.liveliness("robot0", "simulator"))
         ptp_command.main(["command", "0.4", "0", "0.1"])
         ptp_command.main(["release"])
         assert wait_for(lambda: len(got) == 2, 5.0), got
+        token.close()
     finally:
         simulator_side.close()
     (command_key, command), (release_key, release) = got
