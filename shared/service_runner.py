@@ -31,6 +31,8 @@ log = logging.getLogger(__name__)
 QUERY_TIMEOUT_S = 5.0
 MAX_ROBOT_CLOCKS = 256  # robots whose data time status keeps; the least recent is forgotten first
 
+WAIT_POLL_S = 0.2  # how often run() looks for the services it waits for
+
 
 class Inbox:
     """What arrived and is not processed yet. Callbacks push from transport threads."""
@@ -299,56 +301,53 @@ class ServiceRunner:
         hz = self.settings.tick_hz if self.settings.tick_hz is not None else self.spec.rate_hz
         return 0.0 if hz <= 0 else 1.0 / hz
 
-    def await_services(
-        self, stop: threading.Event, names: tuple[str, ...] | None = None, poll_s: float = 0.2
-    ) -> list[str]:
-        """Before it runs: wait, up to settings.wait_for_s, for the liveliness of `names` (by
-        default the services downstream of it, if the table says it waits for them); returns
-        those still missing when it gave up, [] when it did not wait. A per-robot service counts
-        for this robot only, a multi-robot one (the decoder, which serves every robot under its
-        own name) for any. Inputs are served meanwhile."""
-        if names is None:
-            names = service_table.downstream_of(self.spec.name) if self.spec.waits_for_downstream else ()
-        wanted = set(names)
-        if not wanted or self.settings.wait_for_s <= 0:
-            return []
-        any_robot = {name for name in wanted if service_table.spec(name).multi_robot}
-        deadline = self._clock() + self.settings.wait_for_s
-        next_status = self._clock()
-        self._state = "waiting"
-        missing = sorted(wanted)
-        log.info("waiting up to %.0f s for %s", self.settings.wait_for_s, ", ".join(missing))
-        while not stop.is_set():
-            alive = {keys.parse_liveliness(k) for k in self.bus.alive(keys.liveliness_pattern(), timeout_s=1.0)}
-            seen = {name for robot, name in alive if robot == self.robot or name in any_robot}
-            missing = sorted(wanted - seen)
-            if not missing:
-                log.info("%s alive: starting", ", ".join(sorted(wanted)))
-                break
-            if self._clock() >= deadline:
-                log.warning(
-                    "%s not alive after %.0f s: starting without them", ", ".join(missing), self.settings.wait_for_s
-                )
-                break
-            if self._clock() >= next_status:
-                self.publish_status()
-                next_status = self._clock() + self.settings.status_period_s
-            self.process_pending(limit=self.inbox.capacity)  # a reliable input must not block its sender
-            stop.wait(poll_s)
-        self._state = "running"
-        return missing
+    def awaited_services(self) -> tuple[str, ...]:
+        """The services whose liveliness run() waits for, up to settings.wait_for_s, before its
+        first tick: those downstream of it if the table says it waits for them (else none)."""
+        if not self.spec.waits_for_downstream or self.settings.wait_for_s <= 0:
+            return ()
+        return service_table.downstream_of(self.spec.name)
+
+    def missing_services(self, names) -> list[str]:
+        """Those of `names` whose liveliness is not seen: a per-robot service counts for this robot
+        only, a multi-robot one (the decoder, which serves every robot under its own name) for any."""
+        alive = {keys.parse_liveliness(k) for k in self.bus.alive(keys.liveliness_pattern(), timeout_s=1.0)}
+        seen = {name for robot, name in alive if robot == self.robot or service_table.spec(name).multi_robot}
+        return sorted(set(names) - seen)
 
     def run(self, stop: threading.Event) -> None:
-        self.await_services(stop)
+        """Serve inputs, publish status and tick until `stop`; ticking starts once the awaited
+        services are alive or wait_for_s has passed (inputs are served and status kept meanwhile,
+        as `waiting`)."""
         period = self.tick_period_s()
-        next_tick = self._clock()
-        next_status = self._clock()
+        awaited = self.awaited_services()
+        waiting_until = self._clock() + self.settings.wait_for_s if awaited else None
+        if awaited:
+            self._state = "waiting"
+            log.info("waiting up to %.0f s for %s", self.settings.wait_for_s, ", ".join(awaited))
+        next_check = next_tick = next_status = self._clock()
         while not stop.is_set():
             now = self._clock()
+            if waiting_until is not None and now >= next_check:
+                missing = self.missing_services(awaited)
+                now = self._clock()
+                if missing and now < waiting_until:
+                    next_check = now + WAIT_POLL_S
+                else:
+                    if missing:
+                        log.warning(
+                            "%s not alive after %.0f s: starting without them",
+                            ", ".join(missing),
+                            self.settings.wait_for_s,
+                        )
+                    else:
+                        log.info("%s alive: starting", ", ".join(awaited))
+                    waiting_until, self._state, next_tick = None, "running", now
             if now >= next_status:
                 self.publish_status()
                 next_status = now + self.settings.status_period_s
-            if period is not None and now >= next_tick:
+            ticking = period is not None and waiting_until is None
+            if ticking and now >= next_tick:
                 self.tick_once()
                 next_tick += period
                 now = self._clock()
@@ -357,14 +356,16 @@ class ServiceRunner:
             # After a tick too: with tick_hz=0, or a tick slower than its period, a tick is always
             # due, and the inbox must still be served (commands applied, reliable queue drained).
             wait = next_status - now
-            if period is not None:
+            if ticking:
                 wait = min(wait, next_tick - now)
+            if waiting_until is not None:
+                wait = min(wait, next_check - now)
             item = self.inbox.pop(max(0.0, min(wait, 0.1)))
             if item is not None:
                 self._handle(item)
                 # With a tick always due, one message per tick would let the queue grow: serve
                 # what has already arrived (bounded by the inbox) before the next tick.
-                if period is not None and self._clock() >= next_tick:
+                if ticking and self._clock() >= next_tick:
                     self.process_pending(limit=self.inbox.capacity)
 
     def close(self) -> None:

@@ -412,12 +412,21 @@ def test_a_service_waited_for_in_vain_is_started_without_after_wait_for_s():
     # trainer is per robot: another robot's does not.
     bus.declare_liveliness(keys.liveliness("robot0", "decoder"))
     bus.declare_liveliness(keys.liveliness("other_robot", "trainer"))
+    assert runner.missing_services(("decoder", "trainer")) == ["trainer"]
+    stop = threading.Event()
     t0 = time.monotonic()
-    assert runner.await_services(threading.Event(), ("decoder", "trainer")) == ["trainer"]
-    assert 0.3 <= time.monotonic() - t0 < 3.0
+    th = threading.Thread(target=runner.run, args=(stop,))
+    th.start()
+    try:
+        while core.ticks == 0 and time.monotonic() - t0 < 5.0:
+            time.sleep(0.02)
+        assert 0.3 <= time.monotonic() - t0 < 3.0, "ticks start once wait_for_s has passed"
+    finally:
+        stop.set()
+        th.join(5)
     # 0 waits not at all: the service run alone for debugging starts at once.
     _, _, alone = _runner(spec=WAITING_SPEC, wait_for_s=0.0)
-    assert alone.await_services(threading.Event()) == []
+    assert alone.awaited_services() == ()
     # A service the table does not mark waits for nothing.
     _, _, plain = _runner(wait_for_s=30.0)
-    assert plain.await_services(threading.Event()) == []
+    assert plain.awaited_services() == ()
