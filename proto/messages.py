@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from proto.arrays import NDArray
 
@@ -56,11 +56,8 @@ class Header(BaseModel):
 class Message(BaseModel):
     """Base of every message: unknown fields are errors, not silently dropped data."""
 
-    # JSON (MCAP recordings) carries bytes as base64 and NaN / inf as themselves, so it round-trips
-    # (a status detail may be NaN: a loss before the first step).
-    model_config = ConfigDict(
-        extra="forbid", frozen=True, ser_json_bytes="base64", val_json_bytes="base64", ser_json_inf_nan="constants"
-    )
+    # JSON (MCAP recordings, `ptp echo`) carries bytes as base64 so it round-trips.
+    model_config = ConfigDict(extra="forbid", frozen=True, ser_json_bytes="base64", val_json_bytes="base64")
 
     header: Header
 
@@ -367,7 +364,16 @@ class ServiceStatus(Message):
     )
     latency_ms: Finite = Field(description="mean wall time of one core step")
     last_error: str = Field(default="", max_length=500)
-    detail: dict[str, float | int | str] = Field(default_factory=dict)
+    detail: dict[str, Finite | int | str] = Field(default_factory=dict)
+
+    @field_validator("detail", mode="before")
+    @classmethod
+    def _not_yet_known_as_text(cls, detail):
+        # A value not yet known (a loss before the first step) is NaN in a core: as text, every
+        # message stays plain JSON (recordings, Foxglove, jq).
+        if isinstance(detail, dict):
+            return {k: str(v) if isinstance(v, float) and not math.isfinite(v) else v for k, v in detail.items()}
+        return detail
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (

@@ -34,8 +34,6 @@ def _summary(message: m.Message) -> dict:
             return [walk(v) for v in value]
         if isinstance(value, bytes):
             return f"<{len(value)} bytes>"
-        if isinstance(value, float) and not math.isfinite(value):
-            return None  # plain JSON for other tools (jq reads no NaN)
         return value
 
     return walk(message.model_dump())

@@ -8,7 +8,6 @@ memory never grows. Bad payloads are rejected here, before they reach the core.
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections import OrderedDict, deque
@@ -262,14 +261,7 @@ class ServiceRunner:
             "queued": len(self.inbox),
             "restarts": self._deliver.restarts,  # input sources that started over
         }
-        # A value not yet known (a loss before the first step) as text: status stays plain JSON for
-        # tools that read no NaN (Foxglove, jq).
-        detail.update(
-            {
-                k: str(v) if isinstance(v, float) and not math.isfinite(v) else v
-                for k, v in self.core.status_detail().items()
-            }
-        )
+        detail.update(self.core.status_detail())
         return ServiceStatus(
             header=self._headers.make(self.spec.status_topic, self._status_stamp()),
             service=self.spec.name,
