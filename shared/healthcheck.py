@@ -18,6 +18,7 @@ from proto import keys
 from proto.topics import status_topic
 from shared.codec import DecodeError, decode
 from shared.service_table import spec
+from shared.settings import service_config
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
 
@@ -57,7 +58,7 @@ def main() -> int:
         print(__doc__.strip(), file=sys.stderr)
         return 2
     service = spec(sys.argv[1]).name  # an unknown name exits with the list of services
-    prefix = f"PTP_{service.upper()}_"  # what the service itself reads
+    prefix = service_config(service)["env_prefix"]  # what the service itself reads
     robot = sys.argv[2] if len(sys.argv) > 2 else os.environ.get(prefix + "ROBOT", "robot0")
     period = float(os.environ.get(prefix + "STATUS_PERIOD_S", 1.0))
     bus = ZenohBus(build_config())

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections import OrderedDict
 
 import zenoh
 
@@ -24,7 +23,7 @@ _PUBLISHER_QOS = {
 }
 
 
-# Publishers kept, one per key written, least recently used undeclared beyond it: a decoder serving
+# Publishers kept, one per key written, the first declared undeclared beyond it: a decoder serving
 # 64 robots writes 128 keys, and a stream of robot names must not grow the session without end.
 MAX_PUBLISHERS = 512
 
@@ -50,7 +49,7 @@ class _Undeclare:
 class ZenohBus(Bus):
     def __init__(self, config: zenoh.Config):
         self._session = zenoh.open(config)
-        self._publishers: OrderedDict[str, zenoh.Publisher] = OrderedDict()
+        self._publishers: dict[str, zenoh.Publisher] = {}
         self._entities: list[_Undeclare] = []
         self._lock = threading.Lock()
         self._closed = False
@@ -60,14 +59,14 @@ class ZenohBus(Bus):
         return self._session
 
     def put(self, key: str, frame: Frame, qos: QoS) -> None:
-        with self._lock:
-            pub = self._publishers.get(key)
-            if pub is not None:
-                self._publishers.move_to_end(key)
-            else:
-                pub = self._publishers[key] = self._session.declare_publisher(key, **_PUBLISHER_QOS[qos])
-                if len(self._publishers) > MAX_PUBLISHERS:
-                    self._publishers.popitem(last=False)[1].undeclare()
+        pub = self._publishers.get(key)  # the hot path: no lock for a key already declared
+        if pub is None:
+            with self._lock:
+                pub = self._publishers.get(key)
+                if pub is None:
+                    pub = self._publishers[key] = self._session.declare_publisher(key, **_PUBLISHER_QOS[qos])
+                    if len(self._publishers) > MAX_PUBLISHERS:  # the first declared goes (declared again if used)
+                        self._publishers.pop(next(iter(self._publishers))).undeclare()
         # The array bytes go as the payload, untouched; the msgpack body rides in the attachment.
         pub.put(frame[0], attachment=frame[1])
 
@@ -121,7 +120,7 @@ class ZenohBus(Bus):
         self._closed = True  # callbacks stop delivering before we undeclare
         with self._lock:
             entities, self._entities = self._entities, []
-            publishers, self._publishers = list(self._publishers.values()), OrderedDict()
+            publishers, self._publishers = list(self._publishers.values()), {}
         for e in entities:
             e.close()
         for p in publishers:

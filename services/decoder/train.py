@@ -14,6 +14,7 @@ import json
 import shlex
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -97,10 +98,6 @@ def validate(model, loss_fn: WeightedLoss, windows: WindowSet, ends: np.ndarray,
     return metrics
 
 
-def save_atomic(obj: dict, path: Path) -> None:
-    write_replacing(path, lambda f: torch.save(obj, f))
-
-
 def train(args: argparse.Namespace) -> dict:
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -182,17 +179,15 @@ def train(args: argparse.Namespace) -> dict:
         else:
             state["since_improved"] = state.get("since_improved", 0) + 1
         state["epoch"] = epoch + 1
-        save_atomic(
-            {
-                "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "rng": rng.bit_generator.state,
-                "torch_rng": torch.get_rng_state(),
-                "state": state,
-                "config": cfg.to_dict(),
-            },
-            last,
-        )
+        checkpoint = {
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "rng": rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "state": state,
+            "config": cfg.to_dict(),
+        }
+        write_replacing(last, partial(torch.save, checkpoint))
         print(
             json.dumps(
                 {"model": args.model, **{k: round(v, 5) if isinstance(v, float) else v for k, v in metrics.items()}}

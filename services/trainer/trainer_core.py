@@ -121,7 +121,7 @@ class TrainerCore(ServiceCore):
             for group in self.optimizer.param_groups:
                 group["lr"], group["weight_decay"] = self.config.learning_rate, self.config.weight_decay
             counters = state["run_id"], state["step"], state["version"], state["requests"]
-            ahead = int(state.get("versions_ahead", self._versions_ahead()))  # older checkpoints: this run's
+            ahead = int(state.get("versions_ahead", self._versions_ahead(state["step"])))  # older: this run's
         except Exception as exc:  # whatever the file holds, the trainer starts and the file is kept
             self.net = self.optimizer = None
             aside = set_aside(path)
@@ -151,17 +151,17 @@ class TrainerCore(ServiceCore):
                 "step": self.step_count,
                 "run_id": self.run_id,
                 "version": self.version,
-                "versions_ahead": self._versions_ahead(),
+                "versions_ahead": self._versions_ahead(self.step_count),
                 "requests": self.requests,
                 "error_mean": self.errors.mean,
                 "error_second_moment": self.errors.second_moment,
             },
         )
 
-    def _versions_ahead(self) -> int:
-        """The most versions this run can publish after a checkpoint at this step, before its next."""
+    def _versions_ahead(self, step: int) -> int:
+        """The most versions this run can publish after a checkpoint at `step`, before its next."""
         c, p = self.config.checkpoint_every, self.config.publish_every
-        return (self.step_count // c + 1) * c // p - self.step_count // p
+        return (step // c + 1) * c // p - step // p
 
     def _build(self, net: VisualNetwork) -> None:
         self.net = net
