@@ -151,7 +151,7 @@ def test_robots_have_separate_windows(setup):
         assert [e.header.seq for e in estimates] == list(range(steps))
     # Windows are bounded by the number of robots one decoder keeps. While both kept robots are
     # heard, a third is refused: its messages are dropped and the two windows go on.
-    runner.core.params = dataclasses.replace(runner.core.params, max_robots=2, evict_after_messages=6)
+    runner.core.params = dataclasses.replace(runner.core.params, max_robots=2, evict_after_steps=1.5)  # 6 messages
     later = list(episode_messages(setup["episode"], 5, 12))
     feed(bus, runner, later[:1], robot="robot0")  # first, yet heard last
     feed(bus, runner, pairs[:2], robot="robot2")
@@ -170,7 +170,7 @@ def test_robots_have_separate_windows(setup):
 
 def test_one_robot_too_many_does_not_thrash_the_kept_windows(setup):
     bus, runner = make_runner(setup, min_valid_steps=10)
-    runner.core.params = dataclasses.replace(runner.core.params, max_robots=2, evict_after_messages=16)
+    runner.core.params = dataclasses.replace(runner.core.params, max_robots=2, evict_after_steps=4)  # 16 messages
     for pair in episode_messages(setup["episode"], 0, 30):  # three robots in turn, every step
         for robot in ("robot0", "robot1", "robot2"):
             feed(bus, runner, [pair], robot=robot)

@@ -13,7 +13,6 @@ both give the batch model's output on the same window.
 from __future__ import annotations
 
 import logging
-from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,9 +42,13 @@ class CoreParams:
     foot_radius_m: float = 0.02
     max_pending: int = 8  # unpaired stamps kept per robot and kind
     max_robots: int = 64  # robots with a window; a newcomer beyond them takes the least recent one's place...
-    # ...only if that one has gone unheard for this many messages (4 control steps of a full fleet);
-    # otherwise the newcomer is refused, so one robot too many cannot thrash every window.
-    evict_after_messages: int = 512
+    # ...only if that one has gone unheard for this many control steps of a full fleet (two messages
+    # per robot each); otherwise the newcomer is refused, so one robot too many cannot thrash every window.
+    evict_after_steps: float = 4.0
+
+    @property
+    def evict_after_messages(self) -> int:
+        return 2 * self.max_robots * self.evict_after_steps
 
 
 @dataclass
@@ -65,7 +68,7 @@ class DecoderCore(ServiceCore):
         self.estimator = estimator
         self.params = params
         self.headers = HeaderFactory(self.name)
-        self.robots: OrderedDict[str, _Robot] = OrderedDict()
+        self.robots: dict[str, _Robot] = {}
         self._messages = 0  # messages stepped: the clock of robot idleness, the same in a replay
         # A flood of one kind of bad input (a fast replay, a wrong height pattern) logs a line every 5 s.
         self._log = RateLimitedLog(log)
@@ -82,15 +85,12 @@ class DecoderCore(ServiceCore):
         }
 
     def _robot(self, robot: str) -> _Robot | None:
-        """The robot's state, kept in order of last use, so the least recent is first to evict;
-        None for a newcomer refused because every kept robot is still heard."""
+        """The robot's state; None for a newcomer refused because every kept robot is still heard."""
         self._messages += 1
         r = self.robots.get(robot)
-        if r is not None:
-            self.robots.move_to_end(robot)
-        else:
+        if r is None:
             if len(self.robots) >= self.params.max_robots:
-                idle, least_recent = next(iter(self.robots.items()))
+                idle, least_recent = min(self.robots.items(), key=lambda item: item[1].heard_at)
                 if self._messages - least_recent.heard_at <= self.params.evict_after_messages:
                     self.counts["robots_refused"] += 1
                     self._log.warning(
