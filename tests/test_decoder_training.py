@@ -170,7 +170,9 @@ def test_evaluation_report_has_every_part(dataset, tmp_path):
     spread = observability["error_by_foot_spread"]
     assert [r["true_spread"] for r in spread] == ["0", "0-0.2", "0.2-0.5", ">=0.5"]
     assert abs(sum(r["share"] for r in spread) - 1.0) < 1e-9
-    assert -1.0 <= observability["shared_error"]["error_correlation"] <= 1.0
+    # The average's error is at most the mean of the two (triangle inequality): a wrong average breaks it.
+    shared, mae = observability["shared_error"], report["mae"]["friction"]
+    assert shared["mae_of_the_average"] <= (mae["ours"] + mae["baseline"]) / 2 + 1e-6
     for fig in ("histboth.png", "phy_sim.png", "data_curve.png", "friction_observability.png", "report.json"):
         assert (tmp_path / "report" / fig).stat().st_size > 0
     assert json.loads((tmp_path / "report" / "report.json").read_text())["checks"].keys() == report["checks"].keys()

@@ -98,8 +98,9 @@ def test_filter_bank_features_and_separation_of_simulator_textures():
 @pytest.mark.parametrize(("resize", "crop", "out"), [(225, 225, 45), (120, 101, 37), (64, 25, 4)])
 def test_filter_bank_takes_any_size_the_settings_accept(resize, crop, out):
     settings = Settings(resize=resize, crop=crop, resolution=out)
-    features = build_extractor(settings)(np.tile(render("gravel", 0), (2, 2, 1))[:200, :260])
-    assert features.shape == (features.shape[0], out, out) and np.isfinite(features).all()
+    extractor = build_extractor(settings)
+    features = extractor(np.tile(render("gravel", 0), (2, 2, 1))[:200, :260])
+    assert features.shape == (extractor.feature_dim, out, out) and np.isfinite(features).all()
 
 
 def test_filter_bank_refuses_sizes_below_its_blur_radius():

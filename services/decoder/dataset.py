@@ -127,6 +127,9 @@ class WindowSet:
         self.extero = np.concatenate([e.extero for e in episodes])
         self.labels = np.concatenate([e.labels(target) for e in episodes])
         self.segment_first = np.concatenate([e.segment_first + o for e, o in zip(episodes, offsets[:-1], strict=True)])
+        # The material under each foot at every step (evaluation only; None if an episode lacks it).
+        materials = [e.material for e in episodes]
+        self.material = None if any(m is None for m in materials) else np.concatenate(materials)
         self._back = np.arange(history - 1, -1, -1)
 
     def __len__(self) -> int:

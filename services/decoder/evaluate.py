@@ -31,10 +31,10 @@ from services.decoder.friction_observability import (
     error_by_contact,
     error_by_foot_spread,
     error_by_terrain,
+    selected_error,
     shared_error,
     slip_by_friction,
     stance_steps_on_label,
-    terrain_materials,
 )
 from services.decoder.model_card import write_card
 from services.decoder.physical_decoder import Checkpoint
@@ -116,18 +116,11 @@ def episode_estimates(checkpoints: dict[str, Checkpoint], episode: Episode) -> t
 
 
 def interval_mae(truth: np.ndarray, ours: np.ndarray | None, base: np.ndarray | None, edges: np.ndarray) -> list[dict]:
-    t = truth.ravel()
-    b = interval_index(t, edges)
-    rows = []
-    for i, label in enumerate(interval_labels(edges)):
-        sel = b == i
-        n = int(sel.sum())
-        mae = [
-            None if pred is None or n == 0 else float(np.abs(pred.ravel()[sel] - t[sel]).mean())
-            for pred in (ours, base)
-        ]
-        rows.append({"interval": label, "count": n, "mae_ours": mae[0], "mae_baseline": mae[1]})
-    return rows
+    which = interval_index(truth, edges)
+    return [
+        {"interval": label, "count": int((which == i).sum()), **selected_error(which == i, truth, ours, base)}
+        for i, label in enumerate(interval_labels(edges))
+    ]
 
 
 def transition_delays(truth: np.ndarray, pred: np.ndarray, settle: int = 10) -> list[dict]:
@@ -212,7 +205,7 @@ def evaluate(args: argparse.Namespace) -> dict:
                 stood, truth["friction"], pred["friction"], pred.get("baseline_friction")
             ),
             "error_by_terrain": error_by_terrain(
-                terrain_materials(test.episodes)[ends],
+                test.material[ends],
                 truth["friction"],
                 pred["friction"],
                 pred.get("baseline_friction"),

@@ -82,7 +82,7 @@ def stance_steps_on_label(windows: WindowSet, ends: np.ndarray) -> np.ndarray:
     return (same & contact & valid[..., None]).sum(axis=1)
 
 
-def _selected_error(sel: np.ndarray, truth: np.ndarray, ours: np.ndarray, baseline: np.ndarray | None) -> dict:
+def selected_error(sel: np.ndarray, truth: np.ndarray, ours: np.ndarray, baseline: np.ndarray | None) -> dict:
     """Share of the (window, foot) pairs selected, and the MAE of ours and of the baseline on them."""
     n = int(sel.sum())
 
@@ -96,15 +96,10 @@ def error_by_contact(stood: np.ndarray, truth: np.ndarray, ours: np.ndarray, bas
     return [
         {
             "stance_steps": f"{lo}-{hi - 1}" if hi is not None else f">={lo}",
-            **_selected_error((stood >= lo) & (stood < (hi if hi is not None else np.inf)), truth, ours, baseline),
+            **selected_error((stood >= lo) & (stood < (hi if hi is not None else np.inf)), truth, ours, baseline),
         }
         for lo, hi in CONTACT_BINS
     ]
-
-
-def terrain_materials(episodes: list[Episode]) -> np.ndarray:
-    """(T, 4): the material id under each foot at every step, in WindowSet order."""
-    return np.concatenate([e.material for e in episodes])
 
 
 def error_by_terrain(
@@ -120,7 +115,7 @@ def error_by_terrain(
                 {
                     "terrain": kind,
                     "friction": f"{lo:.1f}-{hi:.1f}" if hi is not None else f">={lo:.1f}",
-                    **_selected_error(sel, truth, ours, baseline),
+                    **selected_error(sel, truth, ours, baseline),
                     "mae_best_constant": float(np.abs(t - np.median(t)).mean()) if t.size else None,
                 }
             )
@@ -147,8 +142,8 @@ def error_by_foot_spread(truth: np.ndarray, ours: np.ndarray, baseline: np.ndarr
                 ("mean_spread_baseline", baseline),
             )
         }
-        selected = np.repeat(windows[:, None], truth.shape[1], axis=1)
-        rows.append({"true_spread": label, **_selected_error(selected, truth, ours, baseline), **spreads})
+        selected = np.broadcast_to(windows[:, None], truth.shape)
+        rows.append({"true_spread": label, **selected_error(selected, truth, ours, baseline), **spreads})
     return rows
 
 
