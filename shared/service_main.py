@@ -73,6 +73,7 @@ def main(name: str, argv: Sequence[str] | None = None) -> None:
     signal.signal(signal.SIGTERM, on_signal)
     _stop_with_the_launcher()
     try:
+        module.Settings.refuse_unknown_environment(os.environ)
         settings = module.Settings(_cli_parse_args=args, _cli_prog_name=f"python -m {spec.module}")
         service_logging.configure(name, settings.log_level)
         settings.configure_process()

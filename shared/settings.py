@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import difflib
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 
 from pydantic import Field
@@ -25,6 +26,19 @@ class ServiceSettings(BaseSettings):
         ge=0,
         description="how long the first tick waits for the services the table says it waits for; 0 = not at all",
     )
+
+    @classmethod
+    def refuse_unknown_environment(cls, environ: Mapping[str, str]) -> None:
+        """pydantic-settings reads only the names it knows, so a misspelled PTP_<SERVICE>_* variable
+        would be ignored without a word and the service would run on the default: refuse it."""
+        prefix = cls.model_config["env_prefix"].upper()
+        known = sorted(name.upper() for name in cls.model_fields)
+        for var in sorted(environ):
+            name = var.upper().removeprefix(prefix)
+            if var.upper().startswith(prefix) and name not in known:
+                close = difflib.get_close_matches(name, known, n=1)  # by the name alone: all share the prefix
+                hint = f" (did you mean {prefix}{close[0]}?)" if close else ""
+                raise ValueError(f"{var} names no setting of this service{hint}")
 
     def configure_process(self) -> None:
         """Process-wide settings. Whatever runs a core as its process applies them (the service

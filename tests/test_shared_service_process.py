@@ -91,7 +91,17 @@ def test_settings_come_from_defaults_env_and_cli(monkeypatch):
         Settings(_cli_parse_args=["--contact-min", "-1"])
 
 
-def test_a_missing_zenoh_config_file_is_a_service_that_cannot_start(tmp_path):
+def test_a_misspelled_setting_in_the_environment_is_refused_with_the_name_it_meant():
+    from services.decoder.service import Settings
+
+    Settings.refuse_unknown_environment({"PTP_DECODER_CONTACT_MIN": "4", "PTP_SIMULATOR_SEED": "1", "HOME": "/"})
+    with pytest.raises(ValueError, match="PTP_DECODER_CONTCT_MIN names no setting.*PTP_DECODER_CONTACT_MIN"):
+        Settings.refuse_unknown_environment({"PTP_DECODER_CONTCT_MIN": "4"})
+    with pytest.raises(ValueError, match="ptp_decoder_xyz names no setting of this service$"):
+        Settings.refuse_unknown_environment({"ptp_decoder_xyz": "1"})  # names are not case-sensitive
+
+
+def test_a_missing_zenoh_config_file_or_an_unknown_setting_is_a_service_that_cannot_start(tmp_path):
     import subprocess
     import sys
 
@@ -103,6 +113,13 @@ def test_a_missing_zenoh_config_file_is_a_service_that_cannot_start(tmp_path):
     )
     assert done.returncode == EXIT_CANNOT_START  # the launcher does not restart it
     assert "decoder: cannot start" in done.stderr and "Traceback" not in done.stderr
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "PTP_DECODER_CONTACT_MINIMUM": "4"}
+    done = subprocess.run(
+        [sys.executable, "-m", "services.decoder"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60
+    )
+    assert done.returncode == EXIT_CANNOT_START
+    assert "PTP_DECODER_CONTACT_MINIMUM names no setting" in done.stderr and "Traceback" not in done.stderr
 
 
 def test_services_stop_when_their_launcher_is_killed(tmp_path):
