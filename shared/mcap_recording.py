@@ -28,6 +28,38 @@ from shared.codec import DecodeError, Frame, decode_envelope, encode
 log = logging.getLogger(__name__)
 
 
+class SequenceGaps:
+    """Messages a subscriber never saw, from the header's sequence numbers: every key's stream
+    counts 0, 1, 2, ... per source (HeaderFactory), so a jump is that many samples lost on the way
+    (best-effort keys drop when the subscriber is slow). A count that goes back is a restarted
+    source, not a loss."""
+
+    def __init__(self):
+        self._last: dict[tuple[str, str], int] = {}
+        self.missed: dict[str, int] = {}
+        self.restarts = 0
+
+    def see(self, key: str, source: str, seq: int) -> None:
+        last = self._last.get((key, source))
+        self._last[(key, source)] = seq
+        if last is None:
+            return
+        if seq <= last:
+            self.restarts += 1
+        elif seq > last + 1:
+            self.missed[key] = self.missed.get(key, 0) + seq - last - 1
+
+    @property
+    def total(self) -> int:
+        return sum(self.missed.values())
+
+    def summary(self, most: int = 3) -> str:
+        """The total and the keys that lost most, for one line of output."""
+        worst = sorted(self.missed.items(), key=lambda kv: -kv[1])[:most]
+        keys_text = ", ".join(f"{key} {n}" for key, n in worst)
+        return f"{self.total} missed in sequence gaps" + (f" ({keys_text})" if worst else "")
+
+
 class McapRecorder:
     def __init__(self, bus: Bus, path: Path, key_exprs: Sequence[str] = (keys.everything(),)):
         self.path = Path(path)
@@ -42,6 +74,7 @@ class McapRecorder:
         self._lock = threading.Lock()
         self.count = 0
         self.skipped = 0
+        self.gaps = SequenceGaps()
         self._last_log_time = 0
         self._subs = [bus.subscribe(k, self._on_sample) for k in key_exprs]
 
@@ -79,6 +112,7 @@ class McapRecorder:
                 data=data,
             )
             self.count += 1
+            self.gaps.see(key, message.header.source, message.header.seq)
 
     def close(self) -> None:
         for sub in self._subs:

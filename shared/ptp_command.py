@@ -94,7 +94,10 @@ def cmd_record(args) -> None:
             signal.signal(signum, signal.SIG_IGN)
         recorder.close()
         bus.close()
-    print(f"{recorder.count} messages written ({recorder.skipped} undecodable skipped)", file=sys.stderr)
+    print(
+        f"{recorder.count} messages written ({recorder.skipped} undecodable skipped; {recorder.gaps.summary()})",
+        file=sys.stderr,
+    )
 
 
 def cmd_replay(args) -> None:

@@ -45,6 +45,23 @@ def test_record_and_read_back_every_topic_in_order(tmp_path):
     assert {c.message_encoding for c in summary.channels.values()} == {"json"}
 
 
+def test_the_recorder_counts_messages_lost_in_sequence_gaps_per_key(tmp_path):
+    bus = InMemoryBus()
+    recorder = McapRecorder(bus, tmp_path / "gaps.mcap")
+    pose, status = keys.key(t.POSE, "robot0"), keys.key(status_topic("decoder"), "robot0")
+    # pose: 0 1 [2 lost] 3 [4-6 lost] 7, then its source restarts at 0 (no loss); status: 0 1 2.
+    stream = [(pose, "simulator", s) for s in (0, 1, 3, 7, 0, 1)] + [(status, "decoder", s) for s in (0, 1, 2)]
+    stream.append((pose, "replayer", 5))  # another source on the same key counts on its own
+    for key, source, seq in stream:
+        msg = sample(t.POSE.message if key == pose else m.ServiceStatus, seq)
+        msg = msg.model_copy(update={"header": msg.header.model_copy(update={"seq": seq, "source": source})})
+        bus.put(key, encode(msg), t.POSE.qos)
+    recorder.close()
+    assert recorder.count == len(stream)
+    assert recorder.gaps.missed == {pose: 4} and recorder.gaps.restarts == 1
+    assert recorder.gaps.summary() == f"4 missed in sequence gaps ({pose} 4)"
+
+
 def test_replay_publishes_in_time_order_at_speed_or_as_fast_as_possible(tmp_path):
     path = tmp_path / "mission.mcap"
     sent, _ = _record(path, n_rounds=1, spacing_s=0.08)
@@ -139,5 +156,6 @@ def test_ptp_record_stopped_by_sigterm_leaves_a_finished_file(tmp_path):
     assert "recording" in proc.stderr.readline()
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(20) == 0
+    assert "0 messages written (0 undecodable skipped; 0 missed in sequence gaps)" in proc.stderr.read()
     assert out.read_bytes().endswith(b"\x89MCAP0\r\n")  # finished: footer and closing magic
     assert list(read_recording(out)) == []
