@@ -23,7 +23,39 @@ from shared.service_table import EXIT_CANNOT_START, SERVICES, ServiceSpec, spec
 log = logging.getLogger("launcher")
 ROOT = Path(__file__).resolve().parents[1]
 STOP_GRACE_S = 5.0
-MAX_LOG_BYTES = 64 * 1024 * 1024  # a service log is set aside (as <name>.log.1) when it starts beyond this
+MAX_LOG_BYTES = 64 * 1024 * 1024  # a service log is set aside (as <name>.log.1) once it grows beyond this
+
+
+class LogPump:
+    """Copies one run of a service's output from a pipe to <name>.log. The launcher, not the
+    service, holds the file, so it can set the log aside while the service runs: a service
+    writing to the file itself would go on writing to the one set aside."""
+
+    def __init__(self, path: Path, pipe):
+        self.path = path
+        self._pipe = pipe
+        self._file = open(path, "ab")  # noqa: SIM115 - closed by the pump at the end of the output
+        self._size = self._file.tell()
+        self._thread = threading.Thread(target=self._copy, name=f"log-{path.stem}", daemon=True)
+        self._thread.start()
+
+    def _copy(self) -> None:
+        try:
+            while chunk := os.read(self._pipe.fileno(), 65536):
+                if self._size >= MAX_LOG_BYTES:  # one old log kept beside it
+                    self._file.close()
+                    self.path.replace(self.path.with_name(self.path.name + ".1"))
+                    self._file, self._size = open(self.path, "ab"), 0  # noqa: SIM115
+                self._file.write(chunk)
+                self._file.flush()  # as it comes: someone may be reading it (tail -f)
+                self._size += len(chunk)
+        finally:
+            self._file.close()
+            self._pipe.close()
+
+    def join(self, timeout_s: float) -> None:
+        """Until the process's last output is in the file (its pipe closes when it exits)."""
+        self._thread.join(timeout_s)
 
 
 def service_command(s: ServiceSpec) -> list[str]:
@@ -42,21 +74,21 @@ class ManagedProcess:
     backoff_s: float = 1.0
     next_start: float = 0.0
     started_at: float = 0.0
-    _log_file: object = field(default=None, repr=False)
+    log_pump: LogPump | None = field(default=None, repr=False)
 
     def start(self) -> None:
         cmd = [sys.executable if a == "python" else a for a in service_command(self.spec)]
-        out = None
-        if self.log_dir is not None:
+        to_log = self.log_dir is not None
+        self.proc = subprocess.Popen(
+            cmd,
+            cwd=ROOT,
+            env=self.env,
+            stdout=subprocess.PIPE if to_log else None,
+            stderr=subprocess.STDOUT if to_log else None,
+        )
+        if to_log:
             self.log_dir.mkdir(parents=True, exist_ok=True)
-            if self._log_file is not None:  # the last run's: a service restarting for days must not run out of files
-                self._log_file.close()
-            path = self.log_dir / f"{self.spec.name}.log"
-            if path.exists() and path.stat().st_size > MAX_LOG_BYTES:  # one old log kept beside it
-                path.replace(path.with_name(path.name + ".1"))
-            self._log_file = open(path, "ab")  # noqa: SIM115 - lives with the process
-            out = self._log_file
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None)
+            self.log_pump = LogPump(self.log_dir / f"{self.spec.name}.log", self.proc.stdout)
         self.started_at = time.monotonic()
         log.info("started %s (pid %d): %s", self.spec.name, self.proc.pid, " ".join(cmd))
 
@@ -70,6 +102,8 @@ class ManagedProcess:
             if now - self.started_at > 30.0:
                 self.backoff_s = 1.0  # it ran a while: the next crash starts the back-off afresh
             return
+        if self.log_pump is not None:  # its last lines (why it exited) in the log before anyone reads of the exit
+            self.log_pump.join(STOP_GRACE_S)
         if code == EXIT_CANNOT_START:
             self.proc, self.given_up = None, True
             log.error("%s cannot start with its settings or files (its log says why): not restarting", self.spec.name)
@@ -95,6 +129,8 @@ class ManagedProcess:
             log.warning("%s did not stop in time; killing", self.spec.name)
             self.proc.kill()
             self.proc.wait()
+        if self.log_pump is not None:
+            self.log_pump.join(STOP_GRACE_S)
 
 
 class Launcher:

@@ -67,6 +67,25 @@ def test_launcher_restarts_a_crashing_service_with_back_off(tmp_path, monkeypatc
     assert not th.is_alive()
 
 
+def test_a_log_is_set_aside_while_its_service_still_runs(tmp_path, monkeypatch):
+    import subprocess
+    import sys
+
+    from shared import launcher as launcher_module
+
+    monkeypatch.setattr(launcher_module, "MAX_LOG_BYTES", 5000)
+    writer = (
+        "import sys, time\nfor i in range(12):\n    print(f'line {i:02d} ' + 'x' * 990, flush=True); time.sleep(0.05)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", writer], stdout=subprocess.PIPE)
+    pump = launcher_module.LogPump(tmp_path / "svc.log", proc.stdout)
+    assert proc.wait(20) == 0
+    pump.join(5)
+    live, aside = (tmp_path / "svc.log").read_text(), (tmp_path / "svc.log.1").read_text()
+    assert "line 11" in live and "line 00" not in live  # the same process went on writing, to a new file
+    assert len(aside) >= 5000 and len(live) <= 5000 + 65536
+
+
 def test_a_service_that_cannot_start_says_why_in_a_line_and_is_not_restarted(tmp_path):
     env = {"PTP_DECODER_FRICTION_CHECKPOINT": str(tmp_path / "missing.pt"), **peer_env(free_port(), [])}
     launcher = Launcher(["decoder"], env=env, log_dir=tmp_path)
