@@ -21,7 +21,8 @@ from shared.zenoh_bus import ZenohBus
 
 # Frame sizes on the wire; the smallest is a 1-pixel image, the message's own fields alone.
 SIZES = {"0.5 KB": 0, "100 KB": 100_000, "1 MB": 1_000_000, "3 MB": 3_000_000}
-BURST = {"0.5 KB": 4000, "100 KB": 2000, "1 MB": 600, "3 MB": 250}
+# Bursts of about half a second or more: a shorter one is at the mercy of one scheduler hiccup.
+BURST = {"0.5 KB": 8000, "100 KB": 4000, "1 MB": 3000, "3 MB": 1000}
 ROUNDS = 7
 PINGS = {"0.5 KB": 300, "100 KB": 200, "1 MB": 100, "3 MB": 50}
 BODY_BYTES = 460  # about what a CameraFrame's fields take beside its image
@@ -122,11 +123,12 @@ def run() -> list[tuple[str, str, str]]:
         print(f"{'payload':>8} {'mode':>4} {'msg/s':>9} {'MB/s':>8} {'p50 RTT ms':>11}", file=sys.stderr)
         for label, size in SIZES.items():
             nbytes = wire_bytes(_frame(size))
-            # Rounds interleave raw and ptp, so each round's ratio compares neighbours in time;
-            # timings here swing 2x from run to run, so the median ratio is what is reported.
+            # Rounds interleave raw and ptp, so each round's ratio compares neighbours in time, and
+            # alternate which goes first, so neither always runs in the other's wake; timings here
+            # swing 2x from run to run, so the median ratio is what is reported.
             rounds = {"raw": [], "ptp": []}
-            for _ in range(ROUNDS):
-                for mode in ("raw", "ptp"):
+            for i in range(ROUNDS):
+                for mode in ("raw", "ptp") if i % 2 == 0 else ("ptp", "raw"):
                     rounds[mode].append(_measure(sides[mode], label))
             ratios = sorted(p[0] / r[0] for p, r in zip(rounds["ptp"], rounds["raw"], strict=True))
             best = {mode: (max(x[0] for x in v), min(x[1] for x in v)) for mode, v in rounds.items()}
