@@ -220,3 +220,17 @@ def test_a_far_future_pair_does_not_silence_the_robot(setup):
     feed(bus, runner, pairs[11:20])
     stamps = [e.header.stamp_ns for e in outputs(bus, topics.DECODER_ESTIMATE)]
     assert stamps[-9:] == [p.header.stamp_ns for p, _ in pairs[11:20]]
+
+
+@pytest.mark.parametrize("runtime", ["compiled", "torch"])
+def test_a_value_beyond_float32_is_dropped_not_kept_in_the_window(setup, runtime):
+    bus, runner = make_runner(setup, min_valid_steps=10, runtime=runtime)
+    pairs = list(episode_messages(setup["episode"], 0, STEPS))
+    p, h = pairs[60]
+    pairs[60] = (p.model_copy(update={"joint_velocity": [1e39] * len(p.joint_velocity)}), h)  # finite as float64
+    feed(bus, runner, pairs)
+    estimates = outputs(bus, topics.DECODER_ESTIMATE)
+    assert [e.header.stamp_ns // 20_000_000 for e in estimates] == [t for t in range(STEPS) if t != 60]
+    assert all(np.isfinite(e.friction).all() and np.isfinite(e.stiffness).all() for e in estimates)
+    assert sum(e.valid for e in estimates if e.header.stamp_ns > 60 * 20_000_000) >= STEPS - 61 - 10
+    assert runner.core.counts["bad_input"] == 1 and runner.stats.errors == 0

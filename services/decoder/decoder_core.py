@@ -177,6 +177,14 @@ class DecoderCore(ServiceCore):
                 "step dropped",
             )
             return []
+        if not np.isfinite(o_p).all():  # finite as a float64 on the wire, beyond float32's range here
+            self.counts["bad_input"] += 1
+            self._log.warning(
+                "proprioception range",
+                f"{robot}: proprioception beyond float32's range at {proprio.header.stamp_ns} ns: step dropped "
+                "(in the window, it would poison every estimate for a whole history)",
+            )
+            return []
         stamp = proprio.header.stamp_ns
         admitted = r.window.admit(Step(stamp, o_p, o_g, np.asarray(proprio.foot_contact, dtype=bool)))
         if admitted is Admit.RESET:
