@@ -234,3 +234,19 @@ def test_a_value_beyond_float32_is_dropped_not_kept_in_the_window(setup, runtime
     assert all(np.isfinite(e.friction).all() and np.isfinite(e.stiffness).all() for e in estimates)
     assert sum(e.valid for e in estimates if e.header.stamp_ns > 60 * 20_000_000) >= STEPS - 61 - 10
     assert runner.core.counts["bad_input"] == 1 and runner.stats.errors == 0
+
+
+def test_a_checkpoint_of_another_kind_or_role_is_refused_at_start(setup, tmp_path):
+    from services.decoder.physical_decoder import BeliefDecoderBaseline
+
+    friction, stiffness = setup["paths"]["friction"], setup["paths"]["stiffness"]
+    with pytest.raises(ValueError, match="twin network for stiffness, not the twin network for friction"):
+        service.build_core(service.Settings(friction_checkpoint=stiffness, stiffness_checkpoint=friction))
+    cfg = Checkpoint.load(friction).config
+    Checkpoint("baseline", "baseline", cfg, BeliefDecoderBaseline(cfg).state_dict()).save(tmp_path / "b.pt")
+    with pytest.raises(ValueError, match="a baseline network for baseline"):
+        service.build_core(service.Settings(friction_checkpoint=tmp_path / "b.pt", stiffness_checkpoint=stiffness))
+    bigger = dataclasses.replace(cfg, hidden=cfg.hidden + 1)
+    Checkpoint("friction", "twin", bigger, Checkpoint.load(friction).state).save(tmp_path / "f.pt")
+    with pytest.raises(ValueError, match="weights do not fit its twin config"):
+        service.build_core(service.Settings(friction_checkpoint=tmp_path / "f.pt", stiffness_checkpoint=stiffness))

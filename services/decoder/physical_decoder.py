@@ -195,8 +195,14 @@ class Checkpoint:
     card: dict = field(default_factory=dict)
 
     def build(self) -> _WindowModel:
+        """The model; ValueError for an unknown kind or weights that do not fit its config."""
+        if self.kind not in MODEL_CLASSES:
+            raise ValueError(f"{self.name}: unknown decoder kind {self.kind!r} (known: {', '.join(MODEL_CLASSES)})")
         model = MODEL_CLASSES[self.kind](self.config)
-        model.load_state_dict(self.state)
+        try:
+            model.load_state_dict(self.state)
+        except RuntimeError as exc:  # missing, unexpected or misshapen tensors
+            raise ValueError(f"{self.name}: weights do not fit its {self.kind} config: {exc}") from None
         return model.eval()
 
     def to_dict(self) -> dict:

@@ -51,7 +51,17 @@ class TwinEstimator:
 
     @classmethod
     def load(cls, friction_path: Path, stiffness_path: Path) -> TwinEstimator:
-        return cls(Checkpoint.load(friction_path).build(), Checkpoint.load(stiffness_path).build())
+        """The twin from its two checkpoints; ValueError for one of another kind or role (the
+        baseline, or friction and stiffness swapped), which would otherwise run and be wrong."""
+        nets = []
+        for role, path in (("friction", friction_path), ("stiffness", stiffness_path)):
+            ckpt = Checkpoint.load(path)
+            if (ckpt.kind, ckpt.name) != (PhysicalDecoder.kind, role):
+                raise ValueError(
+                    f"{path}: a {ckpt.kind} network for {ckpt.name}, not the {PhysicalDecoder.kind} network for {role}"
+                )
+            nets.append(ckpt.build())
+        return cls(*nets)
 
     @torch.inference_mode()
     def estimate(self, proprio: np.ndarray, extero: np.ndarray, valid: np.ndarray) -> TwinEstimate:
