@@ -250,3 +250,10 @@ def test_a_checkpoint_of_another_kind_or_role_is_refused_at_start(setup, tmp_pat
     Checkpoint("friction", "twin", bigger, Checkpoint.load(friction).state).save(tmp_path / "f.pt")
     with pytest.raises(ValueError, match="weights do not fit its twin config"):
         service.build_core(service.Settings(friction_checkpoint=tmp_path / "f.pt", stiffness_checkpoint=stiffness))
+
+
+def test_a_contact_rule_no_foot_can_meet_is_refused_at_start(setup):
+    paths = {"friction_checkpoint": setup["paths"]["friction"], "stiffness_checkpoint": setup["paths"]["stiffness"]}
+    with pytest.raises(ValueError, match="contact_min 5 exceeds the contact window"):
+        service.build_core(service.Settings(contact_window=3, contact_min=5, **paths))
+    service.build_core(service.Settings(contact_window=5, contact_min=5, **paths))

@@ -65,6 +65,11 @@ class DecoderCore(ServiceCore):
     name = "decoder"
 
     def __init__(self, estimator: StreamingTwin | TwinEstimator, params: CoreParams = CoreParams()):
+        if params.contact_min > min(params.contact_window, estimator.history):
+            raise ValueError(
+                f"contact_min {params.contact_min} exceeds the contact window ({params.contact_window} steps, "
+                f"at most the {estimator.history}-step history): no foot would ever be in stable contact"
+            )
         self.estimator = estimator
         self.params = params
         self.headers = HeaderFactory(self.name)
