@@ -162,7 +162,7 @@ def test_after_the_graphs_data_time_starts_over_the_rate_and_stamps_follow_it(tm
     assert core.step_count == len(stamps)  # the network went on learning
 
 
-@pytest.mark.parametrize("content", ["garbage", "nan_weights", "missing_keys"])
+@pytest.mark.parametrize("content", ["garbage", "nan_weights", "missing_keys", "other_hidden"])
 def test_an_unusable_checkpoint_is_kept_aside_and_training_starts_anew(tmp_path, graph_core, content):
     path = tmp_path / "ckpt.pt"
     core = trainer(tmp_path, checkpoint_every=2)
@@ -178,11 +178,11 @@ def test_an_unusable_checkpoint_is_kept_aside_and_training_starts_anew(tmp_path,
         state = torch.load(path, weights_only=True)
         if content == "nan_weights":
             next(iter(state["model"].values())).fill_(float("nan"))
-        else:
-            del state["optimizer"]
+        elif content == "missing_keys":
+            del state["optimizer"]  # (other_hidden: the file is sound, this run asks for other layers)
         torch.save(state, path)
     before = path.read_bytes()
-    fresh = trainer(tmp_path, publish_every=1)
+    fresh = trainer(tmp_path, publish_every=1, **({"hidden": (16, 8, 16)} if content == "other_hidden" else {}))
     assert fresh.step_count == 0 and fresh.net is None
     assert (tmp_path / "ckpt.pt.unusable").read_bytes() == before
     fresh.tick()

@@ -114,6 +114,8 @@ class TrainerCore(ServiceCore):
             if state is None:
                 return
             net = network_from_state(state["architecture"], state["model"])
+            if net.hidden != tuple(self.config.hidden):  # this run asks for another network
+                raise ValueError(f"its hidden layers {net.hidden} are not this run's {tuple(self.config.hidden)}")
             errors = RunningError(self.config.error_momentum, state["error_mean"], state["error_second_moment"], True)
             self._build(net)
             self.optimizer.load_state_dict(state["optimizer"])
