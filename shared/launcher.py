@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import signal
@@ -27,35 +28,62 @@ MAX_LOG_BYTES = 64 * 1024 * 1024  # a service log is set aside (as <name>.log.1)
 
 
 class LogPump:
-    """Copies one run of a service's output from a pipe to <name>.log. The launcher, not the
-    service, holds the file, so it can set the log aside while the service runs: a service
-    writing to the file itself would go on writing to the one set aside."""
+    """Copies a service's output from a pipe to <name>.log. The launcher, not the service, holds
+    the file, so it can set the log aside while the service runs: a service writing to the file
+    itself would go on writing to the one set aside. A write that fails (a full disk) drops that
+    output and the pump goes on draining: a pipe nobody reads would block the service."""
 
-    def __init__(self, path: Path, pipe):
+    def __init__(self, path: Path):
         self.path = path
-        self._pipe = pipe
-        self._file = open(path, "ab")  # noqa: SIM115 - closed by the pump at the end of the output
+        self._file = open(path, "ab")  # noqa: SIM115 - here, so a log that cannot be opened is known before the start
         self._size = self._file.tell()
-        self._thread = threading.Thread(target=self._copy, name=f"log-{path.stem}", daemon=True)
+        self._failing = False
+        self._thread: threading.Thread | None = None
+
+    def start(self, pipe) -> None:
+        self._thread = threading.Thread(target=self._copy, args=(pipe,), name=f"log-{self.path.stem}", daemon=True)
         self._thread.start()
 
-    def _copy(self) -> None:
+    def _copy(self, pipe) -> None:
         try:
-            while chunk := os.read(self._pipe.fileno(), 65536):
-                if self._size >= MAX_LOG_BYTES:  # one old log kept beside it
-                    self._file.close()
-                    self.path.replace(self.path.with_name(self.path.name + ".1"))
-                    self._file, self._size = open(self.path, "ab"), 0  # noqa: SIM115
-                self._file.write(chunk)
-                self._file.flush()  # as it comes: someone may be reading it (tail -f)
-                self._size += len(chunk)
+            while chunk := os.read(pipe.fileno(), 65536):
+                try:
+                    self._write(chunk)
+                except OSError as exc:
+                    if not self._failing:
+                        log.error("cannot write %s (%s): its output is dropped until it can", self.path, exc)
+                    self._failing = True
+                    self._close_file()  # opened again for the next chunk
         finally:
-            self._file.close()
-            self._pipe.close()
+            pipe.close()
+            self._close_file()
+
+    def _write(self, chunk: bytes) -> None:
+        if self._file is None:
+            self._file = open(self.path, "ab")  # noqa: SIM115
+            self._size = self._file.tell()
+        if self._size >= MAX_LOG_BYTES:  # one old log kept beside it
+            self._close_file()
+            with contextlib.suppress(FileNotFoundError):  # someone removed it: nothing to set aside
+                self.path.replace(self.path.with_name(self.path.name + ".1"))
+            self._file, self._size = open(self.path, "ab"), 0  # noqa: SIM115
+        self._file.write(chunk)
+        self._file.flush()  # as it comes: someone may be reading it (tail -f)
+        self._size += len(chunk)
+        if self._failing:
+            self._failing = False
+            log.info("writing %s again", self.path)
+
+    def _close_file(self) -> None:
+        f, self._file = self._file, None
+        if f is not None:
+            with contextlib.suppress(OSError):  # the buffered bytes of a failed write fail again
+                f.close()
 
     def join(self, timeout_s: float) -> None:
         """Until the process's last output is in the file (its pipe closes when it exits)."""
-        self._thread.join(timeout_s)
+        if self._thread is not None:
+            self._thread.join(timeout_s)
 
 
 def service_command(s: ServiceSpec) -> list[str]:
@@ -78,7 +106,15 @@ class ManagedProcess:
 
     def start(self) -> None:
         cmd = [sys.executable if a == "python" else a for a in service_command(self.spec)]
-        to_log = self.log_dir is not None
+        self.log_pump = None
+        if self.log_dir is not None:
+            path = self.log_dir / f"{self.spec.name}.log"
+            try:
+                self.log_dir.mkdir(parents=True, exist_ok=True)
+                self.log_pump = LogPump(path)
+            except OSError as exc:
+                log.error("cannot open %s (%s): %s's output goes to this terminal", path, exc, self.spec.name)
+        to_log = self.log_pump is not None
         self.proc = subprocess.Popen(
             cmd,
             cwd=ROOT,
@@ -87,8 +123,7 @@ class ManagedProcess:
             stderr=subprocess.STDOUT if to_log else None,
         )
         if to_log:
-            self.log_dir.mkdir(parents=True, exist_ok=True)
-            self.log_pump = LogPump(self.log_dir / f"{self.spec.name}.log", self.proc.stdout)
+            self.log_pump.start(self.proc.stdout)
         self.started_at = time.monotonic()
         log.info("started %s (pid %d): %s", self.spec.name, self.proc.pid, " ".join(cmd))
 
