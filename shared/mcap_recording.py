@@ -12,6 +12,7 @@ import os
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 from mcap.reader import make_reader
@@ -28,26 +29,67 @@ from shared.codec import DecodeError, Frame, decode_envelope, encode
 log = logging.getLogger(__name__)
 
 
+@dataclass(eq=False)
+class _Stream:
+    last: int
+    heard: int
+    pending: int = 0  # a jump from `parent`: lost messages, unless `parent` goes on counting
+    parent: _Stream | None = None
+
+
 class SequenceGaps:
     """Messages a subscriber never saw, from the header's sequence numbers: every key's stream
     counts 0, 1, 2, ... per source (HeaderFactory), so a jump is that many samples lost on the way
-    (best-effort keys drop when the subscriber is slow). A count that goes back is a restarted
-    source, not a loss."""
+    (best-effort keys drop when the subscriber is slow).
+
+    One source name can count on several streams at once: a restarted source, or a replay beside
+    the live service. Each number continues the stream standing just below it, and a jump is held
+    as a new stream's pending loss until the stream it jumped from goes on counting (then it was
+    another publisher, not a loss)."""
+
+    MAX_STREAMS = 4  # per key and source; the least recently heard one is forgotten beyond this
 
     def __init__(self):
-        self._last: dict[tuple[str, str], int] = {}
-        self.missed: dict[str, int] = {}
-        self.restarts = 0
+        self._streams: dict[tuple[str, str], list[_Stream]] = {}
+        self._heard = 0
+        self._confirmed: dict[str, int] = {}
+        self.restarts = 0  # numbers that no stream stood below: a source that started over
 
     def see(self, key: str, source: str, seq: int) -> None:
-        last = self._last.get((key, source))
-        self._last[(key, source)] = seq
-        if last is None:
+        self._heard += 1
+        streams = self._streams.setdefault((key, source), [])
+        below = [s for s in streams if s.last < seq]
+        if not below:
+            if streams:
+                self.restarts += 1
+            self._add(key, streams, _Stream(seq, self._heard))
             return
-        if seq <= last:
-            self.restarts += 1
-        elif seq > last + 1:
-            self.missed[key] = self.missed.get(key, 0) + seq - last - 1
+        stream = max(below, key=lambda s: (s.last, s.heard))  # a tie: the one heard last
+        if seq == stream.last + 1:
+            stream.last, stream.heard = seq, self._heard
+            for other in streams:  # it went on: whatever jumped from it was another publisher
+                if other.parent is stream:
+                    other.pending, other.parent = 0, None
+        else:
+            self._add(key, streams, _Stream(seq, self._heard, seq - stream.last - 1, stream))
+
+    def _add(self, key: str, streams: list[_Stream], stream: _Stream) -> None:
+        if len(streams) >= self.MAX_STREAMS:
+            gone = min(streams, key=lambda s: s.heard)
+            streams.remove(gone)
+            self._confirmed[key] = self._confirmed.get(key, 0) + gone.pending
+            for other in streams:
+                if other.parent is gone:
+                    other.parent = None  # it can no longer go on: the jump stands as a loss
+        streams.append(stream)
+
+    @property
+    def missed(self) -> dict[str, int]:
+        """Messages lost per key, as far as the numbers seen so far tell."""
+        out = dict(self._confirmed)
+        for (key, _source), streams in self._streams.items():
+            out[key] = out.get(key, 0) + sum(s.pending for s in streams)
+        return {k: n for k, n in out.items() if n}
 
     @property
     def total(self) -> int:
@@ -56,8 +98,8 @@ class SequenceGaps:
     def summary(self, most: int = 3) -> str:
         """The total and the keys that lost most, for one line of output."""
         worst = sorted(self.missed.items(), key=lambda kv: -kv[1])[:most]
-        keys_text = ", ".join(f"{key} {n}" for key, n in worst)
-        return f"{self.total} missed in sequence gaps" + (f" ({keys_text})" if worst else "")
+        keys_text = "".join(f", {key} {n}" for key, n in worst)
+        return f"{self.total} missed in sequence gaps{keys_text}; {self.restarts} streams started over"
 
 
 class McapRecorder:

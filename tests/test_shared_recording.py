@@ -51,15 +51,18 @@ def test_the_recorder_counts_messages_lost_in_sequence_gaps_per_key(tmp_path):
     pose, status = keys.key(t.POSE, "robot0"), keys.key(status_topic("decoder"), "robot0")
     # pose: 0 1 [2 lost] 3 [4-6 lost] 7, then its source restarts at 0 (no loss); status: 0 1 2.
     stream = [(pose, "simulator", s) for s in (0, 1, 3, 7, 0, 1)] + [(status, "decoder", s) for s in (0, 1, 2)]
-    stream.append((pose, "replayer", 5))  # another source on the same key counts on its own
+    stream.append((pose, "operator", 5))  # another source on the same key counts on its own
+    # A replay of status 100.. beside the live 3..: one source, two interleaved streams, no loss;
+    # then the replay loses 103.
+    stream += [(status, "decoder", s) for s in (100, 3, 101, 4, 102, 5, 104)]
     for key, source, seq in stream:
         msg = sample(t.POSE.message if key == pose else m.ServiceStatus, seq)
         msg = msg.model_copy(update={"header": msg.header.model_copy(update={"seq": seq, "source": source})})
         bus.put(key, encode(msg), t.POSE.qos)
     recorder.close()
     assert recorder.count == len(stream)
-    assert recorder.gaps.missed == {pose: 4} and recorder.gaps.restarts == 1
-    assert recorder.gaps.summary() == f"4 missed in sequence gaps ({pose} 4)"
+    assert recorder.gaps.missed == {pose: 4, status: 1} and recorder.gaps.restarts == 1
+    assert recorder.gaps.summary() == f"5 missed in sequence gaps, {pose} 4, {status} 1; 1 streams started over"
 
 
 def test_replay_publishes_in_time_order_at_speed_or_as_fast_as_possible(tmp_path):
@@ -156,6 +159,6 @@ def test_ptp_record_stopped_by_sigterm_leaves_a_finished_file(tmp_path):
     assert "recording" in proc.stderr.readline()
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(20) == 0
-    assert "0 messages written (0 undecodable skipped; 0 missed in sequence gaps)" in proc.stderr.read()
+    assert "0 messages written (0 undecodable skipped; 0 missed in sequence gaps; 0 streams" in proc.stderr.read()
     assert out.read_bytes().endswith(b"\x89MCAP0\r\n")  # finished: footer and closing magic
     assert list(read_recording(out)) == []
