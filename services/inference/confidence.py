@@ -18,6 +18,7 @@ otherwise no pixel is confident.
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -30,8 +31,10 @@ _DENSITY_GRID = 257  # points between the two means when counting the mixture's 
 
 
 def gaussian_threshold(mean: float, std: float, k: float) -> float | None:
-    """WVN's threshold mean + k * std, or None when there are no statistics yet (std == 0)."""
-    return mean + k * std if std > 0 else None
+    """WVN's threshold mean + k * std, or None when there are no statistics yet (std == 0) or
+    none that make a number (finite statistics whose sum overflows)."""
+    threshold = mean + k * std
+    return threshold if std > 0 and math.isfinite(threshold) else None
 
 
 @dataclass(frozen=True)
