@@ -161,3 +161,11 @@ def test_missing_dinov2_checkpoint_says_where_and_how(tmp_path):
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="cannot read"):
         load_dinov2(bad)
+    torch.save([1, 2], bad)  # a readable file of something else
+    with pytest.raises(ValueError, match="not a DINOv2 checkpoint"):
+        load_dinov2(bad)
+    state = _tiny_dinov2().state_dict()
+    state["register_tokens"] = torch.zeros(1, 4, 64)  # the dinov2_vits14_reg4 layout
+    torch.save(state, bad)
+    with pytest.raises(ValueError, match="registers are not supported.*register_tokens"):
+        load_dinov2(bad)

@@ -107,10 +107,14 @@ class Dinov2Backbone(nn.Module):
             depth = 1 + max(int(k.split(".")[1]) for k in state if k.startswith("blocks."))
             mlp_hidden = state["blocks.0.mlp.fc1.weight"].shape[0]
             pos_grid = math.isqrt(state["pos_embed"].shape[1] - 1)
-        except (KeyError, ValueError, IndexError) as e:
+        except (KeyError, ValueError, IndexError, TypeError, AttributeError) as e:  # a list, a foreign dict
             raise ValueError(f"not a DINOv2 checkpoint in the facebookresearch layout: {e!r}") from None
         net = cls(patch_size=patch, embed_dim=dim, depth=depth, mlp_hidden=mlp_hidden, pos_grid=pos_grid)
-        net.load_state_dict(state, strict=True)
+        try:
+            net.load_state_dict(state, strict=True)
+        except RuntimeError as e:  # tensors this model lacks, as the register variants' register_tokens
+            detail = " ".join(str(e).split())[:300]
+            raise ValueError(f"not a plain DINOv2 ViT checkpoint (registers are not supported): {detail}") from None
         return net.eval()
 
     def _pos_embed(self, gh: int, gw: int) -> torch.Tensor:
