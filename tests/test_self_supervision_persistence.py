@@ -197,6 +197,20 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
     reopened = MissionGraph(GraphStore(good), **GRAPH)
     assert len(reopened.nodes) == nodes > 0
     reopened.close()
+    # Rows of the right layout that no write of ours makes: named, not a bare TypeError or IndexError.
+    for column, value in (("feature_dtype", "no-such-dtype"), ("channels", 0)):
+        bad = tmp_path / f"bad_{column}.sqlite"
+        bad.write_bytes(good.read_bytes())
+        with sqlite3.connect(bad) as db:
+            db.execute(f"UPDATE nodes SET {column} = ?", (value,))
+        with pytest.raises(StoreError, match=f"{bad}: a stored row this ptp cannot read"):
+            MissionGraph(GraphStore(bad), **GRAPH)
+    bad = tmp_path / "bad_pixel.sqlite"
+    bad.write_bytes(good.read_bytes())
+    with sqlite3.connect(bad) as db:
+        db.execute("UPDATE labels SET pixel = pixel + 10000000")
+    with pytest.raises(StoreError, match="IndexError"):
+        MissionGraph(GraphStore(bad), **GRAPH)
 
 
 def test_a_write_whose_commit_fails_is_rolled_back_and_the_store_goes_on(tmp_path):
