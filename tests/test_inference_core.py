@@ -247,6 +247,10 @@ def test_versions_count_within_a_training_run_and_a_new_run_is_taken():
     # The trainer started anew (its checkpoint was set aside): version 1 of a new run is served.
     _step(core, first.model_copy(update={"run_id": 900, "version": 1}))
     assert core.status_detail()["model_version"] == 1 and core.weights_accepted == 2
+    # The old run still publishing (or a replay of it) does not swap its weights back in.
+    _step(core, first.model_copy(update={"run_id": 100, "version": 6}))
+    assert core.status_detail()["model_version"] == 1 and core.weights_rejected == 2
+    assert "an older training run" in core.last_rejection
 
 
 def test_after_a_restart_the_next_weights_are_taken_whatever_their_version():

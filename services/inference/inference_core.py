@@ -67,9 +67,14 @@ class InferenceCore(ServiceCore):
 
     def _swap(self, msg: ModelWeights) -> None:
         try:
-            # Versions count within a training run; a trainer that started anew counts from 1 again.
-            if msg.run_id == self.model.run_id and msg.version <= self.model.version:
+            # Versions count within a training run; a trainer that started anew counts from 1 again,
+            # in a run of a higher id (the trainer's ids only grow), so a lower one is an older run's:
+            # an old trainer still publishing, or a replay, would otherwise swap weights back and forth.
+            served = self.model.run_id
+            if msg.run_id == served and msg.version <= self.model.version:
                 raise WeightsRejected(f"stale version {msg.version} (serving {self.model.version})")
+            if served is not None and msg.run_id < served:
+                raise WeightsRejected(f"an older training run ({msg.run_id}; serving run {served})")
             model = ServedModel.from_weights(msg, self.extractor.feature_dim)
         except WeightsRejected as e:
             self.weights_rejected += 1
