@@ -2,6 +2,7 @@
 weights while the old model keeps serving, stale frames, and the service wiring."""
 
 import hashlib
+import io
 import weakref
 
 import numpy as np
@@ -135,6 +136,12 @@ def test_frames_the_gmm_cannot_split_are_counted_as_fallbacks():
     assert pred.threshold == pytest.approx(0.1 + 2.0 * 0.02)  # the WVN threshold decided
 
 
+def _saved(obj) -> bytes:
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
 def _rehash(msg, state):
     return msg.model_copy(update={"state": state, "sha256": hashlib.sha256(state).hexdigest()})
 
@@ -159,6 +166,7 @@ def test_bad_weights_are_rejected_and_the_old_model_keeps_serving():
         _rehash(good.model_copy(update={"version": 5}), bytes(len(good.state))),  # corrupt
         wrong_dim.model_copy(update={"version": 6}),  # features of another dimension
         good.model_copy(update={"version": 7, "architecture": {**good.architecture, "hidden_2": 64}}),  # shapes
+        _rehash(good.model_copy(update={"version": 8}), _saved({0: torch.zeros(1)})),  # unnamed tensors
         _weights(core, version=2, seed=9)[0],  # not newer than the served version
     ]
     for i, msg in enumerate(bad, start=1):

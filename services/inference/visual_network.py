@@ -172,8 +172,10 @@ def network_from_state(arch: dict, state, *, feature_dim: int | None = None) -> 
         raise WeightsRejected(f"bad architecture {arch}: {e}") from None
     if feature_dim is not None and net.feature_dim != feature_dim:
         raise WeightsRejected(f"architecture feature_dim {net.feature_dim} != served features' {feature_dim}")
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise WeightsRejected("state is not a state_dict of tensors")
+    if not isinstance(state, dict) or not all(
+        isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()
+    ):
+        raise WeightsRejected("state is not a state_dict of named tensors")
     try:
         net.load_state_dict(state, strict=True)
     except RuntimeError as e:
