@@ -69,3 +69,18 @@ def test_a_mission_that_starts_over_moves_the_graphs_data_time_back_and_keeps_it
     assert core.answer(request()).header.stamp_ns == replay[-1].header.stamp_ns
     assert core.status_detail()["nodes"] >= 10  # the first mission's nodes are kept
     core.close()
+
+
+def test_a_first_input_stamped_0_after_a_reopen_is_the_data_time(tmp_path):
+    settings = Settings(robot="r1", store_path=tmp_path / "g.sqlite", d_main=0.45)
+    core = build_core(settings)
+    mission = list(SyntheticMission(feature_dim=8, size=24).messages(5.0))
+    for msg in mission:
+        core.step(Envelope(t.DENSE_FEATURES if isinstance(msg, DenseFeatures) else t.FOOTHOLD, "r1", msg))
+    core.close()
+    reopened = build_core(settings)
+    assert reopened.answer(request()).header.stamp_ns > 0  # before any input: the stored graph's newest node
+    first = next(m for m in mission if isinstance(m, DenseFeatures) and m.header.stamp_ns == 0)
+    reopened.step(Envelope(t.DENSE_FEATURES, "r1", first))  # a new mission's first frame
+    assert reopened.answer(request()).header.stamp_ns == 0
+    reopened.close()
