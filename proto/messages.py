@@ -109,6 +109,11 @@ class Proprioception(Message):
     leg_phase: PerFoot = Field(description="gait phase of each leg in [0, 1)")
     foot_contact: Annotated[list[bool], Field(min_length=NUM_FEET, max_length=NUM_FEET)]
     foot_position_world: Annotated[list[Vec3], Field(min_length=NUM_FEET, max_length=NUM_FEET)]
+    segment_start: bool = Field(
+        default=False,
+        description="the robot (re)started here (a start; in simulation also a fall reset or a relocation): "
+        "the steps before this one are not this place's history",
+    )
 
 
 class HeightSamples(Message):

@@ -257,3 +257,23 @@ def test_a_contact_rule_no_foot_can_meet_is_refused_at_start(setup):
     with pytest.raises(ValueError, match="contact_min 5 exceeds the contact window"):
         service.build_core(service.Settings(contact_window=3, contact_min=5, **paths))
     service.build_core(service.Settings(contact_window=5, contact_min=5, **paths))
+
+
+@pytest.mark.parametrize("runtime", ["compiled", "torch"])
+def test_a_segment_start_restarts_the_window_as_training_windows_do(setup, runtime):
+    # The synthetic episode's second segment starts at step STEPS (a fall or relocation in the
+    # simulator): the live window restarts there, and so equals the training window at every step.
+    bus, runner = make_runner(setup, runtime=runtime)
+    n = STEPS + 60
+    pairs = list(episode_messages(setup["episode"], 0, n))
+    assert [p.segment_start for p, _ in pairs].count(True) == 2 and pairs[STEPS][0].segment_start
+    for at in range(0, n, 50):  # within the runner's input bound between two processing rounds
+        feed(bus, runner, pairs[at : at + 50])
+    estimates = outputs(bus, topics.DECODER_ESTIMATE)
+    batch = TwinEstimator.load(setup["paths"]["friction"], setup["paths"]["stiffness"]).estimate(
+        *setup["windows"].batch(np.arange(n))[:3]
+    )
+    np.testing.assert_allclose([e.friction for e in estimates], batch.friction, atol=1e-5)
+    np.testing.assert_allclose([e.stiffness for e in estimates], batch.stiffness, atol=1e-4)
+    assert estimates[STEPS - 1].valid and not estimates[STEPS].valid
+    assert runner.core.counts["segment_starts"] == 1 and runner.core.counts["resets"] == 0

@@ -80,6 +80,7 @@ class DecoderCore(ServiceCore):
         self.counts = {
             "steps": 0,
             "resets": 0,
+            "segment_starts": 0,
             "robot_restarts": 0,
             "stale": 0,
             "unpaired_dropped": 0,
@@ -191,11 +192,16 @@ class DecoderCore(ServiceCore):
             )
             return []
         stamp = proprio.header.stamp_ns
-        admitted = r.window.admit(Step(stamp, o_p, o_g, np.asarray(proprio.foot_contact, dtype=bool)))
+        step = Step(stamp, o_p, o_g, np.asarray(proprio.foot_contact, dtype=bool))
+        admitted = r.window.admit(step, new_segment=proprio.segment_start)
         if admitted is Admit.RESET:
-            self.counts["resets"] += 1
             r.contacts.reset()
-            self._log.warning("gap", f"{robot}: gap in the input stream before {stamp} ns: history window reset")
+            if proprio.segment_start:  # expected: a simulated fall or relocation
+                self.counts["segment_starts"] += 1
+                log.debug("%s: placed anew at %d ns: history window restarted", robot, stamp)
+            else:
+                self.counts["resets"] += 1
+                self._log.warning("gap", f"{robot}: gap in the input stream before {stamp} ns: history window reset")
         self.counts["steps"] += 1
         est = self._estimate(r, admitted, o_p, o_g)
         valid = len(r.window) >= min(self.params.min_valid_steps, r.window.history)

@@ -26,6 +26,7 @@ def episode_messages(
         header = Header(stamp_ns=t * dt_ns, seq=t, source=source)
         values = {n: arrays[n][t].tolist() for n in PROPRIOCEPTION_FIELDS}
         values["foot_contact"] = [bool(c) for c in arrays["foot_contact"][t]]
+        values["segment_start"] = bool(arrays["segment_start"][t])
         yield (
             Proprioception(header=header, **values),
             HeightSamples(header=header, heights=NDArray.from_numpy(arrays["heights"][t]), pattern_xy=pattern),

@@ -19,7 +19,7 @@ from services.decoder.observation import pad_window
 
 class Admit(enum.Enum):
     APPENDED = "appended"
-    RESET = "reset"  # a gap: the window restarted with this step
+    RESET = "reset"  # a gap or a new segment: the window restarted with this step
 
 
 @dataclass(frozen=True)
@@ -40,12 +40,14 @@ class HistoryWindow:
     def newest_stamp_ns(self) -> int | None:
         return self.steps[-1].stamp_ns if self.steps else None
 
-    def admit(self, step: Step) -> Admit:
+    def admit(self, step: Step, *, new_segment: bool = False) -> Admit:
+        """Append ``step``; the window restarts with it after a gap, or when it begins a new
+        segment (the robot placed anew: training windows never cross a segment start either)."""
         newest = self.newest_stamp_ns
         if newest is not None and step.stamp_ns <= newest:
             raise ValueError(f"step at {step.stamp_ns} ns is not newer than the window ({newest} ns)")
         result = Admit.APPENDED
-        if newest is not None and step.stamp_ns - newest > self.max_gap_ns:
+        if newest is not None and (new_segment or step.stamp_ns - newest > self.max_gap_ns):
             self.steps.clear()
             result = Admit.RESET
         self.steps.append(step)

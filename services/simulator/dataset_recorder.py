@@ -32,8 +32,8 @@ from shared.atomic_file import replaced_on_success
 PTP_VERSION = "0.1.0"  # pyproject.toml's (a test keeps them equal); the image does not install the package
 # Seed ranges per split: disjoint, so no test terrain or command sequence is seen in training.
 SPLIT_SEED_BASE = {"train": 0, "val": 1_000_000, "test": 2_000_000, "scenarios": 3_000_000}
-# Every proprioceptive field is stored as float32 but the contact flags (uint8).
-FLOAT_FIELDS = tuple(n for n in Proprioception.model_fields if n not in ("header", "foot_contact"))
+# Every proprioceptive field is stored as float32 but the flags (uint8).
+FLOAT_FIELDS = tuple(n for n in Proprioception.model_fields if n not in ("header", "foot_contact", "segment_start"))
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,6 @@ def record_episode(episode: Episode) -> dict[str, np.ndarray | float | int]:
             gt_friction=r.gt_friction,
             gt_stiffness=r.gt_stiffness,
             gt_material=r.gt_material,
-            segment_start=r.segment_start,
         )
         for name, value in fields.items():
             rows.setdefault(name, []).append(value)

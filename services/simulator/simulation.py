@@ -55,6 +55,7 @@ class StepResult:
             "leg_phase": self.leg_phase,
             "foot_contact": self.foot_contact,
             "foot_position_world": st.foot_sole_world,
+            "segment_start": self.segment_start,
         }
 
 
