@@ -34,7 +34,7 @@ services:
       - shared.healthcheck
       - simulator
       interval: 10s
-      timeout: 5s
+      timeout: 10s
       retries: 3
       start_period: 30s
   decoder:
@@ -61,7 +61,7 @@ services:
       - shared.healthcheck
       - decoder
       interval: 10s
-      timeout: 5s
+      timeout: 10s
       retries: 3
       start_period: 30s
   inference:
@@ -88,7 +88,7 @@ services:
       - shared.healthcheck
       - inference
       interval: 10s
-      timeout: 5s
+      timeout: 10s
       retries: 3
       start_period: 30s
   self_supervision:
@@ -115,7 +115,7 @@ services:
       - shared.healthcheck
       - self_supervision
       interval: 10s
-      timeout: 5s
+      timeout: 10s
       retries: 3
       start_period: 30s
     volumes:
@@ -144,7 +144,7 @@ services:
       - shared.healthcheck
       - trainer
       interval: 10s
-      timeout: 5s
+      timeout: 10s
       retries: 3
       start_period: 30s
     volumes:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import yaml
 
+from shared import healthcheck
 from shared.launcher import service_command
 from shared.service_table import SERVICES
 
@@ -45,7 +46,7 @@ def compose() -> dict:
             "healthcheck": {
                 "test": ["CMD", "python", "-m", "shared.healthcheck", s.name],
                 "interval": "10s",
-                "timeout": "5s",
+                "timeout": f"{healthcheck.TIMEOUT_S}s",
                 "retries": 3,
                 "start_period": "30s",
             },

@@ -3,7 +3,8 @@
 python -m shared.healthcheck <service> [robot]
 
 Alive: its liveliness token is visible (its Zenoh session is up). Working: a status message of
-it arrives within STATUS_WAIT_S (or 2.5 of its status periods) and does not say ``error`` (a core failing on what it handles, or
+it arrives within STATUS_WAIT_S (or 2.5 of its status periods, up to what the container's timeout
+leaves) and does not say ``error`` (a core failing on what it handles, or
 stuck so that no status comes, is unhealthy though its session lives). The robot defaults to the
 one the service itself reads from PTP_<SERVICE>_ROBOT, else robot0.
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+import time
 
 from proto import keys
 from proto.topics import status_topic
@@ -22,13 +24,16 @@ from shared.settings import service_config
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
 
-STATUS_WAIT_S = 2.5  # status comes every second by default; the container allows the check 5 s
-STATUS_PERIODS_WAITED = 2.5  # a service set to a slower status period is waited for as long
+STATUS_WAIT_S = 2.5  # status comes every second by default
+STATUS_PERIODS_WAITED = 2.5  # a service set to a slower status period is waited for as long...
+TIMEOUT_S = 10  # ...within what the container allows the check (docker-compose.yml's timeout)
+STARTUP_S = 2.0  # what the check takes besides waiting: the interpreter, imports, the Zenoh session
 
 
 def check(bus: ZenohBus, service: str, robot: str, status_period_s: float = 1.0) -> tuple[bool, str]:
     """(healthy, why) of `service` for `robot` on `bus`."""
-    wait_s = max(STATUS_WAIT_S, STATUS_PERIODS_WAITED * status_period_s)
+    # Beyond the container's timeout the check would be killed, and read as unhealthy, anyway.
+    wait_s = min(max(STATUS_WAIT_S, STATUS_PERIODS_WAITED * status_period_s), TIMEOUT_S - STARTUP_S)
     topic = status_topic(service)
     heard = threading.Event()
     state: list[str] = []
@@ -41,10 +46,11 @@ def check(bus: ZenohBus, service: str, robot: str, status_period_s: float = 1.0)
         heard.set()
 
     sub = bus.subscribe(keys.key(topic, robot), on_status)
+    deadline = time.monotonic() + wait_s  # the liveliness query runs within the wait, not before it
     try:
-        if keys.liveliness(robot, service) not in bus.alive(keys.liveliness_pattern(), 2.0):
+        if keys.liveliness(robot, service) not in bus.alive(keys.liveliness_pattern(), min(2.0, wait_s)):
             return False, "not alive (no liveliness token)"
-        if not heard.wait(wait_s):
+        if not heard.wait(max(0.0, deadline - time.monotonic())):
             return False, f"alive, but no status in {wait_s:g} s (stuck?)"
         if state[-1] == "error":
             return False, "alive, but its status says error (its log says why)"
