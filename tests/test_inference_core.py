@@ -258,7 +258,10 @@ def test_versions_count_within_a_training_run_and_a_new_run_is_taken():
     # The old run still publishing (or a replay of it) does not swap its weights back in.
     _step(core, first.model_copy(update={"run_id": 100, "version": 6}))
     assert core.status_detail()["model_version"] == 1 and core.weights_rejected == 2
-    assert "an older training run" in core.last_rejection
+    assert "a training run already replaced" in core.last_rejection
+    # A trainer that lost its run record takes its data stamp as its id, below the served run's: taken.
+    _step(core, first.model_copy(update={"run_id": 50, "version": 1}))
+    assert core.model.run_id == 50 and core.weights_accepted == 3
 
 
 def test_after_a_restart_the_next_weights_are_taken_whatever_their_version():
