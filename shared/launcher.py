@@ -6,9 +6,9 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -27,63 +27,20 @@ STOP_GRACE_S = 5.0
 MAX_LOG_BYTES = 64 * 1024 * 1024  # a service log is set aside (as <name>.log.1) once it grows beyond this
 
 
-class LogPump:
-    """Copies a service's output from a pipe to <name>.log. The launcher, not the service, holds
-    the file, so it can set the log aside while the service runs: a service writing to the file
-    itself would go on writing to the one set aside. A write that fails (a full disk) drops that
-    output and the pump goes on draining: a pipe nobody reads would block the service."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        self._file = open(path, "ab")  # noqa: SIM115 - here, so a log that cannot be opened is known before the start
-        self._size = self._file.tell()
-        self._failing = False
-        self._thread: threading.Thread | None = None
-
-    def start(self, pipe) -> None:
-        self._thread = threading.Thread(target=self._copy, args=(pipe,), name=f"log-{self.path.stem}", daemon=True)
-        self._thread.start()
-
-    def _copy(self, pipe) -> None:
-        try:
-            while chunk := os.read(pipe.fileno(), 65536):
-                try:
-                    self._write(chunk)
-                except OSError as exc:
-                    if not self._failing:
-                        log.error("cannot write %s (%s): its output is dropped until it can", self.path, exc)
-                    self._failing = True
-                    self._close_file()  # opened again for the next chunk
-        finally:
-            pipe.close()
-            self._close_file()
-
-    def _write(self, chunk: bytes) -> None:
-        if self._file is None:
-            self._file = open(self.path, "ab")  # noqa: SIM115
-            self._size = self._file.tell()
-        if self._size >= MAX_LOG_BYTES:  # one old log kept beside it
-            self._close_file()
-            with contextlib.suppress(FileNotFoundError):  # someone removed it: nothing to set aside
-                self.path.replace(self.path.with_name(self.path.name + ".1"))
-            self._file, self._size = open(self.path, "ab"), 0  # noqa: SIM115
-        self._file.write(chunk)
-        self._file.flush()  # as it comes: someone may be reading it (tail -f)
-        self._size += len(chunk)
-        if self._failing:
-            self._failing = False
-            log.info("writing %s again", self.path)
-
-    def _close_file(self) -> None:
-        f, self._file = self._file, None
-        if f is not None:
-            with contextlib.suppress(OSError):  # the buffered bytes of a failed write fail again
-                f.close()
-
-    def join(self, timeout_s: float) -> None:
-        """Until the process's last output is in the file (its pipe closes when it exits)."""
-        if self._thread is not None:
-            self._thread.join(timeout_s)
+def set_aside_if_large(path: Path) -> None:
+    """Copy a log beyond MAX_LOG_BYTES to <name>.log.1 and empty it, while its service writes on.
+    The service's output is the file itself, opened for appending, so it never waits for the
+    launcher, and its last lines land even if the launcher was killed; the price is that a line
+    written between the copy and the truncation is lost (logrotate's copytruncate)."""
+    try:
+        if path.stat().st_size <= MAX_LOG_BYTES:
+            return
+        shutil.copyfile(path, path.with_name(path.name + ".1"))
+        os.truncate(path, 0)  # appends go on at the new end
+    except FileNotFoundError:  # removed by someone: the service writes to what it has open
+        return
+    except OSError as exc:  # a full disk: the log grows on, and this is tried again
+        log.warning("cannot set %s aside: %s", path, exc)
 
 
 def service_command(s: ServiceSpec) -> list[str]:
@@ -102,28 +59,26 @@ class ManagedProcess:
     backoff_s: float = 1.0
     next_start: float = 0.0
     started_at: float = 0.0
-    log_pump: LogPump | None = field(default=None, repr=False)
+    _log_file: object = field(default=None, repr=False)
+
+    @property
+    def log_path(self) -> Path | None:
+        return self.log_dir / f"{self.spec.name}.log" if self.log_dir is not None else None
 
     def start(self) -> None:
         cmd = [sys.executable if a == "python" else a for a in service_command(self.spec)]
-        self.log_pump = None
-        if self.log_dir is not None:
-            path = self.log_dir / f"{self.spec.name}.log"
+        if self._log_file is not None:  # the last run's: a service restarting for days must not run out of files
+            self._log_file.close()
+            self._log_file = None
+        if self.log_path is not None:
             try:
                 self.log_dir.mkdir(parents=True, exist_ok=True)
-                self.log_pump = LogPump(path)
+                set_aside_if_large(self.log_path)
+                self._log_file = open(self.log_path, "ab")  # noqa: SIM115 - lives with the process
             except OSError as exc:
-                log.error("cannot open %s (%s): %s's output goes to this terminal", path, exc, self.spec.name)
-        to_log = self.log_pump is not None
-        self.proc = subprocess.Popen(
-            cmd,
-            cwd=ROOT,
-            env=self.env,
-            stdout=subprocess.PIPE if to_log else None,
-            stderr=subprocess.STDOUT if to_log else None,
-        )
-        if to_log:
-            self.log_pump.start(self.proc.stdout)
+                log.error("cannot open %s (%s): %s's output goes to this terminal", self.log_path, exc, self.spec.name)
+        out = self._log_file
+        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None)
         self.started_at = time.monotonic()
         log.info("started %s (pid %d): %s", self.spec.name, self.proc.pid, " ".join(cmd))
 
@@ -134,11 +89,11 @@ class ManagedProcess:
             return
         code = self.proc.poll()
         if code is None:
+            if self._log_file is not None:
+                set_aside_if_large(self.log_path)
             if now - self.started_at > 30.0:
                 self.backoff_s = 1.0  # it ran a while: the next crash starts the back-off afresh
             return
-        if self.log_pump is not None:  # its last lines (why it exited) in the log before anyone reads of the exit
-            self.log_pump.join(STOP_GRACE_S)
         if code == EXIT_CANNOT_START:
             self.proc, self.given_up = None, True
             log.error("%s cannot start with its settings or files (its log says why): not restarting", self.spec.name)
@@ -164,8 +119,6 @@ class ManagedProcess:
             log.warning("%s did not stop in time; killing", self.spec.name)
             self.proc.kill()
             self.proc.wait()
-        if self.log_pump is not None:
-            self.log_pump.join(STOP_GRACE_S)
 
 
 class Launcher:

@@ -74,41 +74,24 @@ def test_a_log_is_set_aside_while_its_service_still_runs(tmp_path, monkeypatch):
     from shared import launcher as launcher_module
 
     monkeypatch.setattr(launcher_module, "MAX_LOG_BYTES", 5000)
+    path = tmp_path / "svc.log"
     writer = (
         "import sys, time\nfor i in range(12):\n    print(f'line {i:02d} ' + 'x' * 990, flush=True); time.sleep(0.05)"
     )
-    proc = subprocess.Popen([sys.executable, "-c", writer], stdout=subprocess.PIPE)
-    pump = launcher_module.LogPump(tmp_path / "svc.log")
-    pump.start(proc.stdout)
-    assert proc.wait(20) == 0
-    pump.join(5)
-    live, aside = (tmp_path / "svc.log").read_text(), (tmp_path / "svc.log.1").read_text()
-    assert "line 11" in live and "line 00" not in live  # the same process went on writing, to a new file
-    assert len(aside) >= 5000 and len(live) <= 5000 + 65536
-
-
-def test_a_log_that_cannot_be_written_never_blocks_its_service(tmp_path, caplog, monkeypatch):
-    import subprocess
-    import sys
-
-    from shared import launcher as launcher_module
-    from shared.launcher import LogPump
-
-    monkeypatch.setattr(launcher_module, "MAX_LOG_BYTES", 5000)  # the removed log is due to be set aside
-
-    # 4 MB through a pipe of 64 KB: a pump that stopped reading would block the writer for good.
-    writer = "import sys\nfor i in range(4000):\n    sys.stdout.write('y' * 1023 + '\\n')\nprint('done', flush=True)"
-    for target in ("/dev/full", "removed"):  # every write fails; the log is gone when it is set aside
-        path = Path("/dev/full") if target == "/dev/full" else tmp_path / "svc.log"
-        proc = subprocess.Popen([sys.executable, "-c", writer], stdout=subprocess.PIPE)
-        pump = LogPump(path)
-        if target == "removed":
-            path.unlink()
-        pump.start(proc.stdout)
-        assert proc.wait(20) == 0, f"{target}: the service did not finish"
-        pump.join(5)
-    assert "cannot write /dev/full" in caplog.text
-    assert (tmp_path / "svc.log").read_text().endswith("done\n")  # written again, to a new file
+    with open(path, "ab") as out:  # as the launcher hands it to a service
+        proc = subprocess.Popen([sys.executable, "-c", writer], stdout=out)
+    set_aside = 0
+    while proc.poll() is None:  # as the launcher's poll does
+        before = path.stat().st_size
+        launcher_module.set_aside_if_large(path)
+        set_aside += path.stat().st_size < before
+        time.sleep(0.01)
+    live, aside = path.read_text(), (tmp_path / "svc.log.1").read_text()
+    assert set_aside >= 2  # 12 KB at 5 KB each: the same process went on writing to the emptied file
+    assert "line 11" in live + aside and "line 00" not in live + aside
+    assert "\0" not in live + aside and aside.startswith("line ")  # appends: no hole where copied bytes were
+    path.unlink()
+    launcher_module.set_aside_if_large(path)  # a removed log: nothing to do
 
 
 def test_a_service_that_cannot_start_says_why_in_a_line_and_is_not_restarted(tmp_path):
