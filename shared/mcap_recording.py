@@ -45,7 +45,9 @@ class SequenceGaps:
     One source name can count on several streams at once: a restarted source, or a replay beside
     the live service. Each number continues the stream standing just below it, and a jump is held
     as a new stream's pending loss until the stream it jumped from goes on counting (then it was
-    another publisher, not a loss)."""
+    another publisher, not a loss). What the numbers cannot tell: a restarted stream that loses the
+    very number where it passes the old stream's last is read as the old one going on (a loss
+    undercounted)."""
 
     MAX_STREAMS = 4  # per key and source; the least recently heard one is forgotten beyond this
 

@@ -205,12 +205,13 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
             db.execute(f"UPDATE nodes SET {column} = ?", (value,))
         with pytest.raises(StoreError, match=f"{bad}: a stored row this ptp cannot read"):
             MissionGraph(GraphStore(bad), **GRAPH)
-    bad = tmp_path / "bad_pixel.sqlite"
-    bad.write_bytes(good.read_bytes())
-    with sqlite3.connect(bad) as db:
-        db.execute("UPDATE labels SET pixel = pixel + 10000000")
-    with pytest.raises(StoreError, match="IndexError"):
-        MissionGraph(GraphStore(bad), **GRAPH)
+    for wrong in ("pixel + 10000000", "-1 - pixel"):  # beyond the grid; negative (numpy would wrap it round)
+        bad = tmp_path / "bad_pixel.sqlite"
+        bad.write_bytes(good.read_bytes())
+        with sqlite3.connect(bad) as db:
+            db.execute(f"UPDATE labels SET pixel = {wrong}")
+        with pytest.raises(StoreError, match="IndexError: node .* has a label pixel outside"):
+            MissionGraph(GraphStore(bad), **GRAPH)
 
 
 def test_a_write_whose_commit_fails_is_rolled_back_and_the_store_goes_on(tmp_path):

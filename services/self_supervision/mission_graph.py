@@ -130,6 +130,8 @@ class MissionGraph:
         for stored in self.store.load_nodes():
             node = self._node_from(stored)
             pixels, f_sum, s_sum, count = self.store.load_labels(stored.id)
+            if pixels.size and not (pixels.min() >= 0 and pixels.max() < node.label_count.size):
+                raise IndexError(f"node {stored.id} has a label pixel outside its {node.label_count.size}-pixel grid")
             node.label_sum[pixels, 0] = f_sum
             node.label_sum[pixels, 1] = s_sum
             node.label_count[pixels] = count
