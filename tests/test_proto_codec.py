@@ -169,7 +169,11 @@ def test_a_key_is_its_one_robot_pattern_and_both_validate_the_robot():
     from proto import topics as t
 
     for topic in t.ALL_TOPICS:
-        assert keys.key(topic, "r1") == keys.pattern(topic, "r1") == f"ptp/r1/{topic.service}/{topic.name}/v1"
+        assert (
+            keys.key(topic, "r1")
+            == keys.pattern(topic, "r1")
+            == f"ptp/r1/{topic.service}/{topic.name}/v{m.SCHEMA_VERSION}"
+        )
     for build in (keys.key, keys.pattern):
         with pytest.raises(keys.KeyError_):
             build(t.FOOTHOLD, "r/1")
@@ -181,10 +185,10 @@ def test_liveliness_tokens_carry_the_schema_version():
     from proto import keys
 
     token = keys.liveliness("r1", "decoder")
-    assert token == "ptp/alive/r1/decoder/v1" and keys.parse_liveliness(token) == ("r1", "decoder")
+    assert token == f"ptp/alive/r1/decoder/v{m.SCHEMA_VERSION}" and keys.parse_liveliness(token) == ("r1", "decoder")
     pattern = zenoh.KeyExpr(keys.liveliness_pattern())
     assert pattern.intersects(zenoh.KeyExpr(token))
-    other_version = "ptp/alive/r1/decoder/v2"
+    other_version = f"ptp/alive/r1/decoder/v{m.SCHEMA_VERSION + 1}"
     assert not pattern.intersects(zenoh.KeyExpr(other_version))
     for bad in (other_version, "ptp/alive/r1/decoder"):
         with pytest.raises(keys.KeyError_):

@@ -27,7 +27,7 @@ def _record(path, n_rounds=2, spacing_s=0.0):
             bus.put(key, encode(msg), topic.qos)
             sent.append((key, msg))
             time.sleep(spacing_s)
-    bus.put("ptp/robot0/decoder/foothold/v1", encode(sample(m.GraphStats)), ALL_TOPICS[0].qos)  # wrong type
+    bus.put(keys.key(t.FOOTHOLD, "robot0"), encode(sample(m.GraphStats)), ALL_TOPICS[0].qos)  # wrong type
     recorder.close()
     return sent, recorder
 
