@@ -175,23 +175,15 @@ class DecoderCore(ServiceCore):
 
     def _process(self, robot: str, r: _Robot, proprio: Proprioception, heights: HeightSamples) -> list[Envelope]:
         o_p, o_g = observation(live_fields(proprio, heights))
-        if o_g.shape[-1] != self.estimator.extero_dim:
-            self.counts["bad_input"] += 1
-            self._log.warning(
-                "height samples",
-                f"{robot}: {o_g.shape[-1]} height samples, the decoder was trained on {self.estimator.extero_dim}: "
-                "step dropped",
-            )
-            return []
-        if not np.isfinite(o_p).all():  # finite as a float64 on the wire, beyond float32's range here
-            self.counts["bad_input"] += 1
-            self._log.warning(
-                "proprioception range",
-                f"{robot}: proprioception beyond float32's range at {proprio.header.stamp_ns} ns: step dropped "
-                "(in the window, it would poison every estimate for a whole history)",
-            )
-            return []
         stamp = proprio.header.stamp_ns
+        if o_g.shape[-1] != self.estimator.extero_dim:
+            why = f"{o_g.shape[-1]} height samples, the decoder was trained on {self.estimator.extero_dim}"
+            return self._bad_input("height samples", f"{robot}: {why}: step dropped")
+        if not np.isfinite(o_p).all():  # finite as a float64 on the wire, beyond float32's range here
+            # (in the window, it would poison every estimate for a whole history)
+            return self._bad_input(
+                "proprioception range", f"{robot}: proprioception beyond float32's range at {stamp} ns: step dropped"
+            )
         step = Step(stamp, o_p, o_g, np.asarray(proprio.foot_contact, dtype=bool))
         admitted = r.window.admit(step, new_segment=proprio.segment_start)
         if admitted is Admit.RESET:
@@ -239,6 +231,11 @@ class DecoderCore(ServiceCore):
             )
             self.counts["labels"] += 1
         return out
+
+    def _bad_input(self, kind: str, text: str) -> list[Envelope]:
+        self.counts["bad_input"] += 1
+        self._log.warning(kind, text)
+        return []
 
     def _estimate(self, r: _Robot, admitted: Admit, o_p: np.ndarray, o_g: np.ndarray) -> TwinEstimate:
         """The twin on the window that now ends with (o_p, o_g)."""
