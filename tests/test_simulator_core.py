@@ -140,3 +140,24 @@ def test_camera_sizes_a_camera_model_refuses_are_refused_at_start():
     with pytest.raises(ValueError, match="aspect ratio"):
         service.Settings(camera_width=1024, camera_height=64)
     assert service.Settings(camera_width=512, camera_height=64).camera_width == 512  # 8:1 is the bound
+
+
+def test_a_simulation_that_fails_to_build_disconnects_its_client(monkeypatch):
+    import pybullet as pb
+
+    from services.simulator import simulation
+
+    clients, real_connect = [], pb.connect
+
+    def connect(*args, **kwargs):
+        clients.append(real_connect(*args, **kwargs))
+        return clients[-1]
+
+    def broken_robot(_client):
+        raise RuntimeError("URDF missing")
+
+    monkeypatch.setattr(simulation.pb, "connect", connect)
+    monkeypatch.setattr(simulation, "A1Robot", broken_robot)
+    with pytest.raises(RuntimeError, match="URDF missing"):
+        simulation.Simulation("outdoor", seed=0)
+    assert len(clients) == 1 and not pb.isConnected(clients[0])

@@ -53,31 +53,34 @@ def record_episode(episode: Episode) -> dict[str, np.ndarray | float | int]:
     sim = Simulation(episode.scenario, episode.seed, visual=False)
     steps = int(round(episode.seconds / CONTROL_DT))
     rows: dict[str, list] = {}
-    for _ in range(steps):
-        r = sim.step()
-        fields = r.proprioception_fields()
-        fields.update(
-            heights=r.heights,
-            gt_friction=r.gt_friction,
-            gt_stiffness=r.gt_stiffness,
-            gt_material=r.gt_material,
-        )
-        for name, value in fields.items():
-            rows.setdefault(name, []).append(value)
+    try:
+        for _ in range(steps):
+            r = sim.step()
+            fields = r.proprioception_fields()
+            fields.update(
+                heights=r.heights,
+                gt_friction=r.gt_friction,
+                gt_stiffness=r.gt_stiffness,
+                gt_material=r.gt_material,
+            )
+            for name, value in fields.items():
+                rows.setdefault(name, []).append(value)
+        pattern, falls, relocations = sim.heights.pattern, sim.falls, sim.relocations
+    finally:
+        sim.close()  # also on a failure: a pool worker lives on to record the next episode
     arrays = {name: np.asarray(v) for name, v in rows.items()}
     out: dict[str, np.ndarray | float | int] = {name: arrays[name].astype(np.float32) for name in FLOAT_FIELDS}
     out.update(
         foot_contact=arrays["foot_contact"].astype(np.uint8),
         heights=arrays["heights"].astype(np.float32),
-        pattern_xy=sim.heights.pattern,
+        pattern_xy=pattern,
         gt_friction=arrays["gt_friction"].astype(np.float32),
         gt_stiffness=arrays["gt_stiffness"].astype(np.float32),
         gt_material=arrays["gt_material"].astype(np.int32),
         segment_start=arrays["segment_start"].astype(np.uint8),
-        falls=sim.falls,
-        relocations=sim.relocations,
+        falls=falls,
+        relocations=relocations,
     )
-    sim.close()
     return out
 
 

@@ -64,17 +64,21 @@ class Simulation:
         self.scenario = scenario if isinstance(scenario, Scenario) else build_scenario(scenario, seed)
         self.client = pb.connect(pb.DIRECT)
         c = self.client
-        pb.setGravity(0, 0, -9.81, physicsClientId=c)
-        pb.setPhysicsEngineParameter(fixedTimeStep=PHYSICS_DT, numSubSteps=1, physicsClientId=c)
-        self.terrain = BuiltTerrain(c, self.scenario.layout, visual)
-        self.robot = A1Robot(c)
-        self.controller = TrotController()
-        self.heights = HeightSampler(c)
-        self.rng = np.random.default_rng(self.scenario.seed + 7919)
-        self.steps = 0
-        self.falls = 0
-        self.relocations = 0
-        self._restart(self.scenario.start_xy, self.scenario.start_yaw)
+        try:
+            pb.setGravity(0, 0, -9.81, physicsClientId=c)
+            pb.setPhysicsEngineParameter(fixedTimeStep=PHYSICS_DT, numSubSteps=1, physicsClientId=c)
+            self.terrain = BuiltTerrain(c, self.scenario.layout, visual)
+            self.robot = A1Robot(c)
+            self.controller = TrotController()
+            self.heights = HeightSampler(c)
+            self.rng = np.random.default_rng(self.scenario.seed + 7919)
+            self.steps = 0
+            self.falls = 0
+            self.relocations = 0
+            self._restart(self.scenario.start_xy, self.scenario.start_yaw)
+        except BaseException:  # a long-lived process (a dataset worker, the demo) must not keep the client
+            pb.disconnect(physicsClientId=c)
+            raise
 
     @property
     def time_s(self) -> float:
