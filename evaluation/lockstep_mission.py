@@ -33,6 +33,18 @@ from shared.service_table import SERVICES, ServiceSpec, unknown_services
 from shared.settings import TorchServiceSettings
 
 
+def tick_schedule(now_ns: int, due_ns: int, period_ns: int) -> tuple[bool, int]:
+    """Whether a ticker is due at `now_ns`, and when it is due next. It keeps its own schedule,
+    as the runner does: counted from the 20 ms step that found it due, a 250 ms period would come
+    every 260 ms. A clock that went back starts the schedule over from now; one far ahead ticks
+    at most once per step, never more than a period behind."""
+    if due_ns - now_ns > period_ns:
+        due_ns = now_ns
+    if now_ns < due_ns:
+        return False, due_ns
+    return True, max(due_ns + period_ns, now_ns - period_ns)
+
+
 @dataclass
 class LockstepService:
     spec: ServiceSpec
@@ -108,8 +120,8 @@ class LockstepMission:
             for s in self.services:
                 if s is self.simulator or not s.period_ns:
                     continue
-                if self.time_ns >= s.next_tick_ns or s.next_tick_ns - self.time_ns > s.period_ns:
-                    s.next_tick_ns = self.time_ns + s.period_ns
+                due, s.next_tick_ns = tick_schedule(self.time_ns, s.next_tick_ns, s.period_ns)
+                if due:
                     self._dispatch(s.core.tick(), observe, asker=s)
             if self.time_ns / 1e9 >= next_progress:
                 rate = self.time_ns / 1e9 / max(time.monotonic() - wall, 1e-9)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evaluation.lockstep_mission import LockstepMission, _parse_overrides, run_lockstep
+from evaluation.lockstep_mission import LockstepMission, _parse_overrides, run_lockstep, tick_schedule
 
 
 def test_overrides_take_json_values_and_plain_strings():
@@ -13,6 +13,21 @@ def test_overrides_take_json_values_and_plain_strings():
     assert parsed == {"trainer": {"updates_per_step": 8, "hidden": [64, 4, 64]}, "simulator": {"scenario": "foam"}}
     with pytest.raises(SystemExit, match="service.field=value"):
         _parse_overrides(["updates_per_step=8"])
+
+
+def test_tickers_keep_their_rate_on_the_simulators_20_ms_steps():
+    def ticks(times_ns, period_ns=250_000_000):
+        due, count = 0, 0
+        for now in times_ns:
+            tick, due = tick_schedule(now, due, period_ns)
+            count += tick
+        return count
+
+    steps = [t * 20_000_000 for t in range(9000)]  # 180 s
+    assert ticks(steps) == 720  # 4 Hz, as the runner keeps it (not one every 260 ms: 693)
+    restarted = steps[:500] + steps[:500]  # the simulator starts over after 10 s
+    assert ticks(restarted) == 2 * 40
+    assert ticks(steps[:50], period_ns=5_000_000) == 50  # a period under a step: once per step
 
 
 def test_an_unknown_service_is_refused_before_anything_is_built():
