@@ -11,9 +11,9 @@ weights) and what only evaluation reads (gt_feet, gt_image), matched by stamp an
   paper's range-based error (its `tab:dense_pred_err` metric), the absolute error against the
   truth (bounded below by the decoder's own error, since vision learns the decoder's labels),
   the absolute error against the mean decoder label of the pixel's material (what vision itself
-  adds), and the appearance floor: the error, on the same pixels, of predicting each material's
-  mean true friction over the mission, the best a prediction from looks alone can do, since
-  patches of one material look alike but each has its own friction.
+  adds), and the appearance floor: the error, on the same pixels and weighted alike, of the best
+  single friction per material over the mission (its weighted median), the best a prediction
+  from looks alone can do, since patches of one material look alike but each has its own friction.
 """
 
 from __future__ import annotations
@@ -98,20 +98,25 @@ def in_distribution(material: np.ndarray, known) -> np.ndarray:
     return np.isin(material, sorted(known)) & (material >= 0)
 
 
-def appearance_floor(pixels: dict[tuple[int, float], int]) -> float | None:
-    """Mean |truth - the material's mean truth| over pixels counted by (material, true friction);
-    a patch has one friction, so these counts are small however many frames were scored."""
-    if not pixels:
+def appearance_floor(weights: dict[tuple[int, float], float], frames: int) -> float | None:
+    """The least per-frame mean |truth - c(material)| over `frames` frames that one friction per
+    material can reach, weighted as the confident error is (a mean of per-frame means): `weights`
+    holds, per (material, true friction), the sum over frames of its share of the frame's pixels.
+    The best constant is each material's weighted median (a mean would minimise squares). A patch
+    has one friction, so the table is small however many frames were scored."""
+    if not frames or not weights:
         return None
-    keys = np.array(list(pixels), dtype=float)
-    counts = np.array(list(pixels.values()), dtype=float)
+    keys = np.array(list(weights), dtype=float)
+    w = np.array(list(weights.values()), dtype=float)
     material, truth = keys[:, 0], keys[:, 1]
     error = 0.0
     for mid in np.unique(material):
-        sel = material == mid
-        mean = np.average(truth[sel], weights=counts[sel])
-        error += float(np.sum(counts[sel] * np.abs(truth[sel] - mean)))
-    return error / float(counts.sum())
+        t, tw = truth[material == mid], w[material == mid]
+        order = np.argsort(t)
+        cumulative = np.cumsum(tw[order])
+        median = t[order][np.searchsorted(cumulative, cumulative[-1] / 2)]
+        error += float(np.sum(tw * np.abs(t - median)))
+    return error / frames
 
 
 @dataclass
@@ -129,7 +134,8 @@ class MissionScorer:
     footholds: int = 0
     label_sums: dict[int, list[float]] = field(default_factory=dict)  # material -> [friction sum, count]
     # Confident terrain pixels of frames with trained weights, by (material, true friction).
-    floor_pixels: dict[tuple[int, float], int] = field(default_factory=dict)
+    floor_weights: dict[tuple[int, float], float] = field(default_factory=dict)  # see appearance_floor
+    floor_frames: int = 0
     # Frame seq -> material id at the prediction pixels, the most recent MATERIAL_MAPS_KEPT frames.
     material_maps: OrderedDict[int, np.ndarray] = field(default_factory=OrderedDict)
 
@@ -254,8 +260,11 @@ class MissionScorer:
         range_err = float(friction_range_error(raw[sel], truth[sel]).mean()) if sel.any() else float("nan")
         if pred.model_version > 0:
             pairs, counts = np.unique(np.stack((material[sel], truth[sel]), axis=1), axis=0, return_counts=True)
+            if counts.size:  # a frame with no confident terrain has no error either
+                self.floor_frames += 1
             for (mid, value), n in zip(pairs.tolist(), counts.tolist(), strict=True):
-                self.floor_pixels[(int(mid), value)] = self.floor_pixels.get((int(mid), value), 0) + n
+                key = (int(mid), value)
+                self.floor_weights[key] = self.floor_weights.get(key, 0.0) + n / counts.sum()
         label_mean = {mid: total / n for mid, (total, n) in self.label_sums.items()}
         # One lookup per material in view, not per pixel.
         ids, where = np.unique(material, return_inverse=True)
@@ -328,7 +337,7 @@ class MissionScorer:
             "friction_range_error_confident": mean(f.friction_range_error for f in trained),
             "friction_error_confident": mean(f.friction_error for f in trained),
             "friction_error_vs_labels": mean(f.friction_error_vs_labels for f in trained),
-            "friction_appearance_floor": appearance_floor(self.floor_pixels),
+            "friction_appearance_floor": appearance_floor(self.floor_weights, self.floor_frames),
             "stiffness_error_confident": mean(f.stiffness_error for f in trained),
             "iou_gmm_at_step_20_online": mean(around_20),
             "iou_baseline_at_step_20_online": mean(around_20_baseline),

@@ -113,7 +113,8 @@ def test_scorer_matches_by_stamp_and_seq_and_scores_against_visited_materials():
     s.observe(_env(t.WEIGHTS, sample(m.ModelWeights).model_copy(update={"version": 1, "step": 2})))
     assert f.training_step == 2 and s.samples[0].training_step == 2
     assert abs(f.friction_error - 0.1) < 1e-6 and f.friction_range_error == 0.0
-    assert s.floor_pixels == {(1, np.float32(0.8).item()): 6, (2, np.float32(0.8).item()): 1}
+    assert s.floor_frames == 1
+    assert s.floor_weights == pytest.approx({(1, np.float32(0.8).item()): 6 / 7, (2, np.float32(0.8).item()): 1 / 7})
     assert s.vision_summary()["friction_appearance_floor"] == 0.0  # one friction per material
     assert len(s.samples) == 1
     # A network gone wrong (NaN) on GROUND-like 0.4, where the farthest physical value, 1.0, lies
@@ -134,8 +135,13 @@ def test_appearance_floor_is_the_spread_of_truth_within_each_material():
     from evaluation.mission_scorer import appearance_floor
 
     # Material 1: patches of 0.4 and 0.6 (mean 0.5), one pixel each; material 2: one patch.
-    assert abs(appearance_floor({(1, 0.4): 1, (1, 0.6): 1, (2, 0.9): 2}) - 0.05) < 1e-12
-    assert appearance_floor({}) is None
+    # One frame's pixel shares: material 1 at 0.4 and 0.6 a quarter each, material 2 half.
+    assert abs(appearance_floor({(1, 0.4): 0.25, (1, 0.6): 0.25, (2, 0.9): 0.5}, 1) - 0.05) < 1e-12
+    # The median, not the mean: 0.6 on three pixels of four, 1.0 on one; predicting 0.6 errs by 0.1.
+    assert abs(appearance_floor({(0, 0.6): 0.75, (0, 1.0): 0.25}, 1) - 0.1) < 1e-12
+    # Weighted as the confident error is: two frames count alike, whatever their pixel counts.
+    assert abs(appearance_floor({(0, 0.2): 1.0, (0, 0.8): 1.0}, 2) - 0.3) < 1e-12
+    assert appearance_floor({}, 0) is None
 
 
 def test_ablation_curve_reads_the_iou_of_the_weights_served_at_a_step():
