@@ -84,7 +84,9 @@ def run_decoder_scenarios(out: Path, seconds: float = 60.0, seed: int = SPLIT_SE
         for name, scenario in DECODER_SCENARIOS.items():
             episode = Episode("scenarios", name, seed, seconds)
             write_episode(tmp, episode)
-            parameter, truth, pred = episode_estimates(checkpoints, load_episode(Path(tmp) / episode.relative_path))
+            parameter, truth, pred, valid = episode_estimates(
+                checkpoints, load_episode(Path(tmp) / episode.relative_path)
+            )
             ours, base = pred[parameter], pred[f"baseline_{parameter}"]
             table = _friction_table if parameter == "friction" else _stiffness_table
             plot = f"scenario_{name}.png"
@@ -97,10 +99,12 @@ def run_decoder_scenarios(out: Path, seconds: float = 60.0, seed: int = SPLIT_SE
                     else "absolute stiffness error of the LH foot per scene."
                 ),
                 "parameter": parameter,
-                "scene_error": table(truth[:, LH], ours[:, LH], base[:, LH]),
+                # Scored where the live decoder publishes valid estimates, as the online scorer does.
+                "scored_steps": int(valid.sum()),
+                "scene_error": table(truth[valid, LH], ours[valid, LH], base[valid, LH]),
                 "mae_all_feet": {
-                    "ours": float(np.abs(ours - truth).mean()),
-                    "baseline": float(np.abs(base - truth).mean()),
+                    "ours": float(np.abs(ours - truth)[valid].mean()),
+                    "baseline": float(np.abs(base - truth)[valid].mean()),
                 },
                 "plot": plot,
             }

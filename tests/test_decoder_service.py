@@ -277,3 +277,21 @@ def test_a_segment_start_restarts_the_window_as_training_windows_do(setup, runti
     np.testing.assert_allclose([e.stiffness for e in estimates], batch.stiffness, atol=1e-4)
     assert estimates[STEPS - 1].valid and not estimates[STEPS].valid
     assert runner.core.counts["segment_starts"] == 1 and runner.core.counts["resets"] == 0
+
+
+def test_scenario_estimates_are_scored_where_the_live_decoder_publishes_valid_ones(setup):
+    from services.decoder.evaluate import episode_estimates
+
+    episode = dataclasses.replace(load_episode(setup["episode"]), scenario="whiteboard")
+    checkpoints = {"friction": Checkpoint.load(setup["paths"]["friction"])}
+    parameter, truth, pred, valid = episode_estimates(checkpoints, episode)
+    assert parameter == "friction" and truth.shape == pred["friction"].shape == (3 * STEPS, 4)
+    # The second segment begins at step STEPS: 49 steps of each segment's start are not scored.
+    expected = np.ones(3 * STEPS, bool)
+    expected[:49] = expected[STEPS : STEPS + 49] = False
+    np.testing.assert_array_equal(valid, expected)
+    # The live decoder agrees: its estimate is valid from the same steps on.
+    bus, runner = make_runner(setup)
+    for at in range(0, STEPS + 60, 50):
+        feed(bus, runner, list(episode_messages(setup["episode"], at, min(at + 50, STEPS + 60))))
+    assert [e.valid for e in outputs(bus, topics.DECODER_ESTIMATE)] == expected[: STEPS + 60].tolist()

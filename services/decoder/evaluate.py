@@ -106,13 +106,16 @@ def curve_point(mae: dict[str, dict[str, float | None]]) -> dict[str, float | No
     }
 
 
-def episode_estimates(checkpoints: dict[str, Checkpoint], episode: Episode) -> tuple[str, np.ndarray, dict]:
-    """A decoder scenario's episode at every step: the parameter it shows, its truth (steps, 4)
-    and predict()'s output."""
+def episode_estimates(checkpoints: dict[str, Checkpoint], episode: Episode) -> tuple[str, np.ndarray, dict, np.ndarray]:
+    """A decoder scenario's episode at every step: the parameter it shows, its truth (steps, 4),
+    predict()'s output, and the (steps,) steps the live decoder would publish as valid (a full
+    history since the segment began; the earlier ones are plotted, not scored)."""
     parameter = DECODER_SCENARIOS[episode.scenario].parameter
-    windows = WindowSet([episode], checkpoints[parameter].config.history, "baseline")
+    history = checkpoints[parameter].config.history
+    windows = WindowSet([episode], history, "baseline")
     truth = episode.friction if parameter == "friction" else episode.stiffness
-    return parameter, truth, predict(checkpoints, windows, windows.ends(1))
+    valid = np.arange(episode.steps) - episode.segment_first + 1 >= history
+    return parameter, truth, predict(checkpoints, windows, windows.ends(1)), valid
 
 
 def interval_mae(truth: np.ndarray, ours: np.ndarray | None, base: np.ndarray | None, edges: np.ndarray) -> list[dict]:
@@ -253,7 +256,7 @@ def scenario_series(checkpoints: dict[str, Checkpoint], args: argparse.Namespace
         scenario = DECODER_SCENARIOS.get(ep.scenario)
         if scenario is None or scenario.parameter not in checkpoints:
             continue
-        parameter, truth, pred = episode_estimates(checkpoints, ep)
+        parameter, truth, pred, valid = episode_estimates(checkpoints, ep)
         transitions = transition_delays(truth, pred[parameter])
         # The figure shows the first patch entry, as the paper's; the summary covers the episode.
         first = min((t["truth_step"] for t in transitions if t["truth_step"] is not None), default=0)
@@ -269,10 +272,11 @@ def scenario_series(checkpoints: dict[str, Checkpoint], args: argparse.Namespace
             "episode": ep.name,
             "parameter": parameter,
             "steps": ep.steps,
-            "mae_ours": float(np.abs(pred[parameter] - truth).mean()),
+            "scored_steps": int(valid.sum()),
+            "mae_ours": float(np.abs(pred[parameter] - truth)[valid].mean()),
             "mae_baseline": None
             if f"baseline_{parameter}" not in pred
-            else float(np.abs(pred[f"baseline_{parameter}"] - truth).mean()),
+            else float(np.abs(pred[f"baseline_{parameter}"] - truth)[valid].mean()),
             "transitions": transitions,
             "hind_minus_front": lag_between_pairs(transitions),
         }
