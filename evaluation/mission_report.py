@@ -108,14 +108,12 @@ def _plot_frames(scorer: MissionScorer, path: Path) -> None:
         return
     fig, ax = plt.subplots(len(samples), 4, figsize=(13, 3.2 * len(samples)), squeeze=False)
     for row, s in zip(ax, samples, strict=True):
-        h, w = s.friction.shape
         row[0].imshow(s.image)
         row[0].set_title(f"frame {s.frame_seq} (step {s.training_step})")
         im = row[1].imshow(np.where(s.confidence, s.friction, np.nan), vmin=0, vmax=1, cmap="viridis")
         row[1].set_title("friction (confident pixels)")
         fig.colorbar(im, ax=row[1], fraction=0.046)
-        small = s.image[:: max(1, s.image.shape[0] // h), :: max(1, s.image.shape[1] // w)][:h, :w]
-        overlay = small.astype(float) / 255.0
+        overlay = s.image_at_prediction.astype(float) / 255.0
         overlay[~s.confidence] *= 0.3
         row[2].imshow(overlay)
         row[2].set_title(f"confidence overlay (IoU {s.iou:.2f})")

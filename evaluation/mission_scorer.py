@@ -57,6 +57,7 @@ class SampleFrame:
     frame_seq: int
     training_step: int
     image: np.ndarray
+    image_at_prediction: np.ndarray  # the image at the prediction's pixels, sampled as the truth is
     friction: np.ndarray
     confidence: np.ndarray
     truth_in_distribution: np.ndarray
@@ -290,11 +291,13 @@ class MissionScorer:
         scored = [score]
         if stamp - self._last_sample_ns >= self.sample_every_s * 1e9 and pred.model_version > 0:
             self._last_sample_ns = stamp
+            image = cam.image.to_numpy()
             scored.append(
                 SampleFrame(
                     seq,
                     step,
-                    cam.image.to_numpy().copy(),
+                    image.copy(),
+                    image[idx],
                     pred.friction.to_numpy().copy(),
                     confident,
                     truth_id,

@@ -112,6 +112,8 @@ def test_scorer_matches_by_stamp_and_seq_and_scores_against_visited_materials():
     # The weights' message came after the prediction made with them: the frame's step follows it.
     s.observe(_env(t.WEIGHTS, sample(m.ModelWeights).model_copy(update={"version": 1, "step": 2})))
     assert f.training_step == 2 and s.samples[0].training_step == 2
+    # The overlay's image is sampled at the prediction's pixels as the truth is (here the same grid).
+    np.testing.assert_array_equal(s.samples[0].image_at_prediction, frame.image.to_numpy())
     assert abs(f.friction_error - 0.1) < 1e-6 and f.friction_range_error == 0.0
     assert s.floor_frames == 1
     assert s.floor_weights == pytest.approx({(1, np.float32(0.8).item()): 6 / 7, (2, np.float32(0.8).item()): 1 / 7})
