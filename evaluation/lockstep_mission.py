@@ -29,6 +29,7 @@ from services.simulator.scenarios import SCENARIOS
 from shared.codec import through_the_wire
 from shared.service_core import Envelope, InputDelivery, ServiceCore
 from shared.service_main import load_service
+from shared.service_runner import tick_period_s
 from shared.service_table import SERVICES, ServiceSpec, unknown_services
 from shared.settings import TorchServiceSettings
 
@@ -73,6 +74,7 @@ class LockstepMission:
         self._process = ExitStack()
         self._process.enter_context(max(torch_services, key=lambda s: s.torch_threads).process_configured())
         self.services: list[LockstepService] = []
+        self.time_ns = 0
         try:
             for spec in SERVICES:
                 self.services.append(self._launch(spec))
@@ -80,11 +82,15 @@ class LockstepMission:
             self.close()  # the cores built so far, then the caller's threads
             raise
         self._wire()
-        self.time_ns = 0
 
     def _launch(self, spec: ServiceSpec) -> LockstepService:
-        core = self._modules[spec.name].build_core(self._settings[spec.name])
-        return LockstepService(spec, core, round(1e9 / spec.rate_hz) if spec.ticks else 0)
+        settings = self._settings[spec.name]
+        core = self._modules[spec.name].build_core(settings)
+        period_s = tick_period_s(spec, settings)
+        # As fast as possible (tick_hz 0) is once per simulator step here; a service launched (or
+        # relaunched) mid-mission ticks first now, as the runner does, then on its own schedule.
+        period_ns = 0 if period_s is None else max(1, round(period_s * 1e9))
+        return LockstepService(spec, core, period_ns, next_tick_ns=self.time_ns)
 
     def _wire(self) -> None:
         self.readers = defaultdict(list)

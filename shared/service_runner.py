@@ -99,6 +99,15 @@ class RunnerStats:
     robot_clocks: StreamClocks = field(default_factory=lambda: StreamClocks(MAX_ROBOT_CLOCKS))
 
 
+def tick_period_s(spec: ServiceSpec, settings: ServiceSettings) -> float | None:
+    """Seconds between a service's ticks: the table's rate unless its settings override it; 0 for as
+    fast as possible, None for a service that does not tick."""
+    if not spec.ticks:
+        return None
+    hz = settings.tick_hz if settings.tick_hz is not None else spec.rate_hz
+    return 0.0 if hz <= 0 else 1.0 / hz
+
+
 class ServiceRunner:
     def __init__(
         self,
@@ -288,10 +297,7 @@ class ServiceRunner:
     # --- the loop ------------------------------------------------------------------------
 
     def tick_period_s(self) -> float | None:
-        if not self.spec.ticks:
-            return None
-        hz = self.settings.tick_hz if self.settings.tick_hz is not None else self.spec.rate_hz
-        return 0.0 if hz <= 0 else 1.0 / hz
+        return tick_period_s(self.spec, self.settings)
 
     def awaited_services(self) -> tuple[str, ...]:
         """The services whose liveliness run() waits for, up to settings.wait_for_s, before its

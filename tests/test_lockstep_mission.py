@@ -60,10 +60,12 @@ def test_a_relaunched_simulator_is_a_restart_for_every_reader(tmp_path):
     # started over mid-mission reaches each core's restart hook, not only its step.
     settings = {
         "self_supervision": {"store_path": str(tmp_path / "graph.sqlite")},
-        "trainer": {"checkpoint_path": str(tmp_path / "trainer.pt")},
+        "trainer": {"checkpoint_path": str(tmp_path / "trainer.pt"), "tick_hz": 2.0},
     }
     mission = LockstepMission(settings)
     try:
+        trainer = next(s for s in mission.services if s.spec.name == "trainer")
+        assert trainer.period_ns == 500_000_000  # its tick_hz, as the runner honours it
         mission.run(4.0)
         readers = [s for s in mission.services if s is not mission.simulator]
         assert {s.deliver.restarts for s in readers} == {0}
@@ -72,6 +74,8 @@ def test_a_relaunched_simulator_is_a_restart_for_every_reader(tmp_path):
         # data time start over in the batches it gets back.
         mission.run(4.5)
         after = {s.spec.name: s.deliver.restarts for s in readers}
+        mission.relaunch("trainer")  # ticks first now, then on its schedule: no catching up from 0
+        assert next(s for s in mission.services if s.spec.name == "trainer").next_tick_ns == mission.time_ns > 0
     finally:
         mission.close()
     assert len(after) == 4 and min(after.values()) >= 1, after
