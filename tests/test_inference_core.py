@@ -258,10 +258,13 @@ def test_versions_count_within_a_training_run_and_a_new_run_is_taken():
     # The old run still publishing (or a replay of it) does not swap its weights back in.
     _step(core, first.model_copy(update={"run_id": 100, "version": 6}))
     assert core.status_detail()["model_version"] == 1 and core.weights_rejected == 2
-    assert "a training run already replaced" in core.last_rejection
-    # A trainer that lost its run record takes its data stamp as its id, below the served run's: taken.
-    _step(core, first.model_copy(update={"run_id": 50, "version": 1}))
-    assert core.model.run_id == 50 and core.weights_accepted == 3
+    assert "an older training run" in core.last_rejection
+    # Whichever arrives first after a camera restart, the newer run is the one served.
+    assert _step(core, _frame(0, 0))
+    _step(core, first.model_copy(update={"run_id": 100, "version": 7}))
+    _step(core, first.model_copy(update={"run_id": 900, "version": 2}))
+    _step(core, first.model_copy(update={"run_id": 100, "version": 8}))
+    assert core.model.run_id == 900 and core.status_detail()["model_version"] == 2
 
 
 def test_after_a_restart_the_next_weights_are_taken_whatever_their_version():

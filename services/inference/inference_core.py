@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import deque
 
 import numpy as np
 import torch
@@ -19,8 +18,6 @@ from services.inference.features import FeatureExtractor
 from services.inference.served_model import ServedModel
 from services.inference.visual_network import WeightsRejected
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
-
-RETIRED_RUNS_KEPT = 16  # training runs whose weights are refused once a newer run's replaced them
 
 log = logging.getLogger(__name__)
 
@@ -42,10 +39,6 @@ class InferenceCore(ServiceCore):
         self.confidence = confidence
         self.features_dtype = np.dtype(features_dtype)
         self.model = ServedModel.untrained(extractor.feature_dim, seed)
-        # Runs whose weights a newer run's replaced: an old trainer still publishing, or a replay of
-        # one, would otherwise swap weights back and forth. Ids are not compared by size: a trainer
-        # that lost its run record takes its first batch's stamp, which may be below an old run's.
-        self._retired_runs: deque[int] = deque(maxlen=RETIRED_RUNS_KEPT)
         self.headers = HeaderFactory(self.name)
         self.frames = 0
         self.stale_frames = 0
@@ -71,7 +64,6 @@ class InferenceCore(ServiceCore):
         self.last_stamp_ns = -1
         # A replayed or relaunched mission trains a new run that may repeat the old one's id.
         self.model.run_id = None
-        self._retired_runs.clear()
 
     def _swap(self, msg: ModelWeights) -> None:
         try:
@@ -79,8 +71,11 @@ class InferenceCore(ServiceCore):
             served = self.model.run_id
             if msg.run_id == served and msg.version <= self.model.version:
                 raise WeightsRejected(f"stale version {msg.version} (serving {self.model.version})")
-            if msg.run_id in self._retired_runs:
-                raise WeightsRejected(f"a training run already replaced ({msg.run_id}; serving run {served})")
+            # The trainer's run ids only grow (one past its recorded last, or a later data stamp), so
+            # a lower one is an older run's: an old trainer still publishing, or a replay of one,
+            # would otherwise swap weights back and forth. Whichever order they arrive in.
+            if served is not None and msg.run_id < served:
+                raise WeightsRejected(f"an older training run ({msg.run_id}; serving run {served})")
             model = ServedModel.from_weights(msg, self.extractor.feature_dim)
         except WeightsRejected as e:
             self.weights_rejected += 1
@@ -91,7 +86,6 @@ class InferenceCore(ServiceCore):
             return
         if self.model.run_id is not None and msg.run_id != self.model.run_id:
             log.info("weights of a new training run (%d, was %d)", msg.run_id, self.model.run_id)
-            self._retired_runs.append(self.model.run_id)
         self.model = model
         self.weights_accepted += 1
         # Weights come twice a second: the version served is in the status (model_version), not the log.
