@@ -19,28 +19,35 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from shared import service_logging
+from shared.atomic_file import replaced_on_success
 from shared.service_table import EXIT_CANNOT_START, SERVICES, ServiceSpec, spec
 
 log = logging.getLogger("launcher")
 ROOT = Path(__file__).resolve().parents[1]
 STOP_GRACE_S = 5.0
 MAX_LOG_BYTES = 64 * 1024 * 1024  # a service log is set aside (as <name>.log.1) once it grows beyond this
+LOG_RETRY_S = 60.0  # after a set-aside failed: not a 64 MB copy every poll onto a full disk
 
 
-def set_aside_if_large(path: Path) -> None:
-    """Copy a log beyond MAX_LOG_BYTES to <name>.log.1 and empty it, while its service writes on.
+def set_aside_if_large(path: Path) -> bool:
+    """Copy a log beyond MAX_LOG_BYTES to <name>.log.1 and empty it, while its service writes on;
+    False if that failed (a full disk: the log grows on and the old .1 is kept whole).
     The service's output is the file itself, opened for appending, so it never waits for the
     launcher, and its last lines land even if the launcher was killed; the price is that a line
     written between the copy and the truncation is lost (logrotate's copytruncate)."""
+    aside = path.with_name(path.name + ".1")
     try:
         if path.stat().st_size <= MAX_LOG_BYTES:
-            return
-        shutil.copyfile(path, path.with_name(path.name + ".1"))
+            return True
+        with replaced_on_success(aside) as tmp:
+            shutil.copyfile(path, tmp)
         os.truncate(path, 0)  # appends go on at the new end
     except FileNotFoundError:  # removed by someone: the service writes to what it has open
-        return
-    except OSError as exc:  # a full disk: the log grows on, and this is tried again
-        log.warning("cannot set %s aside: %s", path, exc)
+        return True
+    except OSError as exc:
+        log.warning("cannot set %s aside (%s): tried again in %.0f s", path, exc, LOG_RETRY_S)
+        return False
+    return True
 
 
 def service_command(s: ServiceSpec) -> list[str]:
@@ -60,6 +67,7 @@ class ManagedProcess:
     next_start: float = 0.0
     started_at: float = 0.0
     _log_file: object = field(default=None, repr=False)
+    _next_set_aside: float = 0.0  # monotonic time the log may be set aside again
 
     @property
     def log_path(self) -> Path | None:
@@ -89,8 +97,9 @@ class ManagedProcess:
             return
         code = self.proc.poll()
         if code is None:
-            if self._log_file is not None:
-                set_aside_if_large(self.log_path)
+            due = self._log_file is not None and now >= self._next_set_aside
+            if due and not set_aside_if_large(self.log_path):
+                self._next_set_aside = now + LOG_RETRY_S
             if now - self.started_at > 30.0:
                 self.backoff_s = 1.0  # it ran a while: the next crash starts the back-off afresh
             return

@@ -75,23 +75,44 @@ def test_a_log_is_set_aside_while_its_service_still_runs(tmp_path, monkeypatch):
 
     monkeypatch.setattr(launcher_module, "MAX_LOG_BYTES", 5000)
     path = tmp_path / "svc.log"
+    # Three batches of 6 KB, each once told to go on: the test, not the scheduler, says when.
     writer = (
-        "import sys, time\nfor i in range(12):\n    print(f'line {i:02d} ' + 'x' * 990, flush=True); time.sleep(0.05)"
+        "import sys\nfor b in range(3):\n    sys.stdin.readline()\n    print(f'batch {b} ' + 'x' * 6000, flush=True)"
     )
     with open(path, "ab") as out:  # as the launcher hands it to a service
-        proc = subprocess.Popen([sys.executable, "-c", writer], stdout=out)
-    set_aside = 0
-    while proc.poll() is None:  # as the launcher's poll does
-        before = path.stat().st_size
-        launcher_module.set_aside_if_large(path)
-        set_aside += path.stat().st_size < before
-        time.sleep(0.01)
-    live, aside = path.read_text(), (tmp_path / "svc.log.1").read_text()
-    assert set_aside >= 2  # 12 KB at 5 KB each: the same process went on writing to the emptied file
-    assert "line 11" in live + aside and "line 00" not in live + aside
-    assert "\0" not in live + aside and aside.startswith("line ")  # appends: no hole where copied bytes were
+        proc = subprocess.Popen([sys.executable, "-c", writer], stdin=subprocess.PIPE, stdout=out, text=True)
+    for batch in range(3):
+        size = path.stat().st_size
+        proc.stdin.write("go\n")
+        proc.stdin.flush()
+        while path.stat().st_size == size:  # until the batch is in
+            time.sleep(0.01)
+        assert launcher_module.set_aside_if_large(path)  # as the launcher's poll does
+        assert path.stat().st_size == 0 and (tmp_path / "svc.log.1").read_text().startswith(f"batch {batch} ")
+    proc.stdin.close()
+    assert proc.wait(20) == 0
     path.unlink()
-    launcher_module.set_aside_if_large(path)  # a removed log: nothing to do
+    assert launcher_module.set_aside_if_large(path)  # a removed log: nothing to do
+
+
+def test_a_failed_set_aside_keeps_the_old_log_whole(tmp_path, monkeypatch):
+    import shutil
+
+    from shared import launcher as launcher_module
+
+    monkeypatch.setattr(launcher_module, "MAX_LOG_BYTES", 10)
+    path, aside = tmp_path / "svc.log", tmp_path / "svc.log.1"
+    path.write_text("a log over the cap\n")
+    aside.write_text("the old log\n")
+
+    def full_disk(src, dst):
+        with open(dst, "w") as f:
+            f.write("par")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(shutil, "copyfile", full_disk)
+    assert not launcher_module.set_aside_if_large(path)
+    assert aside.read_text() == "the old log\n" and path.read_text() == "a log over the cap\n"
 
 
 def test_a_service_that_cannot_start_says_why_in_a_line_and_is_not_restarted(tmp_path):
