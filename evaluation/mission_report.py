@@ -244,7 +244,7 @@ def _markdown(report: dict, scorer: MissionScorer) -> str:
         "(WB (0, 0.2), GROUND (0.3, 1.0)), the absolute error against the truth (bounded below by the "
         "decoder's error, since vision learns the decoder's labels), against the mean decoder label "
         "of the pixel's material (what the visual network adds), and the appearance floor (the error "
-        "of predicting each material's mean true friction over the mission: what looks cannot tell apart).",
+        "of the best single friction per material over the mission, its median: what looks cannot tell apart).",
         "",
         "| metric | value |",
         "|---|---|",
