@@ -45,10 +45,8 @@ def _writer(path: Path, *limit: int, **popen) -> subprocess.Popen:
     )
 
 
-def replay(path: Path, count: int, graph=GRAPH, probes: int = 0) -> MissionGraph:
+def replay(path: Path, count: int, graph=GRAPH) -> MissionGraph:
     g = MissionGraph(GraphStore(path), **graph)
-    for _ in range(probes):
-        g.add_foothold(GraphFeeder.probe())
     for i, msg in enumerate(SyntheticMission(**MISSION).messages(600.0)):
         if i >= count:
             break
@@ -57,7 +55,7 @@ def replay(path: Path, count: int, graph=GRAPH, probes: int = 0) -> MissionGraph
 
 
 def same_graph(a: MissionGraph, b: MissionGraph) -> bool:
-    def footholds(g):  # by content: row ids depend on how many probes reached the store
+    def footholds(g):  # by content, not row ids
         return [(f.stamp_ns, f.foot, f.position, f.friction, f.stiffness, f.radius) for f in g.footholds]
 
     if set(a.nodes) != set(b.nodes) or footholds(a) != footholds(b):
@@ -147,11 +145,10 @@ def test_kill_9_of_the_service_process_loses_no_acknowledged_write(tmp_path):
         bus.close()
     survivor = MissionGraph(GraphStore(path), **graph)
     try:
-        probes = sum(f.position == GraphFeeder.PROBE_POSITION for f in survivor.footholds)
-        assert probes >= 1 and len(survivor.nodes) == graph["max_nodes"] and survivor.labelled_pixel_count() > 0
+        assert len(survivor.nodes) == graph["max_nodes"] and survivor.labelled_pixel_count() > 0
         matches = []
         for count in (acked, acked + 1):
-            ref = replay(tmp_path / f"replay{count}.sqlite", count, graph, probes)
+            ref = replay(tmp_path / f"replay{count}.sqlite", count, graph)
             matches.append(same_graph(survivor, ref))
             ref.close()
         assert any(matches)

@@ -19,7 +19,16 @@ import numpy as np
 from proto import keys
 from proto import topics as t
 from proto.arrays import NDArray
-from proto.messages import CameraModel, DenseFeatures, FootholdLabel, GraphStats, Header, Message, Pose
+from proto.messages import (
+    CameraModel,
+    DenseFeatures,
+    FootholdLabel,
+    GraphStats,
+    Header,
+    Message,
+    Pose,
+    TrainingBatchRequest,
+)
 from shared.codec import Frame, decode, encode
 
 FRICTION = (0.2, 0.8)
@@ -135,8 +144,6 @@ class GraphFeeder:
     frames are never superseded and nothing is sent before the routes exist. Every message must
     change the graph: frames need a d_main below their spacing."""
 
-    PROBE_POSITION = (1.0e4, 1.0e4, 0.0)  # farther than any d_reproj from any node
-
     def __init__(self, bus, robot: str):
         self.bus, self.robot = bus, robot
         self.stats: list = []
@@ -147,18 +154,6 @@ class GraphFeeder:
         with self._cv:
             self.stats.append(decode(frame, GraphStats, key))
             self._cv.notify_all()
-
-    @classmethod
-    def probe(cls) -> FootholdLabel:
-        """A foothold that labels nothing: the handshake's message."""
-        return FootholdLabel(
-            header=Header(stamp_ns=0, seq=0, source="feeder"),
-            foot=0,
-            position_world=list(cls.PROBE_POSITION),
-            friction=0.5,
-            stiffness=5.0,
-            radius=0.01,
-        )
 
     def send_without_waiting(self, msg: Message) -> None:
         topic = t.DENSE_FEATURES if isinstance(msg, DenseFeatures) else t.FOOTHOLD
@@ -174,11 +169,17 @@ class GraphFeeder:
             return self._cv.wait_for(lambda: any(s.header.stamp_ns == stamp for s in self.stats[seen:]), timeout_s)
 
     def handshake(self, timeout_s: float = 20.0) -> None:
-        """Send a probe foothold until the service answers."""
+        """Ask for a training batch until the service answers: it declares its subscribers before
+        its queryable, so once its answer is here, so are the routes to them, and our GraphStats
+        subscription reached it before our query did. Nothing is stored, unlike a probe message."""
+        request = TrainingBatchRequest(
+            header=Header(stamp_ns=0, seq=0, source="feeder"), max_pixels=1, max_nodes=1, seed=0
+        )
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            if self._send(self.probe(), 0.2):
+            if self.bus.query(keys.key(t.TRAINING_BATCH, self.robot), encode(request), 0.5):
                 return
+            time.sleep(0.1)
         raise TimeoutError("self_supervision did not answer over the bus")
 
     def feed(self, messages, timeout_s: float = 20.0) -> GraphStats:
