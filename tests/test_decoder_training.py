@@ -143,6 +143,8 @@ def test_evaluation_report_has_every_part(dataset, tmp_path):
         assert report["mae"][name]["ours"] is not None and report["mae"][name]["baseline"] is not None
         assert len(report["intervals"][name]) == (10 if name == "friction" else 9)
         assert 0 < report["gate_proprio_weight"][name]["proprio_path"] < 1
+    full = report["mae_full_history"]
+    assert 0 < full["share"] < 1 and full["friction"]["ours"] is not None  # the synthetic episodes restart
     assert set(report["scenarios"]) == {"whiteboard", "foam"}
     assert len(report["scenarios"]["whiteboard"]["transitions"]) == 4
     assert [p["source"].split(",")[0] for p in report["data_curve"]] == ["retrained", "shipped models"]

@@ -97,6 +97,17 @@ def mae_by_model(pred: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> d
     }
 
 
+def full_history_mae(
+    windows: WindowSet, ends: np.ndarray, history: int, pred: dict[str, np.ndarray], truth: dict[str, np.ndarray]
+) -> dict:
+    """mae_by_model on the windows holding a full history, and their share of all."""
+    full = ends - windows.segment_first[ends] + 1 >= history
+    return {
+        "share": float(full.mean()),
+        **mae_by_model({k: v[full] for k, v in pred.items()}, {k: v[full] for k, v in truth.items()}),
+    }
+
+
 def curve_point(mae: dict[str, dict[str, float | None]]) -> dict[str, float | None]:
     """One point of the data curve: mae_friction, mae_stiffness, mae_baseline_friction, ..."""
     return {
@@ -177,6 +188,9 @@ def evaluate(args: argparse.Namespace) -> dict:
         "test_windows": int(len(ends)),
         "test_seeds": sorted({e.seed for e in test.episodes}),
         "mae": mae_by_model(pred, truth),
+        # The windows the live decoder would publish as valid (a full history since the segment
+        # began); the MAE above also counts the zero-padded ones after each start, as trained.
+        "mae_full_history": full_history_mae(test, ends, history, pred, truth),
         "intervals": {},
         "gate_proprio_weight": {},
         "targets": TARGETS,
