@@ -310,8 +310,9 @@ class ServiceRunner:
         """Those of `names` whose liveliness is not seen: a per-robot service counts for this robot
         only, a multi-robot one (the decoder, which serves every robot under its own name) for any."""
         alive = {keys.parse_liveliness(k) for k in self.bus.alive(keys.liveliness_pattern(), timeout_s=1.0)}
-        seen = {name for robot, name in alive if robot == self.robot or service_table.spec(name).multi_robot}
-        return sorted(set(names) - seen)
+        wanted = set(names)  # only these are looked up: a token of a service not in the table is no error
+        seen = {n for robot, n in alive if n in wanted and (robot == self.robot or service_table.spec(n).multi_robot)}
+        return sorted(wanted - seen)
 
     def run(self, stop: threading.Event) -> None:
         """Serve inputs, publish status and tick until `stop`; ticking starts once the awaited

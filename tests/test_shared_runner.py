@@ -412,6 +412,7 @@ def test_a_service_waited_for_in_vain_is_started_without_after_wait_for_s():
     # trainer is per robot: another robot's does not.
     bus.declare_liveliness(keys.liveliness("robot0", "decoder"))
     bus.declare_liveliness(keys.liveliness("other_robot", "trainer"))
+    bus.declare_liveliness(keys.liveliness("other_robot", "recorder"))  # not in the table: ignored, no error
     assert runner.missing_services(("decoder", "trainer")) == ["trainer"]
     stop = threading.Event()
     t0 = time.monotonic()
