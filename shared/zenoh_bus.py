@@ -61,14 +61,23 @@ class ZenohBus(Bus):
     def put(self, key: str, frame: Frame, qos: QoS) -> None:
         pub = self._publishers.get(key)  # the hot path: no lock for a key already declared
         if pub is None:
-            with self._lock:
-                pub = self._publishers.get(key)
-                if pub is None:
-                    pub = self._publishers[key] = self._session.declare_publisher(key, **_PUBLISHER_QOS[qos])
-                    if len(self._publishers) > MAX_PUBLISHERS:  # the first declared goes (declared again if used)
-                        self._publishers.pop(next(iter(self._publishers))).undeclare()
+            pub = self._declared(key, qos)
         # The array bytes go as the payload, untouched; the msgpack body rides in the attachment.
-        pub.put(frame[0], attachment=frame[1])
+        try:
+            pub.put(frame[0], attachment=frame[1])
+        except zenoh.ZError:
+            if self._publishers.get(key) is pub:  # not one another thread's put evicted meanwhile
+                raise
+            self._declared(key, qos).put(frame[0], attachment=frame[1])
+
+    def _declared(self, key: str, qos: QoS) -> zenoh.Publisher:
+        with self._lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self._publishers[key] = self._session.declare_publisher(key, **_PUBLISHER_QOS[qos])
+                if len(self._publishers) > MAX_PUBLISHERS:  # the first declared goes (declared again if used)
+                    self._publishers.pop(next(iter(self._publishers))).undeclare()
+            return pub
 
     def _track(self, entity) -> Closeable:
         handle = _Undeclare(entity)

@@ -82,6 +82,25 @@ def test_publishers_beyond_the_bound_are_undeclared_and_declared_again_when_used
     assert wait_for(lambda: len(got) == 6, 5.0), got
     assert got[-1] == keys.key(t.DECODER_ESTIMATE, "r0") and len(a._publishers) == 3
 
+    # A put that read a publisher just before another thread's put evicted it: declared again, sent.
+    r4 = keys.key(t.DECODER_ESTIMATE, "r4")
+    stale = a._publishers[r4]
+    for robot in ("r5", "r6", "r7"):  # r4 evicted and undeclared
+        a.put(keys.key(t.DECODER_ESTIMATE, robot), encode(sample(m.DecoderEstimate, 2)), QoS.RELIABLE)
+
+    class ReadBeforeEviction(dict):
+        stale_reads = 1  # put's first, lock-free read
+
+        def get(self, key, default=None):
+            if key == r4 and self.stale_reads:
+                self.stale_reads -= 1
+                return stale
+            return super().get(key, default)
+
+    a._publishers = ReadBeforeEviction(a._publishers)
+    a.put(r4, encode(sample(m.DecoderEstimate, 3)), QoS.RELIABLE)
+    assert wait_for(lambda: got[-1] == r4 and len(got) == 10, 5.0), got
+
 
 def test_ptp_command_and_release_reach_the_simulators_keys_over_zenoh(monkeypatch, capsys):
     from shared import ptp_command
