@@ -11,16 +11,17 @@ one the service itself reads from PTP_<SERVICE>_ROBOT, else robot0.
 
 from __future__ import annotations
 
-import os
 import sys
 import threading
 import time
+
+from pydantic_settings import SettingsConfigDict
 
 from proto import keys
 from proto.topics import status_topic
 from shared.codec import DecodeError, decode
 from shared.service_table import spec
-from shared.settings import service_config
+from shared.settings import ServiceSettings, service_config
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
 
@@ -59,17 +60,30 @@ def check(bus: ZenohBus, service: str, robot: str, status_period_s: float = 1.0)
         sub.close()
 
 
+def shared_settings_of(service: str) -> ServiceSettings:
+    """The fields every service has, read from the environment as the service itself reads them
+    (same prefix, same parser), without loading the service's module."""
+
+    class Shared(ServiceSettings):
+        model_config = SettingsConfigDict(**{**service_config(service), "extra": "ignore"})
+
+    return Shared()
+
+
 def main() -> int:
     if len(sys.argv) not in (2, 3):
         print(__doc__.strip(), file=sys.stderr)
         return 2
     service = spec(sys.argv[1]).name  # an unknown name exits with the list of services
-    prefix = service_config(service)["env_prefix"]  # what the service itself reads
-    robot = sys.argv[2] if len(sys.argv) > 2 else os.environ.get(prefix + "ROBOT", "robot0")
-    period = float(os.environ.get(prefix + "STATUS_PERIOD_S", 1.0))
+    try:
+        settings = shared_settings_of(service)
+    except ValueError as exc:
+        print(f"{service}: unhealthy: its settings do not validate: {exc}", file=sys.stderr)
+        return 1
+    robot = sys.argv[2] if len(sys.argv) > 2 else settings.robot
     bus = ZenohBus(build_config())
     try:
-        healthy, why = check(bus, service, robot, period)
+        healthy, why = check(bus, service, robot, settings.status_period_s)
     finally:
         bus.close()
     print(f"{service} ({robot}): {why}")

@@ -196,13 +196,27 @@ def test_publisher_carries_on_when_a_subscriber_process_is_killed():
         live.close()
 
 
+def test_healthcheck_reads_the_robot_and_status_period_as_the_service_does(monkeypatch):
+    from shared.healthcheck import shared_settings_of
+
+    monkeypatch.setenv("ptp_decoder_robot", "robot3")  # names are not case-sensitive for the service either
+    monkeypatch.setenv("PTP_DECODER_STATUS_PERIOD_S", "2")
+    monkeypatch.setenv("PTP_DECODER_CONTACT_MIN", "4")  # the service's own setting: not the check's to refuse
+    settings = shared_settings_of("decoder")
+    assert (settings.robot, settings.status_period_s) == ("robot3", 2.0)
+    monkeypatch.setenv("PTP_DECODER_STATUS_PERIOD_S", "-1")
+    with pytest.raises(ValueError):
+        shared_settings_of("decoder")
+
+
 def test_healthcheck_wants_a_live_session_and_a_status_that_is_not_error(two_peers):
     from shared.healthcheck import check
 
     a, b = two_peers
     assert check(a, "self_supervision", "r1") == (False, "not alive (no liveliness token)")
-    token = b.declare_liveliness(keys.liveliness("r1", "self_supervision"))  # a session, but no working core
-    time.sleep(0.3)
+    token_key = keys.liveliness("r1", "self_supervision")
+    token = b.declare_liveliness(token_key)  # a session, but no working core
+    assert wait_for(lambda: token_key in a.alive(keys.liveliness_pattern(), 0.5), 5.0)
     healthy, why = check(a, "self_supervision", "r1")
     assert not healthy and "no status" in why
     token.close()
