@@ -19,7 +19,7 @@ from mcap.reader import make_reader
 from mcap.records import Channel as McapChannel
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader
-from mcap.writer import Writer
+from mcap.writer import MCAP0_MAGIC, Writer
 
 from proto import keys
 from proto.messages import Message
@@ -170,15 +170,12 @@ class RecordingError(ValueError):
     """A file that is not a ptp MCAP recording."""
 
 
-_MCAP_MAGIC = b"\x89MCAP0\r\n"  # opens and closes a finished MCAP file
-
-
 def _finished(f) -> bool:
     f.seek(0, os.SEEK_END)
-    if f.tell() < 2 * len(_MCAP_MAGIC):
+    if f.tell() < 2 * len(MCAP0_MAGIC):
         return False
-    f.seek(-len(_MCAP_MAGIC), os.SEEK_END)
-    finished = f.read() == _MCAP_MAGIC
+    f.seek(-len(MCAP0_MAGIC), os.SEEK_END)
+    finished = f.read() == MCAP0_MAGIC
     f.seek(0)
     return finished
 
