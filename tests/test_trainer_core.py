@@ -113,7 +113,7 @@ def test_training_learns_the_materials_and_publishes_versioned_weights(tmp_path,
     assert core.status_detail()["context_error"] > core.status_detail()["supervised_error_mean"]
 
 
-def test_resumes_from_the_last_checkpoint(tmp_path, graph_core):
+def test_resumes_from_the_last_checkpoint(tmp_path, graph_core, monkeypatch):
     core = trainer(tmp_path, checkpoint_every=4, publish_every=2)
     train(core, graph_core, 8)
     state = {k: v.clone() for k, v in core.net.state_dict().items()}
@@ -131,8 +131,19 @@ def test_resumes_from_the_last_checkpoint(tmp_path, graph_core):
     # Versions 5 and 6 may have reached inference from the lost steps: the resumed run goes on past them.
     assert [e.message.version for e in out if e.topic == t.WEIGHTS] == [7]
     resumed.close()  # close checkpoints what it has
-    # a crash while writing leaves a partial temporary file, never a partial checkpoint
-    (tmp_path / ".tmp.ckpt.pt").write_bytes(b"\x80partial")
+    # A write that fails halfway (a full disk) leaves the last whole checkpoint, not a partial one.
+    from services.trainer import checkpoint as checkpoint_module
+
+    def half_written(state, f):
+        f.write(b"\x80partial")
+        raise OSError(28, "No space left on device")
+
+    again = trainer(tmp_path)
+    train(again, graph_core, 1)
+    monkeypatch.setattr(checkpoint_module.torch, "save", half_written)
+    with pytest.raises(OSError):
+        again.checkpoint()
+    monkeypatch.undo()
     assert trainer(tmp_path).step_count == 12
 
 
