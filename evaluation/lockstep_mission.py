@@ -29,21 +29,21 @@ from services.simulator.scenarios import SCENARIOS
 from shared.codec import through_the_wire
 from shared.service_core import Envelope, InputDelivery, ServiceCore
 from shared.service_main import load_service
-from shared.service_runner import tick_period_s
+from shared.service_runner import RESYNC_BEHIND_S, next_tick_due, tick_period_s
 from shared.service_table import SERVICES, ServiceSpec, unknown_services
 from shared.settings import TorchServiceSettings
 
 
 def tick_schedule(now_ns: int, due_ns: int, period_ns: int) -> tuple[bool, int]:
-    """Whether a ticker is due at `now_ns`, and when it is due next. It keeps its own schedule,
-    as the runner does: counted from the 20 ms step that found it due, a 250 ms period would come
-    every 260 ms. A clock that went back starts the schedule over from now; one far ahead ticks
-    at most once per step, never more than a period behind."""
+    """Whether a ticker is due at `now_ns`, and when it is due next, by the runner's own rule
+    (next_tick_due): counted from the 20 ms step that found it due, a 250 ms period would come
+    every 260 ms. Simulation time, unlike the runner's clock, can go back (a relaunched
+    simulator): the schedule then starts over from now."""
     if due_ns - now_ns > period_ns:
         due_ns = now_ns
     if now_ns < due_ns:
         return False, due_ns
-    return True, max(due_ns + period_ns, now_ns - period_ns)
+    return True, round(next_tick_due(due_ns, period_ns, now_ns, RESYNC_BEHIND_S * 1e9))
 
 
 @dataclass

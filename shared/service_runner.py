@@ -99,6 +99,16 @@ class RunnerStats:
     robot_clocks: StreamClocks = field(default_factory=lambda: StreamClocks(MAX_ROBOT_CLOCKS))
 
 
+RESYNC_BEHIND_S = 1.0  # a ticker this far behind its schedule starts it over instead of bursting
+
+
+def next_tick_due(due: float, period: float, now: float, resync_after: float) -> float:
+    """When a ticker that ticked for `due` is due next: on its own schedule, `due + period`,
+    unless that is more than `resync_after` behind `now` (then from now). Any unit, used alike."""
+    following = due + period
+    return now if now - following > resync_after else following
+
+
 def tick_period_s(spec: ServiceSpec, settings: ServiceSettings) -> float | None:
     """Seconds between a service's ticks: the table's rate unless its settings override it; 0 for as
     fast as possible, None for a service that does not tick."""
@@ -348,10 +358,8 @@ class ServiceRunner:
             ticking = period is not None and waiting_until is None
             if ticking and now >= next_tick:
                 self.tick_once()
-                next_tick += period
                 now = self._clock()
-                if now - next_tick > 1.0:  # fell far behind: resync instead of bursting
-                    next_tick = now
+                next_tick = next_tick_due(next_tick, period, now, RESYNC_BEHIND_S)
             # After a tick too: with tick_hz=0, or a tick slower than its period, a tick is always
             # due, and the inbox must still be served (commands applied, reliable queue drained).
             wait = next_status - now
