@@ -28,7 +28,9 @@ PHYSICAL_RANGE = {"friction": (FRICTION_MIN, FRICTION_MAX), "stiffness": (STIFFN
 
 
 # Checked in pydantic-core, not a Python call per value: proprioception alone carries ~60 floats.
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+# Within float32's range too: every consumer computes in float32, where a larger value is inf.
+FLOAT32_MAX = 3.4028234663852886e38
+Finite = Annotated[float, Field(allow_inf_nan=False, ge=-FLOAT32_MAX, le=FLOAT32_MAX)]
 Friction = Annotated[float, Field(ge=FRICTION_MIN, le=FRICTION_MAX)]
 Stiffness = Annotated[float, Field(ge=STIFFNESS_MIN, le=STIFFNESS_MAX)]
 Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
@@ -299,7 +301,7 @@ class ModelWeights(Message):
     supervised_error_mean: Finite = Field(
         description="running mean of reconstruction error on supervised pixels (WVN baseline)"
     )
-    supervised_error_std: Annotated[float, Field(ge=0, allow_inf_nan=False)] = Field(
+    supervised_error_std: Annotated[float, Field(ge=0, le=FLOAT32_MAX, allow_inf_nan=False)] = Field(
         description="running std of the same"
     )
     architecture: dict[str, int] = Field(description="feature_dim and hidden sizes")
@@ -369,7 +371,7 @@ class ServiceStatus(Message):
     )
     latency_ms: Finite = Field(description="mean wall time of one core step")
     last_error: str = Field(default="", max_length=500)
-    detail: dict[str, Finite | int | str] = Field(default_factory=dict)
+    detail: dict[str, float | int | str] = Field(default_factory=dict)  # non-finite floats: text, below
 
     @field_validator("detail", mode="before")
     @classmethod

@@ -223,7 +223,7 @@ def test_a_far_future_pair_does_not_silence_the_robot(setup):
 
 
 @pytest.mark.parametrize("runtime", ["compiled", "torch"])
-def test_a_value_beyond_float32_is_dropped_not_kept_in_the_window(setup, runtime):
+def test_a_value_beyond_float32_is_refused_not_kept_in_the_window(setup, runtime):
     bus, runner = make_runner(setup, min_valid_steps=10, runtime=runtime)
     pairs = list(episode_messages(setup["episode"], 0, STEPS))
     p, h = pairs[60]
@@ -233,7 +233,8 @@ def test_a_value_beyond_float32_is_dropped_not_kept_in_the_window(setup, runtime
     assert [e.header.stamp_ns // 20_000_000 for e in estimates] == [t for t in range(STEPS) if t != 60]
     assert all(np.isfinite(e.friction).all() and np.isfinite(e.stiffness).all() for e in estimates)
     assert sum(e.valid for e in estimates if e.header.stamp_ns > 60 * 20_000_000) >= STEPS - 61 - 10
-    assert runner.core.counts["bad_input"] == 1 and runner.stats.errors == 0
+    # Refused by its schema (float32's range) before the core sees it, as any bad payload is.
+    assert runner.stats.rejected == 1 and runner.stats.errors == 0
 
 
 def test_a_checkpoint_of_another_kind_or_role_is_refused_at_start(setup, tmp_path):

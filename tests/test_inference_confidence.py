@@ -92,6 +92,7 @@ def test_wvn_baseline_threshold():
     assert gaussian_threshold(0.1, 0.02, k=2.0) == pytest.approx(0.14)
     assert gaussian_threshold(0.1, 0.0, k=2.0) is None  # no statistics yet
     assert gaussian_threshold(1e308, 1e308, k=2.0) is None  # finite statistics, an overflowing sum
+    assert gaussian_threshold(3e38, 3e38, k=2.0) is None  # a sum beyond what a message carries
     errors = np.array([[0.05, 0.13], [0.15, 0.5]])
     t = apply_threshold(errors, gaussian_threshold(0.1, 0.02, k=2.0))
     assert t.mask.tolist() == [[True, True], [False, False]]

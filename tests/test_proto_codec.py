@@ -235,5 +235,9 @@ def test_non_finite_features_and_error_statistics_are_rejected():
     with pytest.raises(ValueError, match="C >= 1"):
         m.DenseFeatures(**{**dict(features), "features": NDArray.from_numpy(no_channels)})
     weights = sample(m.ModelWeights)
-    with pytest.raises(ValueError):
-        m.ModelWeights(**{**dict(weights), "supervised_error_std": float("inf")})
+    for beyond in (float("inf"), 1e39):  # 1e39: finite as float64, inf in the float32 every consumer uses
+        with pytest.raises(ValueError):
+            m.ModelWeights(**{**dict(weights), "supervised_error_std": beyond})
+    proprio = sample(m.Proprioception)
+    with pytest.raises(ValueError, match="less than or equal to 34028234663852886"):
+        m.Proprioception(**{**dict(proprio), "joint_velocity": [1e39] * m.NUM_JOINTS})

@@ -179,11 +179,6 @@ class DecoderCore(ServiceCore):
         if o_g.shape[-1] != self.estimator.extero_dim:
             why = f"{o_g.shape[-1]} height samples, the decoder was trained on {self.estimator.extero_dim}"
             return self._bad_input("height samples", f"{robot}: {why}: step dropped")
-        if not np.isfinite(o_p).all():  # finite as a float64 on the wire, beyond float32's range here
-            # (in the window, it would poison every estimate for a whole history)
-            return self._bad_input(
-                "proprioception range", f"{robot}: proprioception beyond float32's range at {stamp} ns: step dropped"
-            )
         step = Step(stamp, o_p, o_g, np.asarray(proprio.foot_contact, dtype=bool))
         admitted = r.window.admit(step, new_segment=proprio.segment_start)
         if admitted is Admit.RESET:

@@ -46,8 +46,7 @@ CONTACT_COLUMNS = slice(-4, None)  # o^p ends with the four feet's contact flags
 def observation(fields: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """o^p (..., proprio_dim()) and o^g (..., 4 * N) as float32 from Proprioception-named arrays
     plus ``heights`` (..., 4, N)."""
-    with np.errstate(over="ignore"):  # beyond float32 a value becomes inf, which the live decoder refuses
-        parts = [np.asarray(fields[name], dtype=np.float32) for name in PROPRIO_FIELDS]
+    parts = [np.asarray(fields[name], dtype=np.float32) for name in PROPRIO_FIELDS]
     # The phase is cyclic: sin/cos keeps 0.99 next to 0.0.
     phase = 2.0 * np.pi * np.asarray(fields[PHASE_FIELD], dtype=np.float32)
     parts += [np.sin(phase), np.cos(phase), np.asarray(fields[CONTACT_FIELD], dtype=np.float32)]

@@ -18,7 +18,6 @@ otherwise no pixel is confident.
 
 from __future__ import annotations
 
-import math
 import warnings
 from dataclasses import dataclass
 
@@ -26,15 +25,17 @@ import numpy as np
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import GaussianMixture
 
+from proto.messages import FLOAT32_MAX
+
 FLOAT32_SPREAD = 1e-5  # relative spread below which errors differ only by float32 rounding
 _DENSITY_GRID = 257  # points between the two means when counting the mixture's modes
 
 
 def gaussian_threshold(mean: float, std: float, k: float) -> float | None:
     """WVN's threshold mean + k * std, or None when there are no statistics yet (std == 0) or
-    none that make a number (finite statistics whose sum overflows)."""
+    none that make a number a message can carry (statistics whose sum leaves float32's range)."""
     threshold = mean + k * std
-    return threshold if std > 0 and math.isfinite(threshold) else None
+    return threshold if std > 0 and abs(threshold) <= FLOAT32_MAX else None
 
 
 @dataclass(frozen=True)
