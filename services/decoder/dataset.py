@@ -139,6 +139,11 @@ class WindowSet:
     def hours(self) -> float:
         return sum(e.steps * e.dt for e in self.episodes) / 3600.0
 
+    def published_valid(self, ends: np.ndarray, min_valid_steps: int) -> np.ndarray:
+        """Which windows the live decoder publishes as valid: those of at least
+        min(min_valid_steps, history) steps since their segment began (DecoderCore's rule)."""
+        return ends - self.segment_first[ends] + 1 >= min(min_valid_steps, self.history)
+
     def ends(self, stride: int = 1, offset: int = 0) -> np.ndarray:
         return np.arange(offset % stride, len(self), stride)
 

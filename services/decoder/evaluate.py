@@ -27,6 +27,7 @@ from services.decoder.dataset import (
     interval_labels,
     load_split,
 )
+from services.decoder.decoder_core import CoreParams
 from services.decoder.friction_observability import (
     error_by_contact,
     error_by_foot_spread,
@@ -97,11 +98,10 @@ def mae_by_model(pred: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> d
     }
 
 
-def full_history_mae(
-    windows: WindowSet, ends: np.ndarray, history: int, pred: dict[str, np.ndarray], truth: dict[str, np.ndarray]
-) -> dict:
-    """mae_by_model on the windows holding a full history, and their share of all."""
-    full = ends - windows.segment_first[ends] + 1 >= history
+def full_history_mae(windows: WindowSet, ends: np.ndarray, pred: dict, truth: dict) -> dict:
+    """mae_by_model on the windows the live decoder publishes as valid (at its defaults, a full
+    history), and their share of all."""
+    full = windows.published_valid(ends, CoreParams.min_valid_steps)
     return {
         "share": float(full.mean()),
         **mae_by_model({k: v[full] for k, v in pred.items()}, {k: v[full] for k, v in truth.items()}),
@@ -125,8 +125,13 @@ def episode_estimates(checkpoints: dict[str, Checkpoint], episode: Episode) -> t
     history = checkpoints[parameter].config.history
     windows = WindowSet([episode], history, "baseline")
     truth = episode.friction if parameter == "friction" else episode.stiffness
-    valid = np.arange(episode.steps) - episode.segment_first + 1 >= history
-    return parameter, truth, predict(checkpoints, windows, windows.ends(1)), valid
+    ends = windows.ends(1)
+    return (
+        parameter,
+        truth,
+        predict(checkpoints, windows, ends),
+        windows.published_valid(ends, CoreParams.min_valid_steps),
+    )
 
 
 def interval_mae(truth: np.ndarray, ours: np.ndarray | None, base: np.ndarray | None, edges: np.ndarray) -> list[dict]:
@@ -190,7 +195,7 @@ def evaluate(args: argparse.Namespace) -> dict:
         "mae": mae_by_model(pred, truth),
         # The windows the live decoder would publish as valid (a full history since the segment
         # began); the MAE above also counts the zero-padded ones after each start, as trained.
-        "mae_full_history": full_history_mae(test, ends, history, pred, truth),
+        "mae_full_history": full_history_mae(test, ends, pred, truth),
         "intervals": {},
         "gate_proprio_weight": {},
         "targets": TARGETS,
