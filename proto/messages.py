@@ -52,7 +52,11 @@ class Header(BaseModel):
     stamp_ns: int = Field(ge=0, le=INT64_MAX, description="simulation/robot time in ns")
     seq: int = Field(ge=0, le=INT64_MAX)
     source: Name
-    frame_id: str = Field(default="world", max_length=64)
+    frame_id: str = Field(
+        default="world",
+        max_length=64,
+        description="the frame the message's positions are in; world frames name one world (simulator: <scenario>-seed<seed>)",
+    )
 
 
 class Message(BaseModel):

@@ -84,9 +84,19 @@ def test_streaming_output_equals_the_batch_model(setup):
 def test_foothold_labels_only_for_stable_contacts(setup):
     bus, runner = make_runner(setup, label_period_steps=3)
     pairs = list(episode_messages(setup["episode"], 0, STEPS))
-    # Foot 3 only flickers (one touching step in five): never stable, never labelled.
+    # Foot 3 only flickers (one touching step in five): never stable, never labelled. Positions
+    # are in the world frame the robot names.
     pairs = [
-        (p.model_copy(update={"foot_contact": [*p.foot_contact[:3], t % 5 == 0]}), h) for t, (p, h) in enumerate(pairs)
+        (
+            p.model_copy(
+                update={
+                    "foot_contact": [*p.foot_contact[:3], t % 5 == 0],
+                    "header": p.header.model_copy(update={"frame_id": "outdoor-seed3"}),
+                }
+            ),
+            h,
+        )
+        for t, (p, h) in enumerate(pairs)
     ]
     feed(bus, runner, pairs)
     labels = outputs(bus, topics.FOOTHOLD)
@@ -102,6 +112,7 @@ def test_foothold_labels_only_for_stable_contacts(setup):
         assert lab.friction == pytest.approx(estimates[lab.header.stamp_ns].friction[lab.foot])
         assert lab.stiffness == pytest.approx(estimates[lab.header.stamp_ns].stiffness[lab.foot])
         assert lab.radius == pytest.approx(0.02)
+        assert lab.header.frame_id == "outdoor-seed3"
         assert t - last_label.get(lab.foot, -99) >= 3  # bounded rate
         last_label[lab.foot] = t
 

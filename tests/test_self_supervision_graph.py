@@ -14,7 +14,9 @@ C = 8
 SIZE = 32
 
 
-def features_at(x: float, stamp_ns: int = 0, y: float = 0.0, value: float | None = None) -> DenseFeatures:
+def features_at(
+    x: float, stamp_ns: int = 0, y: float = 0.0, value: float | None = None, frame: str = "world"
+) -> DenseFeatures:
     cam = forward_camera(x, y, size=SIZE)
     rng = np.random.default_rng(stamp_ns)
     f = (
@@ -23,7 +25,7 @@ def features_at(x: float, stamp_ns: int = 0, y: float = 0.0, value: float | None
         else np.full((C, SIZE, SIZE), value, np.float32)
     )
     return DenseFeatures(
-        header=Header(stamp_ns=stamp_ns, seq=0, source="inference"),
+        header=Header(stamp_ns=stamp_ns, seq=0, source="inference", frame_id=frame),
         frame_seq=stamp_ns,
         features=NDArray.from_numpy(f),
         camera=cam,
@@ -31,9 +33,9 @@ def features_at(x: float, stamp_ns: int = 0, y: float = 0.0, value: float | None
     )
 
 
-def foothold_at(x, y=0.0, friction=0.5, stiffness=5.0, stamp_ns=0, radius=0.1):
+def foothold_at(x, y=0.0, friction=0.5, stiffness=5.0, stamp_ns=0, radius=0.1, frame="world"):
     return FootholdLabel(
-        header=Header(stamp_ns=stamp_ns, seq=0, source="decoder"),
+        header=Header(stamp_ns=stamp_ns, seq=0, source="decoder", frame_id=frame),
         foot=0,
         position_world=[x, y, 0.0],
         friction=friction,
@@ -118,6 +120,39 @@ def test_node_count_is_bounded_by_the_eviction_policy(make_graph, eviction):
     # oldest evicts the node at x=0; farthest from the new camera at x=2 evicts the one at x=10
     gone = ids[0] if eviction == "oldest" else ids[1]
     assert gone not in g.nodes
+
+
+def test_farthest_eviction_takes_nodes_of_another_world_frame_first(make_graph):
+    g = make_graph(d_main=0.5, max_nodes=2, eviction="farthest")
+    g.add_features(features_at(0.0, 1))
+    g.add_features(features_at(10.0, 2, frame="another-world"))
+    g.add_features(features_at(50.0, 3))  # farther from x=0 than from x=10, but x=10 is another world's
+    assert sorted((n.frame_id, n.stamp_ns) for n in g.nodes.values()) == [("world", 1), ("world", 3)]
+
+
+def test_a_foothold_labels_only_nodes_of_its_own_world_frame(tmp_path):
+    path = tmp_path / "graph.sqlite"
+    g = MissionGraph(GraphStore(path), d_main=1.0)
+    old = g.add_features(features_at(0.0, 1))
+    # The same coordinates in another world (a new mission): a node although within d_main.
+    new = g.add_features(features_at(0.0, 2, frame="outdoor-seed1"))
+    assert new is not None
+    g.add_foothold(foothold_at(1.5, friction=0.2, stiffness=2.0, radius=0.3, frame="outdoor-seed1"))
+    assert new.supervised and not old.supervised
+    g.add_foothold(foothold_at(1.5, friction=0.8, stiffness=8.0, radius=0.3))
+    assert np.allclose(old.labels_at(old.labelled_pixels()), [0.8, 8.0])
+    assert np.allclose(new.labels_at(new.labelled_pixels()), [0.2, 2.0])
+    g.close()
+    # Frames are stored: after a restart, a node is labelled by its own frame's footholds alone.
+    h = MissionGraph(GraphStore(path), d_main=1.0)
+    try:
+        assert {n.frame_id for n in h.nodes.values()} == {"world", "outdoor-seed1"}
+        late = h.add_features(features_at(0.0, 3))  # the last node is the other world's
+        assert late is not None
+        assert np.allclose(late.labels_at(late.labelled_pixels()), [0.8, 8.0])
+        assert np.array_equal(late.labelled_pixels(), old.labelled_pixels())
+    finally:
+        h.close()
 
 
 def test_an_unknown_eviction_policy_is_refused(make_graph):

@@ -56,7 +56,7 @@ def replay(path: Path, count: int, graph=GRAPH) -> MissionGraph:
 
 def same_graph(a: MissionGraph, b: MissionGraph) -> bool:
     def footholds(g):  # by content, not row ids
-        return [(f.stamp_ns, f.foot, f.position, f.friction, f.stiffness, f.radius) for f in g.footholds]
+        return [(f.stamp_ns, f.foot, f.position, f.friction, f.stiffness, f.radius, f.frame_id) for f in g.footholds]
 
     if set(a.nodes) != set(b.nodes) or footholds(a) != footholds(b):
         return False
@@ -64,6 +64,7 @@ def same_graph(a: MissionGraph, b: MissionGraph) -> bool:
         np.array_equal(a.nodes[i].features, b.nodes[i].features)
         and np.array_equal(a.nodes[i].supervision_mask(), b.nodes[i].supervision_mask(), equal_nan=True)
         and a.nodes[i].camera == b.nodes[i].camera
+        and a.nodes[i].frame_id == b.nodes[i].frame_id
         for i in a.nodes
     )
 
@@ -172,12 +173,16 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
     other = tmp_path / "other.sqlite"
     with sqlite3.connect(other) as db:
         db.execute("CREATE TABLE nodes (id INTEGER PRIMARY KEY, stamp_ns INTEGER)")
+    other_v1 = tmp_path / "other_v1.sqlite"  # tagged version 1, whose upgrade must not touch it
+    with sqlite3.connect(other_v1) as db:
+        db.execute("CREATE TABLE nodes (id INTEGER PRIMARY KEY, stamp_ns INTEGER)")
+        db.execute("PRAGMA user_version = 1")
 
     def contents(path):  # the file and its WAL: a write may land in the WAL first
         wal = path.with_name(path.name + "-wal")
         return path.read_bytes(), wal.read_bytes() if wal.exists() else None
 
-    for path in (corrupt, newer, other):
+    for path in (corrupt, newer, other, other_v1):
         before = contents(path)
         with pytest.raises(StoreError, match=str(path)):
             GraphStore(path)
@@ -211,6 +216,35 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
             MissionGraph(GraphStore(bad), **GRAPH)
 
 
+def test_a_version_1_store_is_upgraded_in_place_with_what_it_held(tmp_path):
+    import sqlite3
+
+    from services.self_supervision.graph_store import STORE_VERSION
+
+    path = tmp_path / "v1.sqlite"
+    graph = MissionGraph(GraphStore(path), **GRAPH)
+    for msg in SyntheticMission(**MISSION).messages(3.0):
+        (graph.add_features if isinstance(msg, DenseFeatures) else graph.add_foothold)(msg)
+    graph.close()
+    reference = MissionGraph(GraphStore(tmp_path / "reference.sqlite"), **GRAPH)
+    for msg in SyntheticMission(**MISSION).messages(3.0):
+        (reference.add_features if isinstance(msg, DenseFeatures) else reference.add_foothold)(msg)
+    with sqlite3.connect(path) as db:  # the layout of version 1: no frame_id
+        db.execute("ALTER TABLE nodes DROP COLUMN frame_id")
+        db.execute("ALTER TABLE footholds DROP COLUMN frame_id")
+        db.execute("PRAGMA user_version = 1")
+    upgraded = MissionGraph(GraphStore(path), **GRAPH)
+    try:
+        assert same_graph(upgraded, reference) and len(upgraded.nodes) > 0
+        # Version 1 rows were the simulator's one frame then, 'world'.
+        assert {n.frame_id for n in upgraded.nodes.values()} == {f.frame_id for f in upgraded.footholds} == {"world"}
+    finally:
+        upgraded.close()
+        reference.close()
+    with sqlite3.connect(path) as db:
+        assert db.execute("PRAGMA user_version").fetchone()[0] == STORE_VERSION
+
+
 def test_a_write_whose_commit_fails_is_rolled_back_and_the_store_goes_on(tmp_path):
     import sqlite3
 
@@ -224,8 +258,8 @@ def test_a_write_whose_commit_fails_is_rolled_back_and_the_store_goes_on(tmp_pat
     store._db.execute("PRAGMA defer_foreign_keys=ON")
     orphan = [(12345, Footprint(np.array([0, 1]), 0.5, 3.0))]
     with pytest.raises(sqlite3.IntegrityError):
-        store.add_foothold(1, 0, (0.0, 0.0, 0.0), 0.5, 3.0, 0.02, orphan, [])
+        store.add_foothold(1, 0, (0.0, 0.0, 0.0), 0.5, 3.0, 0.02, "world", orphan, [])
     assert not store._db.in_transaction
-    store.add_foothold(2, 1, (1.0, 0.0, 0.0), 0.4, 2.0, 0.02, [], [])  # the next write goes through
+    store.add_foothold(2, 1, (1.0, 0.0, 0.0), 0.4, 2.0, 0.02, "world", [], [])  # the next write goes through
     assert [f.stamp_ns for f in store.load_footholds()] == [2]
     store.close()

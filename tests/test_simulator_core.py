@@ -45,6 +45,7 @@ def test_every_control_step_publishes_state_and_truth_stamped_with_sim_time(outd
         msgs = outputs(bus, topic)
         assert [m.header.stamp_ns for m in msgs] == stamps, topic.name
         assert [m.header.seq for m in msgs] == list(range(25))
+        assert {m.header.frame_id for m in msgs} == {"outdoor-seed1"}  # the world the positions are in
     heights = outputs(bus, topics.HEIGHT_SAMPLES)[-1]
     assert heights.heights.shape == (4, 52) and heights.pattern_xy.shape == (52, 2)
     assert runner.stats.errors == 0 and runner.stats.rejected == 0
@@ -55,6 +56,7 @@ def test_camera_frames_at_5_hz_with_matching_ground_truth(outdoor_run):
     frames, truths = outputs(bus, topics.CAMERA), outputs(bus, topics.GT_IMAGE)
     assert [f.header.stamp_ns for f in frames] == [20_000_000, 220_000_000, 420_000_000]
     assert [t.frame_seq for t in truths] == [f.header.seq for f in frames]
+    assert {f.header.frame_id for f in frames} == {"outdoor-seed1"}
     f, t = frames[-1], truths[-1]
     assert f.image.shape == (224, 224, 3) and f.depth.shape == (224, 224)
     material = t.material_id.to_numpy()

@@ -215,7 +215,7 @@ class DecoderCore(ServiceCore):
                     topics.FOOTHOLD,
                     robot,
                     FootholdLabel(
-                        header=self.headers.make(topics.FOOTHOLD, stamp, robot=robot),
+                        header=self.headers.make(topics.FOOTHOLD, stamp, proprio.header.frame_id, robot=robot),
                         foot=int(foot),
                         position_world=[float(x) for x in proprio.foot_position_world[foot]],
                         friction=float(est.friction[0, foot]),

@@ -11,6 +11,9 @@ Layout:
 - ``footholds``: every foothold kept, so a node added later is labelled by footholds already
   walked.
 
+Nodes and footholds keep the world frame their positions are in (the messages' header frame_id):
+positions of two frames are not comparable, so a foothold labels only nodes of its own frame.
+
 Every mutation of the graph is one transaction, committed before the call returns, with
 ``synchronous=FULL``: once a method returns, its node or label survives kill -9 (and power loss).
 """
@@ -38,7 +41,8 @@ CREATE TABLE IF NOT EXISTS nodes (
     cam_x REAL NOT NULL, cam_y REAL NOT NULL, cam_z REAL NOT NULL,
     feature_dtype TEXT NOT NULL,
     channels INTEGER NOT NULL,
-    features BLOB NOT NULL
+    features BLOB NOT NULL,
+    frame_id TEXT NOT NULL DEFAULT 'world'
 );
 CREATE TABLE IF NOT EXISTS labels (
     node_id INTEGER NOT NULL REFERENCES nodes(id) ON DELETE CASCADE,
@@ -55,11 +59,19 @@ CREATE TABLE IF NOT EXISTS footholds (
     x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL,
     friction REAL NOT NULL,
     stiffness REAL NOT NULL,
-    radius REAL NOT NULL
+    radius REAL NOT NULL,
+    frame_id TEXT NOT NULL DEFAULT 'world'
 );
 """
 
-STORE_VERSION = 1  # PRAGMA user_version of a store with SCHEMA; 0 is a new file
+STORE_VERSION = 2  # PRAGMA user_version of a store with SCHEMA; 0 is a new file
+# Version 1 had no frame_id: its rows were in the one frame the simulator then published,
+# 'world' (the column's default), which no current simulator frame is. Last columns, so
+# ALTER TABLE ... ADD COLUMN gives a version 1 store exactly SCHEMA's layout.
+_FROM_VERSION_1 = (
+    "ALTER TABLE nodes ADD COLUMN frame_id TEXT NOT NULL DEFAULT 'world'",
+    "ALTER TABLE footholds ADD COLUMN frame_id TEXT NOT NULL DEFAULT 'world'",
+)
 
 _UPSERT_LABEL = """
 INSERT INTO labels (node_id, pixel, friction_sum, stiffness_sum, count) VALUES (?, ?, ?, ?, 1)
@@ -79,6 +91,7 @@ class StoredFoothold:
     friction: float
     stiffness: float
     radius: float
+    frame_id: str
 
 
 @dataclass(frozen=True)
@@ -89,6 +102,7 @@ class StoredNode:
     camera: CameraModel
     pose: Pose
     features: np.ndarray  # (H*W, C), the dtype it arrived in
+    frame_id: str
 
 
 @dataclass(frozen=True)
@@ -140,6 +154,9 @@ class GraphStore:
 
     def _open(self) -> None:
         version = self._db.execute("PRAGMA user_version").fetchone()[0]
+        if version == 1:
+            self._upgrade_from_version_1()
+            version = STORE_VERSION
         if version not in (0, STORE_VERSION):
             raise StoreError(
                 f"{self.path}: store version {version}, this ptp reads version {STORE_VERSION}; "
@@ -147,17 +164,31 @@ class GraphStore:
             )
         # CREATE TABLE IF NOT EXISTS would keep a table of another layout: check before writing
         # anything. Missing tables are fine (a new file, or one killed while being created).
-        found, expected = _columns(self._db), _expected_columns()
-        if any(table not in expected or columns != expected[table] for table, columns in found.items()):
-            raise StoreError(
-                f"{self.path}: its tables are not the layout this ptp writes; move it aside or point store_path elsewhere"
-            )
+        self._check_layout()
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.execute("PRAGMA foreign_keys=ON")
         self._db.executescript(SCHEMA)
         if version == 0:
             self._db.execute(f"PRAGMA user_version = {STORE_VERSION}")
+
+    def _check_layout(self) -> None:
+        found, expected = _columns(self._db), _expected_columns()
+        if any(table not in expected or columns != expected[table] for table, columns in found.items()):
+            raise StoreError(
+                f"{self.path}: its tables are not the layout this ptp writes; move it aside or point store_path elsewhere"
+            )
+
+    def _upgrade_from_version_1(self) -> None:
+        # One transaction (SQLite's ALTER TABLE and user_version are transactional): a store
+        # whose tables turn out not to be version 1's is left as it was.
+        with self._transaction() as db:
+            tables = _columns(db)
+            for statement in _FROM_VERSION_1:
+                if statement.split()[2] in tables:
+                    db.execute(statement)
+            self._check_layout()
+            db.execute(f"PRAGMA user_version = {STORE_VERSION}")
 
     def close(self) -> None:
         self._db.close()
@@ -184,6 +215,7 @@ class GraphStore:
         camera: CameraModel,
         pose: Pose,
         features: np.ndarray,
+        frame_id: str,
         footprints: list[Footprint],
         evict_node_ids: list[int],
     ) -> int:
@@ -193,7 +225,7 @@ class GraphStore:
             self._delete_nodes(db, evict_node_ids)
             cur = db.execute(
                 "INSERT INTO nodes (stamp_ns, frame_seq, camera, pose, cam_x, cam_y, cam_z, "
-                "feature_dtype, channels, features) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "feature_dtype, channels, features, frame_id) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     stamp_ns,
                     frame_seq,
@@ -203,6 +235,7 @@ class GraphStore:
                     str(features.dtype),
                     int(features.shape[1]),
                     np.ascontiguousarray(features).tobytes(),
+                    frame_id,
                 ),
             )
             node_id = int(cur.lastrowid)
@@ -217,6 +250,7 @@ class GraphStore:
         friction: float,
         stiffness: float,
         radius: float,
+        frame_id: str,
         footprints: list[tuple[int, Footprint]],
         evict_foothold_ids: list[int],
     ) -> int:
@@ -225,9 +259,9 @@ class GraphStore:
             if evict_foothold_ids:
                 db.executemany("DELETE FROM footholds WHERE id = ?", [(i,) for i in evict_foothold_ids])
             cur = db.execute(
-                "INSERT INTO footholds (stamp_ns, foot, x, y, z, friction, stiffness, radius) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                (stamp_ns, foot, *(float(p) for p in position), friction, stiffness, radius),
+                "INSERT INTO footholds (stamp_ns, foot, x, y, z, friction, stiffness, radius, frame_id) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (stamp_ns, foot, *(float(p) for p in position), friction, stiffness, radius, frame_id),
             )
             self._write_labels(db, footprints)
         return int(cur.lastrowid)
@@ -248,9 +282,10 @@ class GraphStore:
     def load_nodes(self) -> list[StoredNode]:
         nodes = []
         for row in self._db.execute(
-            "SELECT id, stamp_ns, frame_seq, camera, pose, feature_dtype, channels, features FROM nodes ORDER BY id"
+            "SELECT id, stamp_ns, frame_seq, camera, pose, feature_dtype, channels, features, frame_id "
+            "FROM nodes ORDER BY id"
         ):
-            node_id, stamp_ns, frame_seq, camera, pose, dtype, channels, blob = row
+            node_id, stamp_ns, frame_seq, camera, pose, dtype, channels, blob, frame_id = row
             features = np.frombuffer(blob, dtype=dtype).reshape(-1, channels)
             nodes.append(
                 StoredNode(
@@ -260,6 +295,7 @@ class GraphStore:
                     camera=CameraModel.model_validate_json(camera),
                     pose=Pose.model_validate_json(pose),
                     features=features,
+                    frame_id=frame_id,
                 )
             )
         return nodes
@@ -283,8 +319,9 @@ class GraphStore:
                 friction=r[6],
                 stiffness=r[7],
                 radius=r[8],
+                frame_id=r[9],
             )
             for r in self._db.execute(
-                "SELECT id, stamp_ns, foot, x, y, z, friction, stiffness, radius FROM footholds ORDER BY id"
+                "SELECT id, stamp_ns, foot, x, y, z, friction, stiffness, radius, frame_id FROM footholds ORDER BY id"
             )
         ]

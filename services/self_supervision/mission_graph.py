@@ -1,15 +1,19 @@
 """The Mission Graph (Sec. III-D): nodes of dense features with supervision masks filled by
 projected footholds, kept in memory for sampling and mirrored write-through in a GraphStore.
 
-- A node is added when the camera is farther than ``d_main`` from the last added node's camera.
+- A node is added when the camera is farther than ``d_main`` from the last added node's camera,
+  or in another world frame.
 - A foothold is projected into every node whose camera is within ``d_reproj`` of it; footholds
   are kept (up to ``max_footholds``, oldest evicted) so a node added later is labelled by the
   footholds already walked within ``d_reproj`` of its camera.
+- Distances are taken within one world frame (the messages' header frame_id, one per world the
+  robot maps): a place in another world, or in another run of a state estimator, is not near
+  anything of this one. The simulator names its frame after its scenario and seed.
 - Overlapping footprints at a pixel combine as the mean of all of them (running sum / count),
   which does not depend on the order labels arrive in.
 - At most ``max_nodes`` nodes: adding one more evicts by ``eviction``: 'oldest' (the reference
   code's policy) or 'farthest' (the node whose camera is farthest from the new one, which keeps
-  the neighbourhood of the robot when a mission loops back).
+  the neighbourhood of the robot when a mission loops back; nodes of other frames go first).
 
 Every change is written to the store before memory changes, so memory never holds a node or
 label the store would lose.
@@ -39,6 +43,7 @@ class MissionNode:
     camera: CameraModel
     pose: Pose
     features: np.ndarray  # (H*W, C), pixel-major
+    frame_id: str  # the world frame of its pose
     pinhole: Pinhole | None = None  # the camera's projection, parsed once (from `camera` if None)
     position: np.ndarray = field(init=False)  # camera position in the world
     label_sum: np.ndarray = field(init=False)  # (H*W, 2) float64: friction, stiffness sums
@@ -141,7 +146,9 @@ class MissionGraph:
 
     @staticmethod
     def _node_from(stored: StoredNode) -> MissionNode:
-        return MissionNode(stored.id, stored.stamp_ns, stored.frame_seq, stored.camera, stored.pose, stored.features)
+        return MissionNode(
+            stored.id, stored.stamp_ns, stored.frame_seq, stored.camera, stored.pose, stored.features, stored.frame_id
+        )
 
     def close(self) -> None:
         self.store.close()
@@ -152,12 +159,13 @@ class MissionGraph:
         """Store ``msg`` as a node if its camera is farther than d_main from the last node's."""
         pinhole = Pinhole.of(msg.camera)
         position = pinhole.position
+        frame = msg.header.frame_id
         last = self.nodes.get(self._last_node_id) if self._last_node_id is not None else None
-        if last is not None and np.linalg.norm(position - last.position) <= self.d_main:
+        if last is not None and last.frame_id == frame and np.linalg.norm(position - last.position) <= self.d_main:
             return None
         chw = msg.features.to_numpy()
         features = np.ascontiguousarray(chw.reshape(chw.shape[0], -1).T)
-        footholds = list(self.footholds)
+        footholds = [fh for fh in self.footholds if fh.frame_id == frame]
         near = np.linalg.norm(np.array([fh.position for fh in footholds]).reshape(-1, 3) - position, axis=1)
         footprints = [
             fp
@@ -165,36 +173,43 @@ class MissionGraph:
             if distance <= self.d_reproj
             and (fp := _footprint(pinhole, fh.position, fh.radius, fh.friction, fh.stiffness)) is not None
         ]
-        evicted = self._eviction_victims(position)
+        evicted = self._eviction_victims(position, frame)
         node_id = self.store.add_node(
-            msg.header.stamp_ns, msg.frame_seq, msg.camera, msg.pose, features, footprints, evicted
+            msg.header.stamp_ns, msg.frame_seq, msg.camera, msg.pose, features, frame, footprints, evicted
         )
         for victim in evicted:
             del self.nodes[victim]
-        node = MissionNode(node_id, msg.header.stamp_ns, msg.frame_seq, msg.camera, msg.pose, features, pinhole)
+        node = MissionNode(node_id, msg.header.stamp_ns, msg.frame_seq, msg.camera, msg.pose, features, frame, pinhole)
         for fp in footprints:
             node.add(fp)
         self.nodes[node_id] = node
         self._last_node_id = node_id
         return node
 
-    def _eviction_victims(self, new_position: np.ndarray) -> list[int]:
+    def _eviction_victims(self, new_position: np.ndarray, frame: str) -> list[int]:
         excess = len(self.nodes) + 1 - self.max_nodes
         if excess <= 0:
             return []
         if self.eviction == "oldest":
             return sorted(self.nodes)[:excess]
-        by_distance = sorted(self.nodes, key=lambda i: (-np.linalg.norm(self.nodes[i].position - new_position), i))
-        return by_distance[:excess]
+
+        def eviction_order(i: int) -> tuple[bool, float, int]:  # other frames first, oldest first among them
+            node = self.nodes[i]
+            same = node.frame_id == frame
+            return same, -float(np.linalg.norm(node.position - new_position)) if same else 0.0, i
+
+        return sorted(self.nodes, key=eviction_order)[:excess]
 
     def add_foothold(self, label: FootholdLabel) -> int:
         """Project ``label`` into every node within d_reproj; returns the pixels it labelled."""
         position = np.asarray(label.position_world, dtype=np.float64)
+        frame = label.header.frame_id
         rim = footprint_rim(position, label.radius)
         footprints = [
             (node.id, fp)
             for node in self.nodes.values()
-            if np.linalg.norm(node.position - position) <= self.d_reproj
+            if node.frame_id == frame
+            and np.linalg.norm(node.position - position) <= self.d_reproj
             and (fp := _footprint(node.pinhole, position, label.radius, label.friction, label.stiffness, rim))
             is not None
         ]
@@ -207,6 +222,7 @@ class MissionGraph:
             label.friction,
             label.stiffness,
             label.radius,
+            frame,
             footprints,
             evicted,
         )
@@ -221,6 +237,7 @@ class MissionGraph:
                 label.friction,
                 label.stiffness,
                 label.radius,
+                frame,
             )
         )
         for node_id, fp in footprints:

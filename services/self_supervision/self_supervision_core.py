@@ -104,6 +104,7 @@ class SelfSupervisionCore(ServiceCore):
             "supervised_nodes": len(self.graph.supervised_nodes()),
             "footholds": len(self.graph.footholds),
             "labelled_pixels": self.graph.labelled_pixel_count(),
+            "world_frames": len({n.frame_id for n in self.graph.nodes.values()}),
             "batches_served": self._served,
             "refused_frames": self.refused_frames,
         }

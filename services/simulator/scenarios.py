@@ -34,6 +34,12 @@ class Scenario:
     # Where a reset puts the robot: the start pose, or a random spot (random scenario).
     random_restart: bool = False
 
+    @property
+    def world_frame(self) -> str:
+        """The frame every world position is published in: one per world, so a restart of the same
+        scenario and seed maps the same place and another world does not (header frame_id)."""
+        return f"{self.name}-seed{self.seed}"
+
 
 def _wall_ring(rng: np.random.Generator, bounds: tuple[float, float, float, float], height: float) -> list[SceneryBox]:
     x0, y0, x1, y1 = bounds

@@ -97,7 +97,8 @@ class SimulatorCore(ServiceCore):
         return out
 
     def _envelope(self, topic, message_type, stamp_ns: int, **fields) -> Envelope:
-        return Envelope(topic, self.robot, message_type(header=self.headers.make(topic, stamp_ns), **fields))
+        header = self.headers.make(topic, stamp_ns, self.sim.scenario.world_frame)
+        return Envelope(topic, self.robot, message_type(header=header, **fields))
 
     def _control_step_messages(self, r: StepResult) -> list[Envelope]:
         f = r.proprioception_fields()
@@ -160,6 +161,7 @@ class SimulatorCore(ServiceCore):
         return {
             "scenario": s.scenario.name,
             "seed": s.scenario.seed,
+            "world_frame": s.scenario.world_frame,
             "sim_time_s": round(s.time_s, 3),
             "steps": s.steps,
             "falls": s.falls,
