@@ -68,6 +68,16 @@ def test_a_mission_that_starts_over_moves_the_graphs_data_time_back_and_keeps_it
     # Batches carry the new stream's data time, not the first mission's newest stamp.
     assert core.answer(request()).header.stamp_ns == replay[-1].header.stamp_ns
     assert core.status_detail()["nodes"] >= 10  # the first mission's nodes are kept
+    assert core.status_detail()["world_frames"] == 1  # the same world again
+    other = next(m for m in replay if isinstance(m, DenseFeatures))
+    core.step(
+        Envelope(
+            t.DENSE_FEATURES,
+            "r1",
+            other.model_copy(update={"header": other.header.model_copy(update={"frame_id": "elsewhere"})}),
+        )
+    )
+    assert core.status_detail()["world_frames"] == 2
     core.close()
 
 

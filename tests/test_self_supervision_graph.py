@@ -137,6 +137,7 @@ def test_a_foothold_labels_only_nodes_of_its_own_world_frame(tmp_path):
     # The same coordinates in another world (a new mission): a node although within d_main.
     new = g.add_features(features_at(0.0, 2, frame="outdoor-seed1"))
     assert new is not None
+    assert g.add_features(features_at(0.2, 3)) is None  # near its own frame's last node
     g.add_foothold(foothold_at(1.5, friction=0.2, stiffness=2.0, radius=0.3, frame="outdoor-seed1"))
     assert new.supervised and not old.supervised
     g.add_foothold(foothold_at(1.5, friction=0.8, stiffness=8.0, radius=0.3))
@@ -147,10 +148,11 @@ def test_a_foothold_labels_only_nodes_of_its_own_world_frame(tmp_path):
     h = MissionGraph(GraphStore(path), d_main=1.0)
     try:
         assert {n.frame_id for n in h.nodes.values()} == {"world", "outdoor-seed1"}
-        late = h.add_features(features_at(0.0, 3))  # the last node is the other world's
-        assert late is not None
-        assert np.allclose(late.labels_at(late.labelled_pixels()), [0.8, 8.0])
-        assert np.array_equal(late.labelled_pixels(), old.labelled_pixels())
+        # d_main counts within a frame: world's reference is its own last node, not the newest.
+        assert h.add_features(features_at(0.0, 3)) is None
+        late = h.add_features(features_at(-1.5, 4, frame="outdoor-seed1"))
+        assert late is not None and late.supervised
+        assert np.allclose(late.labels_at(late.labelled_pixels()), [0.2, 2.0])
     finally:
         h.close()
 

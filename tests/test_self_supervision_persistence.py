@@ -216,12 +216,44 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
             MissionGraph(GraphStore(bad), **GRAPH)
 
 
+VERSION_1_SCHEMA = """
+CREATE TABLE nodes (
+    id INTEGER PRIMARY KEY,
+    stamp_ns INTEGER NOT NULL,
+    frame_seq INTEGER NOT NULL,
+    camera TEXT NOT NULL,
+    pose TEXT NOT NULL,
+    cam_x REAL NOT NULL, cam_y REAL NOT NULL, cam_z REAL NOT NULL,
+    feature_dtype TEXT NOT NULL,
+    channels INTEGER NOT NULL,
+    features BLOB NOT NULL
+);
+CREATE TABLE labels (
+    node_id INTEGER NOT NULL REFERENCES nodes(id) ON DELETE CASCADE,
+    pixel INTEGER NOT NULL,
+    friction_sum REAL NOT NULL,
+    stiffness_sum REAL NOT NULL,
+    count INTEGER NOT NULL,
+    PRIMARY KEY (node_id, pixel)
+) WITHOUT ROWID;
+CREATE TABLE footholds (
+    id INTEGER PRIMARY KEY,
+    stamp_ns INTEGER NOT NULL,
+    foot INTEGER NOT NULL,
+    x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL,
+    friction REAL NOT NULL,
+    stiffness REAL NOT NULL,
+    radius REAL NOT NULL
+);
+"""
+
+
 def test_a_version_1_store_is_upgraded_in_place_with_what_it_held(tmp_path):
     import sqlite3
 
     from services.self_supervision.graph_store import STORE_VERSION
 
-    path = tmp_path / "v1.sqlite"
+    path = tmp_path / "v2.sqlite"
     graph = MissionGraph(GraphStore(path), **GRAPH)
     for msg in SyntheticMission(**MISSION).messages(3.0):
         (graph.add_features if isinstance(msg, DenseFeatures) else graph.add_foothold)(msg)
@@ -229,19 +261,27 @@ def test_a_version_1_store_is_upgraded_in_place_with_what_it_held(tmp_path):
     reference = MissionGraph(GraphStore(tmp_path / "reference.sqlite"), **GRAPH)
     for msg in SyntheticMission(**MISSION).messages(3.0):
         (reference.add_features if isinstance(msg, DenseFeatures) else reference.add_foothold)(msg)
-    with sqlite3.connect(path) as db:  # the layout of version 1: no frame_id
-        db.execute("ALTER TABLE nodes DROP COLUMN frame_id")
-        db.execute("ALTER TABLE footholds DROP COLUMN frame_id")
+    v1 = tmp_path / "v1.sqlite"
+    with sqlite3.connect(v1) as db:  # version 1's layout as it shipped, filled with this graph's rows
+        db.executescript(VERSION_1_SCHEMA)
+        db.execute("ATTACH DATABASE ? AS v2", (str(path),))
+        for table in ("nodes", "labels", "footholds"):
+            columns = ", ".join(c[1] for c in db.execute(f"PRAGMA main.table_info({table})"))
+            db.execute(f"INSERT INTO main.{table} SELECT {columns} FROM v2.{table}")
+        db.commit()
+        db.execute("DETACH DATABASE v2")
         db.execute("PRAGMA user_version = 1")
-    upgraded = MissionGraph(GraphStore(path), **GRAPH)
+    upgraded = MissionGraph(GraphStore(v1), **GRAPH)
     try:
         assert same_graph(upgraded, reference) and len(upgraded.nodes) > 0
         # Version 1 rows were the simulator's one frame then, 'world'.
         assert {n.frame_id for n in upgraded.nodes.values()} == {f.frame_id for f in upgraded.footholds} == {"world"}
+        # A second opener that read version 1 before this one upgraded finds it done.
+        upgraded.store._upgrade_from_version_1()
     finally:
         upgraded.close()
         reference.close()
-    with sqlite3.connect(path) as db:
+    with sqlite3.connect(v1) as db:
         assert db.execute("PRAGMA user_version").fetchone()[0] == STORE_VERSION
 
 

@@ -49,6 +49,7 @@ def test_every_control_step_publishes_state_and_truth_stamped_with_sim_time(outd
     heights = outputs(bus, topics.HEIGHT_SAMPLES)[-1]
     assert heights.heights.shape == (4, 52) and heights.pattern_xy.shape == (52, 2)
     assert runner.stats.errors == 0 and runner.stats.rejected == 0
+    assert runner.core.status_detail()["world_frame"] == "outdoor-seed1"
 
 
 def test_camera_frames_at_5_hz_with_matching_ground_truth(outdoor_run):

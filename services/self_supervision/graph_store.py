@@ -31,7 +31,13 @@ import numpy as np
 from proto.messages import CameraModel, Pose
 from services.self_supervision.foothold_projector import camera_position
 
-SCHEMA = """
+# Version 1 had no frame_id: its rows were in the one frame the simulator then published,
+# 'world' (the column's default), which no current simulator frame is. The last column, so
+# ALTER TABLE ... ADD COLUMN gives a version 1 store exactly SCHEMA's layout.
+_FRAME_COLUMN = "frame_id TEXT NOT NULL DEFAULT 'world'"
+_FRAMED_TABLES = ("nodes", "footholds")
+
+SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS nodes (
     id INTEGER PRIMARY KEY,
     stamp_ns INTEGER NOT NULL,
@@ -42,7 +48,7 @@ CREATE TABLE IF NOT EXISTS nodes (
     feature_dtype TEXT NOT NULL,
     channels INTEGER NOT NULL,
     features BLOB NOT NULL,
-    frame_id TEXT NOT NULL DEFAULT 'world'
+    {_FRAME_COLUMN}
 );
 CREATE TABLE IF NOT EXISTS labels (
     node_id INTEGER NOT NULL REFERENCES nodes(id) ON DELETE CASCADE,
@@ -60,18 +66,11 @@ CREATE TABLE IF NOT EXISTS footholds (
     friction REAL NOT NULL,
     stiffness REAL NOT NULL,
     radius REAL NOT NULL,
-    frame_id TEXT NOT NULL DEFAULT 'world'
+    {_FRAME_COLUMN}
 );
 """
 
 STORE_VERSION = 2  # PRAGMA user_version of a store with SCHEMA; 0 is a new file
-# Version 1 had no frame_id: its rows were in the one frame the simulator then published,
-# 'world' (the column's default), which no current simulator frame is. Last columns, so
-# ALTER TABLE ... ADD COLUMN gives a version 1 store exactly SCHEMA's layout.
-_FROM_VERSION_1 = (
-    "ALTER TABLE nodes ADD COLUMN frame_id TEXT NOT NULL DEFAULT 'world'",
-    "ALTER TABLE footholds ADD COLUMN frame_id TEXT NOT NULL DEFAULT 'world'",
-)
 
 _UPSERT_LABEL = """
 INSERT INTO labels (node_id, pixel, friction_sum, stiffness_sum, count) VALUES (?, ?, ?, ?, 1)
@@ -154,17 +153,17 @@ class GraphStore:
 
     def _open(self) -> None:
         version = self._db.execute("PRAGMA user_version").fetchone()[0]
-        if version == 1:
-            self._upgrade_from_version_1()
-            version = STORE_VERSION
-        if version not in (0, STORE_VERSION):
+        if version not in (0, 1, STORE_VERSION):
             raise StoreError(
                 f"{self.path}: store version {version}, this ptp reads version {STORE_VERSION}; "
                 "move it aside or point store_path elsewhere"
             )
         # CREATE TABLE IF NOT EXISTS would keep a table of another layout: check before writing
         # anything. Missing tables are fine (a new file, or one killed while being created).
-        self._check_layout()
+        if version == 1:
+            self._upgrade_from_version_1()  # checks the layout it makes before it commits
+        else:
+            self._check_layout()
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.execute("PRAGMA foreign_keys=ON")
@@ -181,14 +180,14 @@ class GraphStore:
 
     def _upgrade_from_version_1(self) -> None:
         # One transaction (SQLite's ALTER TABLE and user_version are transactional): a store
-        # whose tables turn out not to be version 1's is left as it was.
+        # whose tables turn out not to be version 1's is left as it was. The version is read
+        # again inside it: another process may have upgraded the store while this one waited.
         with self._transaction() as db:
-            tables = _columns(db)
-            for statement in _FROM_VERSION_1:
-                if statement.split()[2] in tables:
-                    db.execute(statement)
+            if db.execute("PRAGMA user_version").fetchone()[0] == 1:
+                for table in _FRAMED_TABLES:
+                    db.execute(f"ALTER TABLE {table} ADD COLUMN {_FRAME_COLUMN}")
+                db.execute(f"PRAGMA user_version = {STORE_VERSION}")
             self._check_layout()
-            db.execute(f"PRAGMA user_version = {STORE_VERSION}")
 
     def close(self) -> None:
         self._db.close()

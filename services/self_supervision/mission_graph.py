@@ -1,8 +1,8 @@
 """The Mission Graph (Sec. III-D): nodes of dense features with supervision masks filled by
 projected footholds, kept in memory for sampling and mirrored write-through in a GraphStore.
 
-- A node is added when the camera is farther than ``d_main`` from the last added node's camera,
-  or in another world frame.
+- A node is added when the camera is farther than ``d_main`` from the camera of the last node
+  added in its world frame (or is the first of its frame).
 - A foothold is projected into every node whose camera is within ``d_reproj`` of it; footholds
   are kept (up to ``max_footholds``, oldest evicted) so a node added later is labelled by the
   footholds already walked within ``d_reproj`` of its camera.
@@ -113,7 +113,7 @@ class MissionGraph:
         self.max_footholds = max_footholds
         self.nodes: dict[int, MissionNode] = {}
         self.footholds: deque[StoredFoothold] = deque()
-        self._last_node_id: int | None = None
+        self._last_in_frame: dict[str, int] = {}  # each world frame's d_main reference
         self._load()
 
     def _load(self) -> None:
@@ -141,7 +141,7 @@ class MissionGraph:
             node.label_sum[pixels, 1] = s_sum
             node.label_count[pixels] = count
             self.nodes[node.id] = node
-            self._last_node_id = node.id
+            self._last_in_frame[node.frame_id] = node.id
         self.footholds.extend(self.store.load_footholds())
 
     @staticmethod
@@ -160,8 +160,8 @@ class MissionGraph:
         pinhole = Pinhole.of(msg.camera)
         position = pinhole.position
         frame = msg.header.frame_id
-        last = self.nodes.get(self._last_node_id) if self._last_node_id is not None else None
-        if last is not None and last.frame_id == frame and np.linalg.norm(position - last.position) <= self.d_main:
+        last = self.nodes.get(self._last_in_frame.get(frame, -1))
+        if last is not None and np.linalg.norm(position - last.position) <= self.d_main:
             return None
         chw = msg.features.to_numpy()
         features = np.ascontiguousarray(chw.reshape(chw.shape[0], -1).T)
@@ -183,7 +183,7 @@ class MissionGraph:
         for fp in footprints:
             node.add(fp)
         self.nodes[node_id] = node
-        self._last_node_id = node_id
+        self._last_in_frame[frame] = node_id
         return node
 
     def _eviction_victims(self, new_position: np.ndarray, frame: str) -> list[int]:
@@ -259,8 +259,9 @@ class MissionGraph:
         the arrays are empty, (0, C) with C the newest node's feature dimension."""
         supervised = self.supervised_nodes()
         # Only nodes with the newest node's feature dimension: after a backbone change the older
-        # nodes' features mean nothing to the network being trained.
-        channels = self.nodes[self._last_node_id].features.shape[1] if self.nodes else 0
+        # nodes' features mean nothing to the network being trained. The newest has the highest
+        # id (SQLite gives a row one more than the highest present).
+        channels = self.nodes[max(self.nodes)].features.shape[1] if self.nodes else 0
         candidates = [n for n in supervised if n.features.shape[1] == channels]
         chosen_idx = rng.choice(len(candidates), size=min(max_nodes, len(candidates)), replace=False)
         chosen = [candidates[i] for i in sorted(chosen_idx.tolist())]
