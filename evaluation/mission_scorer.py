@@ -186,7 +186,8 @@ class MissionScorer:
             self._version_step(msg.version, msg.step)
         elif isinstance(msg, m.TrainingStats):
             self.training.append(msg)
-            # A step or more after the version's own: a stand-in until its weights message comes.
+            # The first stats naming a version are its publishing step's: a stand-in until its
+            # weights message comes.
             self.weights_step.setdefault(msg.model_version, msg.step)
         elif isinstance(msg, m.GraphStats):
             self.graph = msg

@@ -145,6 +145,18 @@ def test_dinov2_matches_the_reference_token_layout():
     for blk in net.blocks:
         t = blk(t)
     assert torch.allclose(tokens, net.norm(t)[:, 1:])
+    # The attention against torch's own multi-head attention: the qkv layout, head split and
+    # scale of DINOv2's (timm's) blocks are nn.MultiheadAttention's in_proj, heads and 1/sqrt(d).
+    attn = _tiny_dinov2(dim=128, depth=1).blocks[0].attn  # two heads
+    reference = torch.nn.MultiheadAttention(128, attn.heads, batch_first=True)
+    with torch.no_grad():
+        reference.in_proj_weight.copy_(attn.qkv.weight)
+        reference.in_proj_bias.copy_(attn.qkv.bias)
+        reference.out_proj.weight.copy_(attn.proj.weight)
+        reference.out_proj.bias.copy_(attn.proj.bias)
+        x_tokens = torch.randn(2, 10, 128)
+        assert attn.heads == 2
+        assert torch.allclose(attn(x_tokens), reference(x_tokens, x_tokens, x_tokens, need_weights=False)[0], atol=1e-5)
 
 
 def test_missing_dinov2_checkpoint_says_where_and_how(tmp_path):

@@ -102,6 +102,8 @@ def test_training_learns_the_materials_and_publishes_versioned_weights(tmp_path,
     assert [s.step for s in stats] == list(range(1, 151))
     assert stats[-1].loss_total < 0.2 * stats[0].loss_total
     assert [w.version for w in weights] == list(range(1, 16)) and weights[-1].step == 150
+    # Stats name the version the step leaves inference with, the one published in it too.
+    assert [s.model_version for s in stats[9:11]] == [1, 1] and stats[8].model_version == 0
     assert all(e.message.header.stamp_ns == stats[-1].header.stamp_ns for e in out[-2:])
     last: ModelWeights = weights[-1]
     assert last.supervised_error_mean > 0 and last.supervised_error_std > 0
@@ -249,6 +251,36 @@ def test_an_update_whose_loss_is_not_finite_is_skipped_and_no_step_is_counted(tm
     assert core.skipped_updates == core.config.updates_per_step
     assert all(torch.equal(core.net.state_dict()[k], v) for k, v in before.items()), "no update applied"
     core.close()
+
+
+@pytest.mark.parametrize("pixels", [17, 20, 50])
+def test_a_step_makes_updates_per_step_updates_whatever_the_batch_size(tmp_path, graph_core, pixels):
+    core = trainer(tmp_path, updates_per_step=16)
+    (query,) = core.tick()
+    batch = serve(graph_core, query).message
+    small = batch.model_copy(
+        update={name: NDArray.from_numpy(getattr(batch, name).to_numpy()[:pixels]) for name in ("features", "labels")}
+    )
+    core.step(Envelope(t.TRAINING_BATCH, "r1", small))
+    (state, *_) = core.optimizer.state.values()
+    assert int(state["step"]) == 16
+    core.close()
+
+
+def test_a_checkpoint_that_cannot_be_read_is_not_set_aside(tmp_path, graph_core, monkeypatch):
+    from services.trainer import trainer_core
+
+    core = trainer(tmp_path)
+    train(core, graph_core, 1)
+    core.close()  # writes the checkpoint
+
+    def unreadable(path):
+        raise OSError(5, "Input/output error", str(path))
+
+    monkeypatch.setattr(trainer_core, "load_checkpoint", unreadable)
+    with pytest.raises(OSError, match="Input/output"):
+        trainer(tmp_path)  # fails (the launcher restarts it) instead of giving up on a good checkpoint
+    assert (tmp_path / "ckpt.pt").exists() and not list(tmp_path.glob("*.unusable*"))
 
 
 def test_a_pixel_that_overflows_skips_its_minibatch_and_spares_the_statistics(tmp_path, graph_core):

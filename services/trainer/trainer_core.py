@@ -124,6 +124,8 @@ class TrainerCore(ServiceCore):
                 group["lr"], group["weight_decay"] = self.config.learning_rate, self.config.weight_decay
             counters = state["run_id"], state["step"], state["version"], state["requests"]
             ahead = int(state.get("versions_ahead", self._versions_ahead(state["step"])))  # older: this run's
+        except (OSError, MemoryError):  # the file could not be read, not what it holds: no verdict on it
+            raise
         except Exception as exc:  # whatever the file holds, the trainer starts and the file is kept
             self.net = self.optimizer = None
             aside = set_aside(path)
@@ -189,7 +191,7 @@ class TrainerCore(ServiceCore):
             last = last_run_id(self.config.checkpoint_path)
             self.run_id = self._stamp_ns if last is None or self._stamp_ns > last else last + 1
             record_run_id(self.config.checkpoint_path, self.run_id)
-        with torch.random.fork_rng():
+        with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.config.seed)
             self._build(VisualNetwork(feature_dim, self.config.hidden))
         self.errors = RunningError(self.config.error_momentum)
@@ -236,7 +238,8 @@ class TrainerCore(ServiceCore):
         generator = torch.Generator().manual_seed(self.config.seed + self.step_count)
         order = torch.randperm(features.shape[0], generator=generator)
         losses, applied = torch.zeros(3), 0
-        for chunk in order.chunk(min(self.config.updates_per_step, features.shape[0])):
+        # tensor_split, not chunk: chunk(16) of 17 pixels makes 9 pieces.
+        for chunk in order.tensor_split(min(self.config.updates_per_step, features.shape[0])):
             terms = visual_loss(
                 net(features[chunk]), features[chunk], labels[chunk], prediction_weight=self.config.prediction_weight
             )
@@ -259,6 +262,9 @@ class TrainerCore(ServiceCore):
 
         stamp = batch.header.stamp_ns
         self._stamps.append(stamp)
+        publish = self.step_count % self.config.publish_every == 0
+        if publish:  # before the stats, which name the version this step leaves inference
+            self.version += 1
         out = [
             Envelope(
                 t.TRAINING_STATS,
@@ -275,8 +281,7 @@ class TrainerCore(ServiceCore):
                 ),
             )
         ]
-        if self.step_count % self.config.publish_every == 0:
-            self.version += 1
+        if publish:
             out.append(
                 Envelope(
                     t.WEIGHTS,
