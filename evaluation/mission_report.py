@@ -177,6 +177,8 @@ def write_report(
         "training_steps": scorer.training[-1].step if scorer.training else 0,
         "weights_versions": sum(1 for v in scorer.weights_step if v > 0),  # seen (a resumed run skips some)
         "footholds_seen": scorer.footholds,
+        "robot": scorer.robot,
+        "other_robots_not_scored": sorted(scorer.other_robots),
         "scenarios": scenarios,
         "confidence_ablation": {**ablation.summary(), "curve": asdict(ablation)} if ablation else None,
         "targets": targets,

@@ -28,6 +28,7 @@ from proto import messages as m
 from proto.messages import FOOT_NAMES, PHYSICAL_RANGE
 from services.decoder.stable_contact import MIN_IN, WINDOW, stable_contact
 from shared.service_core import Envelope
+from shared.settings import ServiceSettings
 
 KEEP = 64  # frames / stamps kept while waiting for their partner message
 # Ground-truth material maps kept for the offline `abl1` run on the mission's graph: 10 minutes
@@ -123,6 +124,9 @@ def appearance_floor(weights: dict[tuple[int, float], float], frames: int) -> fl
 @dataclass
 class MissionScorer:
     sample_every_s: float = 20.0
+    # One robot's mission: messages are matched by stamp and frame seq, which robots share.
+    robot: str = ServiceSettings.model_fields["robot"].default
+    other_robots: set[str] = field(default_factory=set)  # heard, not scored
     frames: list[FrameScore] = field(default_factory=list)
     samples: list[SampleFrame] = field(default_factory=list)
     decoder_abs_error: dict[str, list[np.ndarray]] = field(default_factory=lambda: {"friction": [], "stiffness": []})
@@ -156,6 +160,9 @@ class MissionScorer:
     # --- input -----------------------------------------------------------------------------
 
     def observe(self, envelope: Envelope) -> None:
+        if envelope.robot != self.robot:
+            self.other_robots.add(envelope.robot)
+            return
         msg = envelope.message
         stamp = msg.header.stamp_ns
         if isinstance(msg, m.Proprioception):

@@ -65,8 +65,12 @@ def test_scorer_matches_by_stamp_and_seq_and_scores_against_visited_materials():
         gate_friction=[0.5] * 4,
         gate_stiffness=[0.5] * 4,
     )
+    # Another robot's truth at the same stamp, first: not this robot's, so not scored.
+    elsewhere = gt.model_copy(update={"friction": [0.1] * 4})
+    s.observe(Envelope(t.GT_FEET, "robot1", elsewhere))
     for topic, msg in ((t.DECODER_ESTIMATE, est), (t.PROPRIOCEPTION, proprio), (t.GT_FEET, gt)):
         s.observe(_env(topic, msg))
+    assert s.other_robots == {"robot1"}
     mae = s.decoder_mae()
     assert abs(mae["friction"]["FR"] - 0.1) < 1e-6 and mae["friction"]["FL"] < 1e-6
     assert abs(mae["stiffness"]["overall"] - 0.5) < 1e-6
