@@ -14,7 +14,7 @@ services:
     build:
       context: .
       dockerfile: Dockerfile
-    image: ptp:latest
+    image: ptp-simulator:latest
     command:
     - python
     - -m
@@ -41,7 +41,7 @@ services:
     build:
       context: .
       dockerfile: Dockerfile
-    image: ptp:latest
+    image: ptp-decoder:latest
     command:
     - python
     - -m
@@ -68,7 +68,7 @@ services:
     build:
       context: .
       dockerfile: Dockerfile
-    image: ptp:latest
+    image: ptp-inference:latest
     command:
     - python
     - -m
@@ -95,7 +95,7 @@ services:
     build:
       context: .
       dockerfile: Dockerfile
-    image: ptp:latest
+    image: ptp-self_supervision:latest
     command:
     - python
     - -m
@@ -124,7 +124,7 @@ services:
     build:
       context: .
       dockerfile: Dockerfile
-    image: ptp:latest
+    image: ptp-trainer:latest
     command:
     - python
     - -m

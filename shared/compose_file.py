@@ -34,7 +34,10 @@ def compose() -> dict:
     for s in SERVICES:
         entry = {
             "build": {"context": ".", "dockerfile": "Dockerfile"},
-            "image": "ptp:latest",
+            # One tag per service: Compose builds its services in parallel (buildx bake), and two
+            # exports of one new tag collide ("already exists") on a first build. The layers are
+            # the same image's, built once.
+            "image": f"ptp-{s.name}:latest",
             "command": service_command(s),
             "environment": {
                 "PTP_ZENOH_MODE": "client",

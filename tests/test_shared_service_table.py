@@ -91,6 +91,12 @@ def test_compose_file_is_generated_from_the_table_and_current():
         assert entry["healthcheck"]["test"][-1] == s.name
 
 
+def test_no_two_compose_builds_export_one_tag():
+    # Parallel builds of one new tag fail on a fresh machine (buildx bake: "already exists").
+    built = [e["image"] for e in compose_file.compose()["services"].values() if "build" in e]
+    assert len(built) == len(SERVICES) and len(set(built)) == len(built)
+
+
 def test_the_image_creates_every_compose_mount_point_before_handing_var_to_its_user():
     # A named volume mounted where the image has no directory is created root-owned, and the
     # unprivileged user of the image could not write its store or checkpoints there.
