@@ -9,12 +9,13 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from proto.messages import SCHEMA_VERSION
+from proto.messages import NAME_CHARS, SCHEMA_VERSION
 from proto.topics import ALL_TOPICS, Topic, status_topic
 
 ROOT = "ptp"
 LIVELINESS_CHUNK = "alive"
-_CHUNK = re.compile(r"^[A-Za-z0-9_\-]+$")
+_CHUNK = re.compile(NAME_CHARS, re.ASCII)  # fullmatch: "$" would also match before a final newline
+_VERSION = re.compile(r"v([0-9]+)", re.ASCII)
 _BY_NAME = {(t.service, t.name): t for t in ALL_TOPICS}
 
 
@@ -31,7 +32,7 @@ class ParsedKey:
 
 
 def _chunk(value: str, what: str) -> str:
-    if not _CHUNK.match(value):
+    if not _CHUNK.fullmatch(value):
         raise KeyError_(f"{what} {value!r} is not a valid key chunk (letters, digits, _ and -)")
     return value
 
@@ -65,12 +66,13 @@ def parse(key_expr: str) -> ParsedKey:
     parts = str(key_expr).split("/")
     if len(parts) != 5 or parts[0] != ROOT or not parts[4].startswith("v"):
         raise KeyError_(f"{key_expr!r} is not of the form {ROOT}/<robot>/<service>/<topic>/v<N>")
-    robot, service, name, version = parts[1], parts[2], parts[3], parts[4][1:]
+    robot, service, name = parts[1], parts[2], parts[3]
     for value, what in ((robot, "robot"), (service, "service"), (name, "topic")):
         _chunk(value, what)
-    if not version.isdigit():
+    version = _VERSION.fullmatch(parts[4])  # ASCII digits: str.isdigit() takes "²", which int() refuses
+    if version is None:
         raise KeyError_(f"{key_expr!r}: schema version chunk {parts[4]!r} is not v<N>")
-    return ParsedKey(robot, service, name, int(version))
+    return ParsedKey(robot, service, name, int(version.group(1)))
 
 
 def topic_of(key_expr: str) -> tuple[str, Topic]:

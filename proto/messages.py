@@ -39,7 +39,8 @@ PerFoot = Annotated[list[Finite], Field(min_length=NUM_FEET, max_length=NUM_FEET
 PerJoint = Annotated[list[Finite], Field(min_length=NUM_JOINTS, max_length=NUM_JOINTS)]
 FrictionPerFoot = Annotated[list[Friction], Field(min_length=NUM_FEET, max_length=NUM_FEET)]
 StiffnessPerFoot = Annotated[list[Stiffness], Field(min_length=NUM_FEET, max_length=NUM_FEET)]
-Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-]+$")]
+NAME_CHARS = r"[A-Za-z0-9_\-]+"  # robot, service and source names: each is a key chunk too
+Name = Annotated[str, Field(min_length=1, max_length=64, pattern=f"^{NAME_CHARS}$")]
 
 
 INT64_MAX = 2**63 - 1  # stamps and counters fit a signed 64-bit integer (SQLite, MCAP, numpy)

@@ -9,13 +9,15 @@ from contextlib import contextmanager
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from proto.messages import Name
+
 
 class ServiceSettings(BaseSettings):
     """Fields every service has. Subclasses set ``model_config = service_config("decoder")``."""
 
     model_config = SettingsConfigDict(env_prefix="PTP_", extra="forbid")
 
-    robot: str = Field(default="robot0", pattern=r"^[A-Za-z0-9_\-]+$")
+    robot: Name = "robot0"
     log_level: str = "INFO"
     status_period_s: float = Field(default=1.0, gt=0)
     tick_hz: float | None = Field(

@@ -177,6 +177,11 @@ def test_a_key_is_its_one_robot_pattern_and_both_validate_the_robot():
     for build in (keys.key, keys.pattern):
         with pytest.raises(keys.KeyError_):
             build(t.FOOTHOLD, "r/1")
+    good = keys.key(t.FOOTHOLD, "r1")
+    # A chunk with a final newline, a version in non-ASCII digits: KeyError_, as every bad key.
+    for bad in (good.replace("r1", "r1\n"), good.replace(f"v{m.SCHEMA_VERSION}", "v\u00b2"), good + "x"):
+        with pytest.raises(keys.KeyError_):
+            keys.topic_of(bad)
 
 
 def test_liveliness_tokens_carry_the_schema_version():
