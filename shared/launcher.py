@@ -174,12 +174,16 @@ class Launcher:
             p.wait(deadline)
 
 
-def main(argv: Sequence[str] | None = None) -> None:
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="ptp up", description=__doc__)
     parser.add_argument("services", nargs="*", help="subset to start (default: all)")
     parser.add_argument("--log-dir", type=Path, default=None, help="write each service's output here")
     parser.add_argument("--no-status", action="store_true", help="do not print the status table")
-    args = parser.parse_args(argv)
+    return parser.parse_intermixed_args(argv)  # options before, after or between the names
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = parse_args(argv)
     service_logging.configure("launcher")
     launcher = Launcher(args.services, log_dir=args.log_dir)
     signal.signal(signal.SIGTERM, lambda *_: launcher.request_stop())

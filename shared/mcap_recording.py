@@ -221,19 +221,25 @@ def read_recording(path: Path):
             raise RecordingError(f"{path}: not an MCAP file, or a truncated one: {type(exc).__name__}: {exc}") from None
 
 
-def replay(bus: Bus, path: Path, *, speed: float | None = 1.0) -> int:
-    """Publish a recording back in time order; speed None = as fast as possible."""
+def replay(
+    bus: Bus, path: Path, *, speed: float | None = 1.0, topics: set[str] | None = None, statuses: bool = False
+) -> int:
+    """Publish a recording back in time order; speed None = as fast as possible. ``topics``: only
+    these topic names (all when None). Service statuses only with ``statuses``: replayed beside a
+    live stack, a recorded status would pass for a live service's in `ptp status`."""
     start_wall = time.monotonic()
     first = None
     n = 0
     for log_time, key, message in read_recording(path):
+        _robot, topic = keys.topic_of(key)
+        if (topic.name == "status" and not statuses) or (topics is not None and topic.name not in topics):
+            continue
         if speed is not None:
             first = log_time if first is None else first
             due = start_wall + (log_time - first) / 1e9 / speed
             delay = due - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-        _robot, topic = keys.topic_of(key)
         bus.put(key, encode(message), topic.qos)
         n += 1
     return n

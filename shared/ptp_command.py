@@ -106,7 +106,8 @@ def cmd_replay(args) -> None:
     bus = ZenohBus(build_config())
     try:
         time.sleep(0.5)  # let subscribers connect before the first message
-        n = replay(bus, args.recording, speed=None if args.fast else args.speed)
+        only = set(args.topic) if args.topic else None
+        n = replay(bus, args.recording, speed=None if args.fast else args.speed, topics=only, statuses=args.statuses)
         print(f"{n} messages replayed", file=sys.stderr)
     except KeyboardInterrupt:
         print("replay stopped", file=sys.stderr)
@@ -183,6 +184,15 @@ def main(argv=None) -> None:
     p.add_argument("recording", type=Path)
     p.add_argument("--speed", type=_positive, default=1.0, help="times real time (--fast: as fast as possible)")
     p.add_argument("--fast", action="store_true", help="as fast as possible")
+    p.add_argument(
+        "--topic",
+        action="append",
+        choices=sorted({topic.name for topic in t.ALL_TOPICS}),
+        help="replay only this topic (repeat for more); e.g. proprioception, height_samples, camera, pose",
+    )
+    p.add_argument(
+        "--statuses", action="store_true", help="also the recorded service statuses (off: they pass for live)"
+    )
     p.set_defaults(fn=cmd_replay)
     p = sub.add_parser("command", help="send a velocity command (operator override)")
     p.add_argument("vx", type=float)

@@ -9,47 +9,57 @@ from proto import messages as m
 from shared.bus import Bus
 from shared.codec import DecodeError, Frame, decode
 from shared.service_table import SERVICES
+from shared.settings import ServiceSettings
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
+
+DEFAULT_ROBOT = ServiceSettings.model_fields["robot"].default
 
 
 class StatusMonitor:
     def __init__(self, bus: Bus | None = None):
         self._own_bus = bus is None
         self.bus = bus or ZenohBus(build_config())
-        self.latest: dict[str, m.ServiceStatus] = {}
+        self.latest: dict[tuple[str, str], m.ServiceStatus] = {}  # (robot, service): one row each
         self._lock = threading.Lock()
         self._sub = self.bus.subscribe(keys.status_pattern(), self._on_status)
 
     def _on_status(self, key: str, frame: Frame) -> None:
         try:
+            robot = keys.parse(key).robot
             status = decode(frame, m.ServiceStatus, key)
-        except DecodeError:
+        except (DecodeError, keys.KeyError_):
             return
         with self._lock:
-            self.latest[status.service] = status
+            self.latest[(robot, status.service)] = status
 
-    def alive(self) -> set[str]:
-        return {keys.parse_liveliness(k)[1] for k in self.bus.alive(keys.liveliness_pattern(), 1.0)}
+    def alive(self) -> set[tuple[str, str]]:
+        """(robot, service) of every liveliness token."""
+        return {keys.parse_liveliness(k) for k in self.bus.alive(keys.liveliness_pattern(), 1.0)}
 
     def table(self) -> str:
         alive = self.alive()
         rows = [
-            f"{'service':<17}{'alive':<7}{'state':<9}{'out Hz':>8}{'target':>8}{'steps/s':>9}{'lat ms':>8}{'recv':>8}"
-            f"{'pub':>8}{'rej':>6}  detail"
+            f"{'robot':<10}{'service':<17}{'alive':<7}{'state':<9}{'out Hz':>8}{'target':>8}{'steps/s':>9}{'lat ms':>8}"
+            f"{'recv':>8}{'pub':>8}{'rej':>6}  detail"
         ]
         with self._lock:
-            for s in SERVICES:
-                st = self.latest.get(s.name)
-                if st is None:
-                    rows.append(f"{s.name:<17}{'yes' if s.name in alive else 'no':<7}{'-':<9}")
-                    continue
-                out = "-" if s.rate_topic is None else f"{st.output_hz:.1f}"  # it follows its inputs
-                detail = " ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in st.detail.items())
-                rows.append(
-                    f"{s.name:<17}{'yes' if s.name in alive else 'no':<7}{st.state:<9}{out:>8}{s.rate_hz:>8.1f}"
-                    f"{st.rate_hz:>9.1f}{st.latency_ms:>8.1f}{st.received:>8}{st.published:>8}{st.rejected:>6}  {detail}"
-                )
+            robots = sorted({r for r, _ in self.latest} | {r for r, _ in alive}) or [DEFAULT_ROBOT]
+            for robot in robots:
+                for s in SERVICES:
+                    st = self.latest.get((robot, s.name))
+                    head = f"{robot:<10}{s.name:<17}{'yes' if (robot, s.name) in alive else 'no':<7}"
+                    if st is None:
+                        rows.append(f"{head}{'-':<9}")
+                        continue
+                    out = "-" if s.rate_topic is None else f"{st.output_hz:.1f}"  # it follows its inputs
+                    detail = " ".join(
+                        f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in st.detail.items()
+                    )
+                    rows.append(
+                        f"{head}{st.state:<9}{out:>8}{s.rate_hz:>8.1f}{st.rate_hz:>9.1f}{st.latency_ms:>8.1f}"
+                        f"{st.received:>8}{st.published:>8}{st.rejected:>6}  {detail}"
+                    )
         return "\n".join(rows)
 
     def print_every(self, period_s: float, stop: threading.Event) -> threading.Thread:

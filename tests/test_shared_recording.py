@@ -88,6 +88,29 @@ def test_replay_publishes_in_time_order_at_speed_or_as_fast_as_possible(tmp_path
     assert 0.45 * span <= timed(2.0) <= 0.5 * span + 0.3
 
 
+def test_replay_leaves_out_statuses_unless_asked_and_takes_only_the_topics_named(tmp_path):
+    path = tmp_path / "mission.mcap"
+    bus = InMemoryBus()
+    recorder = McapRecorder(bus, path)
+    status = keys.key(status_topic("decoder"), "robot0")
+    proprio, foothold = keys.key(t.PROPRIOCEPTION, "robot0"), keys.key(t.FOOTHOLD, "robot0")
+    for key, message in ((proprio, m.Proprioception), (status, m.ServiceStatus), (foothold, m.FootholdLabel)):
+        bus.put(key, encode(sample(message)), t.POSE.qos)
+    recorder.close()
+
+    def replayed(**options):
+        target = InMemoryBus()
+        got = []
+        target.subscribe(keys.everything(), lambda k, f: got.append(k))
+        assert replay(target, path, speed=None, **options) == len(got)
+        return got
+
+    # A recorded status beside a live stack would pass for a live service.
+    assert replayed() == [proprio, foothold]
+    assert replayed(statuses=True) == [proprio, status, foothold]
+    assert replayed(topics={"proprioception"}) == [proprio]
+
+
 def test_a_file_that_is_not_a_recording_is_one_error_line(tmp_path, monkeypatch, capsys):
     import pytest
 

@@ -369,9 +369,13 @@ def test_status_table_rates_each_service_by_its_rated_output():
             detail={"a_long_detail_field": "kept whole"},
         )
         bus.put(keys.key(t.status_topic(service), "robot0"), encode(status), QoS.LATEST)
-    rows = {line.split()[0]: line.split() for line in monitor.table().splitlines()[1:]}
-    assert rows["decoder"][3:6] == ["50.0", "50.0", "100.0"]  # out Hz, table target, steps/s
-    assert rows["self_supervision"][3:6] == ["-", "5.0", "33.0"], "it follows its inputs: no rated output"
+    # Another robot's decoder, in error: its own row, not robot0's.
+    failing = status.model_copy(update={"service": "decoder", "state": "error"})
+    bus.put(keys.key(t.status_topic("decoder"), "robot1"), encode(failing), QoS.LATEST)
+    rows = {tuple(line.split()[:2]): line.split() for line in monitor.table().splitlines()[1:]}
+    assert rows[("robot0", "decoder")][3:7] == ["running", "50.0", "50.0", "100.0"]  # out Hz, target, steps/s
+    assert rows[("robot0", "self_supervision")][4:7] == ["-", "5.0", "33.0"], "it follows its inputs: no rated output"
+    assert rows[("robot1", "decoder")][3] == "error" and rows[("robot1", "trainer")][3] == "-"
     assert "a_long_detail_field=kept whole" in monitor.table()
     monitor.close()
 

@@ -41,6 +41,13 @@ def test_service_stops_cleanly_within_2_s(tmp_path, signum):
         watcher.close()
 
 
+def test_ptp_up_takes_its_options_between_the_names_too():
+    from shared.launcher import parse_args
+
+    args = parse_args(["decoder", "--no-status", "inference", "--log-dir", "logs"])
+    assert args.services == ["decoder", "inference"] and args.no_status and str(args.log_dir) == "logs"
+
+
 def test_launcher_restarts_a_crashing_service_with_back_off(tmp_path, monkeypatch):
     from shared import launcher as launcher_module
 
