@@ -148,7 +148,7 @@ class MissionScorer:
         self._step_unknown: dict[int, list] = {}  # version -> frames scored before its weights message
         self._weights_seen = {0}  # versions whose weights message came (0: the untrained network)
         self._gt_feet: OrderedDict[int, m.GroundTruthFeet] = OrderedDict()
-        self._contacts: OrderedDict[int, list[bool]] = OrderedDict()
+        self._contacts: OrderedDict[int, tuple[list[bool], bool]] = OrderedDict()  # contacts, segment start
         self._estimates: OrderedDict[int, m.DecoderEstimate] = OrderedDict()
         self._gt_images: OrderedDict[int, m.GroundTruthImage] = OrderedDict()
         self._cameras: OrderedDict[int, m.CameraFrame] = OrderedDict()
@@ -166,7 +166,7 @@ class MissionScorer:
         msg = envelope.message
         stamp = msg.header.stamp_ns
         if isinstance(msg, m.Proprioception):
-            _bounded_put(self._contacts, stamp, list(msg.foot_contact))
+            _bounded_put(self._contacts, stamp, (list(msg.foot_contact), msg.segment_start))
             self._match_feet(stamp)
         elif isinstance(msg, m.GroundTruthFeet):
             _bounded_put(self._gt_feet, stamp, msg)
@@ -211,10 +211,13 @@ class MissionScorer:
             sums = self.label_sums.setdefault(gt.material_id[label.foot], [0.0, 0])
             sums[0] += label.friction
             sums[1] += 1
-        contact = self._contacts.get(stamp)
+        contact, segment_start = self._contacts.get(stamp, (None, False))
         # Stood on = stable contact, the decoder's foothold rule at its defaults (a foot brushing
-        # a patch edge does not visit that material). Each stamp is matched once.
+        # a patch edge does not visit that material), whose window restarts with the segment as
+        # the decoder's does. Each stamp is matched once.
         if contact is not None and (not self._recent_contacts or stamp > self._recent_contacts[-1][0]):
+            if segment_start:
+                self._recent_contacts.clear()
             self._recent_contacts.append((stamp, np.asarray(contact, dtype=bool)))
             recent = np.stack([c for _, c in self._recent_contacts])
             for foot in np.flatnonzero(stable_contact(recent, MIN_IN)):

@@ -2,9 +2,11 @@
 
 Low friction (the wet whiteboard, WB) is valid anywhere in (0.0, 0.2), high friction (GROUND) in
 (0.3, 1.0): the digital-twin experiment found motions indistinguishable within each range. The
-error is zero inside the range of the scene the truth belongs to, else the distance to its
-nearest bound. A truth value is assigned to WB below 0.25, the middle of the gap. A prediction
-that is not a number lies in no range: it errs by the most a friction in [0, 1] can.
+error is zero inside the range the truth lies in, else the distance to its nearest bound. A truth
+in neither (between 0.2 and 0.3: mud, snow) is a range of its own: the error is the absolute one,
+so a perfect prediction scores 0 there too. A prediction that is not a number lies in no range:
+it errs by the most a friction in [0, 1] can. Scenes (the decoder scenarios' table rows) split
+at 0.25, the middle of the gap.
 """
 
 from __future__ import annotations
@@ -22,15 +24,18 @@ def friction_scene(truth: np.ndarray) -> np.ndarray:
     return np.asarray(truth) < SCENE_SPLIT
 
 
-def range_error(pred: np.ndarray, low: float, high: float) -> np.ndarray:
+def range_error(pred: np.ndarray, low, high) -> np.ndarray:
+    """Distance from the range [low, high] (scalars or arrays like ``pred``)."""
     pred = np.asarray(pred)
     lo, hi = PHYSICAL_RANGE["friction"]
     err = np.where(pred < low, low - pred, np.where(pred > high, pred - high, 0.0))
-    return np.where(np.isfinite(pred), err, max(low - lo, hi - high))
+    return np.where(np.isfinite(pred), err, np.maximum(np.subtract(low, lo), np.subtract(hi, high)))
 
 
 def friction_range_error(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
-    low_scene = friction_scene(truth)
-    wb = range_error(pred, *FRICTION_RANGES["WB"])
-    ground = range_error(pred, *FRICTION_RANGES["GROUND"])
-    return np.where(low_scene, wb, ground)
+    truth = np.asarray(truth)
+    wb, ground = FRICTION_RANGES["WB"], FRICTION_RANGES["GROUND"]
+    own = range_error(pred, truth, truth)  # a truth in the gap: its own one-point range
+    return np.where(
+        truth <= wb[1], range_error(pred, *wb), np.where(truth >= ground[0], range_error(pred, *ground), own)
+    )

@@ -172,13 +172,24 @@ def test_evaluation_report_has_every_part(dataset, tmp_path):
     spread = observability["error_by_foot_spread"]
     assert [r["true_spread"] for r in spread] == ["0", "0-0.2", "0.2-0.5", ">=0.5"]
     assert abs(sum(r["share"] for r in spread) - 1.0) < 1e-9
-    # The average's error is at most the mean of the two (triangle inequality): a wrong average breaks it.
-    shared, mae = observability["shared_error"], report["mae"]["friction"]
-    assert shared["mae_of_the_average"] <= (mae["ours"] + mae["baseline"]) / 2 + 1e-6
+    shared = observability["shared_error"]  # its values: test_shared_error_is_the_correlation_and_the_average
+    assert set(shared) == {"error_correlation", "mae_of_the_average"} and -1 <= shared["error_correlation"] <= 1
     for fig in ("histboth.png", "phy_sim.png", "data_curve.png", "friction_observability.png", "report.json"):
         assert (tmp_path / "report" / fig).stat().st_size > 0
     assert json.loads((tmp_path / "report" / "report.json").read_text())["checks"].keys() == report["checks"].keys()
     assert "Test split" in (tmp_path / "models" / "friction.md").read_text()
+
+
+def test_shared_error_is_the_correlation_and_the_average():
+    from services.decoder.friction_observability import shared_error
+
+    truth = np.full((2, 2), 0.5)
+    ours = truth + np.array([[0.1, -0.1], [0.2, -0.2]])
+    same = shared_error(truth, ours, ours)
+    assert same["error_correlation"] == pytest.approx(1.0) and same["mae_of_the_average"] == pytest.approx(0.15)
+    opposite = shared_error(truth, ours, 2 * truth - ours)  # errors that cancel in the average
+    assert opposite["error_correlation"] == pytest.approx(-1.0) and opposite["mae_of_the_average"] == pytest.approx(0)
+    assert shared_error(truth, ours, None) is None
 
 
 def test_stance_steps_count_contact_on_the_labelled_terrain_only():

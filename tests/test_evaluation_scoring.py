@@ -28,6 +28,24 @@ def test_range_error_follows_the_paper():
     truth = np.array([0.05, 0.05, 0.9, 0.9, 0.9])
     pred = np.array([0.1, 0.5, 0.6, 0.2, 1.0])
     np.testing.assert_allclose(friction_range_error(pred, truth), [0.0, 0.3, 0.0, 0.1, 0.0])
+    # A truth in neither range (mud, snow at 0.25) is its own: a perfect prediction scores 0.
+    gap = np.array([0.25, 0.25, 0.25, 0.2, 0.3])
+    np.testing.assert_allclose(friction_range_error(np.array([0.25, 0.2, 0.9, 0.0, 1.0]), gap), [0, 0.05, 0.65, 0, 0])
+
+
+def test_stood_on_counts_contacts_within_one_segment_as_the_decoder_does():
+    s = MissionScorer()
+    base = sample(m.Proprioception)
+    gt = m.GroundTruthFeet(header=_h(0), friction=[0.8] * 4, stiffness=[5] * 4, material_id=[3, 2, 2, 2])
+    # FL touches material 3 at three steps, but the robot is placed anew at the second.
+    for stamp, start in ((10, False), (20, True), (30, False)):
+        s.observe(_env(t.GT_FEET, gt.model_copy(update={"header": _h(stamp)})))
+        proprio = {"header": _h(stamp), "foot_contact": [True, False, False, False], "segment_start": start}
+        s.observe(_env(t.PROPRIOCEPTION, base.model_copy(update=proprio)))
+    assert 3 not in s.visited  # two steps of this segment: not yet stable
+    s.observe(_env(t.GT_FEET, gt.model_copy(update={"header": _h(40)})))
+    s.observe(_env(t.PROPRIOCEPTION, base.model_copy(update={"header": _h(40), "foot_contact": [True] + [False] * 3})))
+    assert s.visited == {3: 40}
 
 
 def test_a_prediction_that_is_not_a_number_scores_the_worst_error():

@@ -182,7 +182,10 @@ def evaluate(args: argparse.Namespace) -> dict:
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     checkpoints = load_models(args.models)
-    history = next(iter(checkpoints.values())).config.history
+    histories = {name: c.config.history for name, c in checkpoints.items()}
+    if len(set(histories.values())) > 1:  # one window set scores them all: the same windows for each
+        raise ValueError(f"the models compared need one history length, got {histories}")
+    history = next(iter(histories.values()))
     test = WindowSet(load_split(args.data, "test"), history, "baseline")
     ends = test.ends(args.stride)
     print(f"evaluating {sorted(checkpoints)} on {len(ends)} test windows ({test.hours:.2f} h)", file=sys.stderr)
