@@ -7,10 +7,10 @@ ENV PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 MPLBACKEND=Agg NUMBA_CACHE_DIR=/app/va
 RUN apt-get update && apt-get install -y --no-install-recommends build-essential \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
-COPY requirements.txt .
-# CPU torch from PyTorch's CPU wheel index; the rest from PyPI, pinned.
-RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu "torch==2.13.0+cpu" \
-    && grep -v '^torch' requirements.txt > /tmp/req.txt && pip install -r /tmp/req.txt
+COPY requirements.txt constraints.txt ./
+# CPU torch from PyTorch's CPU wheel index; the rest from PyPI, pinned with their dependencies.
+RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu "torch==2.13.0+cpu" -c constraints.txt \
+    && grep -v '^torch' requirements.txt > /tmp/req.txt && pip install -r /tmp/req.txt -c constraints.txt
 COPY proto proto
 COPY shared shared
 COPY services services

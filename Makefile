@@ -1,19 +1,24 @@
 # ptp: every command sets itself up; `make demo` and `make test` work on a fresh clone.
 PY := .venv/bin/python
-STAMP := .venv/.installed-$(shell cat requirements.txt requirements-dev.txt | cksum | cut -d' ' -f1)
+STAMP := .venv/.installed-$(shell cat requirements.txt requirements-dev.txt constraints.txt | cksum | cut -d' ' -f1)
 export MPLBACKEND := Agg
 export PYTHONUNBUFFERED := 1
 
-.PHONY: install test e2e demo bench proto compose lint dataset train-decoder decoder-data-curve eval-decoder scenarios clean
+.PHONY: install constraints test e2e demo bench proto compose lint dataset train-decoder decoder-data-curve eval-decoder scenarios clean
 
 install: $(STAMP)
 
-$(STAMP): requirements.txt requirements-dev.txt pyproject.toml
+$(STAMP): requirements.txt requirements-dev.txt constraints.txt pyproject.toml
 	test -x $(PY) || python3 -m venv .venv
-	$(PY) -m pip install -q -r requirements-dev.txt
+	$(PY) -m pip install -q -r requirements-dev.txt -c constraints.txt
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	rm -f .venv/.installed-*
 	touch $@
+
+# The versions of everything installed, dependencies of dependencies too, for the next clean install.
+constraints: install
+	{ head -2 constraints.txt; $(PY) -m pip freeze --all --exclude-editable | grep -v '^torch=='; } > constraints.txt.new
+	mv constraints.txt.new constraints.txt
 
 test: install
 	$(PY) -m pytest -q

@@ -97,6 +97,18 @@ def test_no_two_compose_builds_export_one_tag():
     assert len(built) == len(SERVICES) and len(set(built)) == len(built)
 
 
+def test_constraints_agree_with_the_pinned_requirements():
+    # A pin changed in requirements without `make constraints` would make the install fail.
+    def pins(name):
+        lines = (ROOT / name).read_text().splitlines()
+        return dict(line.split("==") for line in lines if "==" in line and not line.startswith("#"))
+
+    constraints = {k.lower(): v for k, v in pins("constraints.txt").items()}
+    required = {k.lower(): v for f in ("requirements.txt", "requirements-dev.txt") for k, v in pins(f).items()}
+    assert "torch" not in constraints
+    assert {k: v for k, v in required.items() if k != "torch"}.items() <= constraints.items()
+
+
 def test_the_image_creates_every_compose_mount_point_before_handing_var_to_its_user():
     # A named volume mounted where the image has no directory is created root-owned, and the
     # unprivileged user of the image could not write its store or checkpoints there.
