@@ -267,7 +267,10 @@ def main(argv=None) -> int:
     if not args.no_scenarios:
         from evaluation.decoder_scenarios import run_decoder_scenarios
 
-        print("decoder scenarios: whiteboard and foam (simulator + decoder cores, in process)", flush=True)
+        print(
+            "decoder scenarios: whiteboard and foam (simulated by the episode recorder, estimated by the shipped networks)",
+            flush=True,
+        )
         scenarios = after_the_mission("decoder scenarios", lambda: run_decoder_scenarios(out), failed)
     from evaluation.mission_report import write_report
 
