@@ -15,10 +15,13 @@ $(STAMP): requirements.txt requirements-dev.txt constraints.txt pyproject.toml
 	rm -f .venv/.installed-*
 	touch $@
 
-# The versions of everything installed, dependencies of dependencies too, for the next clean install.
-constraints: install
-	{ head -2 constraints.txt; $(PY) -m pip freeze --all --exclude-editable | grep -v '^torch=='; } > constraints.txt.new
-	mv constraints.txt.new constraints.txt
+# The versions of everything the requirements install, dependencies of dependencies too, resolved
+# afresh in a throwaway venv (the old constraints would refuse a changed pin), for the next install.
+constraints:
+	tmp=$$(mktemp -d) && python3 -m venv $$tmp/venv \
+	&& $$tmp/venv/bin/python -m pip install -q -r requirements-dev.txt \
+	&& { head -2 constraints.txt; $$tmp/venv/bin/python -m pip freeze --all | grep -v '^torch=='; } > constraints.txt.new \
+	&& mv constraints.txt.new constraints.txt; rm -rf $$tmp
 
 test: install
 	$(PY) -m pytest -q

@@ -183,10 +183,11 @@ def run_lockstep(
 ) -> tuple[MissionScorer, AblationCurve | None]:
     """A fresh mission (its own graph store and trainer checkpoint), scored like `make demo`;
     with `ablation_steps`, followed by figure abl1 on the graph it left, as `make demo` does."""
-    scorer, ablation = MissionScorer(), None
+    ablation = None
     with tempfile.TemporaryDirectory(prefix="ptp-lockstep-") as state:
         merged = {name: dict(values) for name, values in (settings or {}).items()}
         merged.setdefault("simulator", {}).update(scenario=scenario, seed=seed)
+        scorer = MissionScorer(robot=merged["simulator"].get("robot", MissionScorer.robot))
         merged.setdefault("self_supervision", {}).setdefault("store_path", str(Path(state) / "graph.sqlite"))
         merged.setdefault("trainer", {}).setdefault("checkpoint_path", str(Path(state) / "trainer.pt"))
         mission = LockstepMission(merged)

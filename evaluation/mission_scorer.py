@@ -148,7 +148,8 @@ class MissionScorer:
         self._step_unknown: dict[int, list] = {}  # version -> frames scored before its weights message
         self._weights_seen = {0}  # versions whose weights message came (0: the untrained network)
         self._gt_feet: OrderedDict[int, m.GroundTruthFeet] = OrderedDict()
-        self._contacts: OrderedDict[int, tuple[list[bool], bool]] = OrderedDict()  # contacts, segment start
+        self._contacts: OrderedDict[int, list[bool]] = OrderedDict()
+        self._segment_ns = 0  # the newest segment start heard
         self._estimates: OrderedDict[int, m.DecoderEstimate] = OrderedDict()
         self._gt_images: OrderedDict[int, m.GroundTruthImage] = OrderedDict()
         self._cameras: OrderedDict[int, m.CameraFrame] = OrderedDict()
@@ -166,7 +167,9 @@ class MissionScorer:
         msg = envelope.message
         stamp = msg.header.stamp_ns
         if isinstance(msg, m.Proprioception):
-            _bounded_put(self._contacts, stamp, (list(msg.foot_contact), msg.segment_start))
+            _bounded_put(self._contacts, stamp, list(msg.foot_contact))
+            if msg.segment_start:  # noted on arrival: its truth may never come
+                self._segment_ns = max(self._segment_ns, stamp)
             self._match_feet(stamp)
         elif isinstance(msg, m.GroundTruthFeet):
             _bounded_put(self._gt_feet, stamp, msg)
@@ -211,16 +214,14 @@ class MissionScorer:
             sums = self.label_sums.setdefault(gt.material_id[label.foot], [0.0, 0])
             sums[0] += label.friction
             sums[1] += 1
-        contact, segment_start = self._contacts.get(stamp, (None, False))
+        contact = self._contacts.get(stamp)
         # Stood on = stable contact, the decoder's foothold rule at its defaults (a foot brushing
-        # a patch edge does not visit that material), whose window restarts with the segment as
-        # the decoder's does. Each stamp is matched once.
+        # a patch edge does not visit that material), counted within the segment as the
+        # decoder's window is. Each stamp is matched once.
         if contact is not None and (not self._recent_contacts or stamp > self._recent_contacts[-1][0]):
-            if segment_start:
-                self._recent_contacts.clear()
             self._recent_contacts.append((stamp, np.asarray(contact, dtype=bool)))
-            recent = np.stack([c for _, c in self._recent_contacts])
-            for foot in np.flatnonzero(stable_contact(recent, MIN_IN)):
+            in_segment = [c for s, c in self._recent_contacts if s >= self._segment_ns]
+            for foot in np.flatnonzero(stable_contact(np.stack(in_segment), MIN_IN) if in_segment else []):
                 self.visited.setdefault(gt.material_id[foot], stamp)
         est = self._estimates.pop(stamp, None)
         if est is None or not est.valid:

@@ -46,6 +46,9 @@ Name = Annotated[str, Field(min_length=1, max_length=64, pattern=f"^{NAME_CHARS}
 INT64_MAX = 2**63 - 1  # stamps and counters fit a signed 64-bit integer (SQLite, MCAP, numpy)
 
 
+DEFAULT_FRAME = "world"  # a message's frame unless its producer names one (the simulator names its world's)
+
+
 class Header(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -54,7 +57,7 @@ class Header(BaseModel):
     seq: int = Field(ge=0, le=INT64_MAX)
     source: Name
     frame_id: str = Field(
-        default="world",
+        default=DEFAULT_FRAME,
         max_length=64,
         description="the frame the message's positions are in; world frames name one world (simulator: <scenario>-seed<seed>)",
     )

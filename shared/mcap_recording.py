@@ -225,14 +225,16 @@ def replay(
     bus: Bus, path: Path, *, speed: float | None = 1.0, topics: set[str] | None = None, statuses: bool = False
 ) -> int:
     """Publish a recording back in time order; speed None = as fast as possible. ``topics``: only
-    these topic names (all when None). Service statuses only with ``statuses``: replayed beside a
-    live stack, a recorded status would pass for a live service's in `ptp status`."""
+    these topic names (all when None). Service statuses only with ``statuses`` (whatever
+    ``topics`` says): replayed beside a live stack, a recorded status would pass for a live
+    service's in `ptp status`."""
     start_wall = time.monotonic()
     first = None
     n = 0
     for log_time, key, message in read_recording(path):
         _robot, topic = keys.topic_of(key)
-        if (topic.name == "status" and not statuses) or (topics is not None and topic.name not in topics):
+        wanted = statuses if topic.name == "status" else topics is None or topic.name in topics
+        if not wanted:
             continue
         if speed is not None:
             first = log_time if first is None else first

@@ -11,7 +11,7 @@ from abc import ABC, abstractmethod
 from collections import OrderedDict, defaultdict
 from dataclasses import dataclass
 
-from proto.messages import Header, Message
+from proto.messages import DEFAULT_FRAME, Header, Message
 from proto.topics import Topic
 
 log = logging.getLogger(__name__)
@@ -52,7 +52,7 @@ class HeaderFactory:
         self.source = source
         self._seq: dict[tuple[Topic, str], int] = defaultdict(int)
 
-    def make(self, topic: Topic, stamp_ns: int, frame_id: str = "world", *, robot: str = "") -> Header:
+    def make(self, topic: Topic, stamp_ns: int, frame_id: str = DEFAULT_FRAME, *, robot: str = "") -> Header:
         key = (topic, robot)
         seq = self._seq[key]
         self._seq[key] = seq + 1

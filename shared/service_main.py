@@ -49,7 +49,7 @@ def _stop_with_the_launcher() -> None:
     even by SIGKILL: an orphaned service would hold its port, and the next launcher's copy would
     restart forever on "address in use"."""
     launcher = os.environ.get("PTP_LAUNCHER_PID", "")
-    if not launcher.isdigit() or not sys.platform.startswith("linux"):
+    if not launcher.isascii() or not launcher.isdigit() or not sys.platform.startswith("linux"):
         return
     pr_set_pdeathsig = 1
     if ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM) != 0:

@@ -39,16 +39,18 @@ class StatusMonitor:
 
     def table(self) -> str:
         alive = self.alive()
+        with self._lock:
+            robots = sorted({r for r, _ in self.latest} | {r for r, _ in alive}) or [DEFAULT_ROBOT]
+        width = max(10, *(len(r) + 2 for r in robots))  # names may be up to 64 characters
         rows = [
-            f"{'robot':<10}{'service':<17}{'alive':<7}{'state':<9}{'out Hz':>8}{'target':>8}{'steps/s':>9}{'lat ms':>8}"
+            f"{'robot':<{width}}{'service':<17}{'alive':<7}{'state':<9}{'out Hz':>8}{'target':>8}{'steps/s':>9}{'lat ms':>8}"
             f"{'recv':>8}{'pub':>8}{'rej':>6}  detail"
         ]
         with self._lock:
-            robots = sorted({r for r, _ in self.latest} | {r for r, _ in alive}) or [DEFAULT_ROBOT]
             for robot in robots:
                 for s in SERVICES:
                     st = self.latest.get((robot, s.name))
-                    head = f"{robot:<10}{s.name:<17}{'yes' if (robot, s.name) in alive else 'no':<7}"
+                    head = f"{robot:<{width}}{s.name:<17}{'yes' if (robot, s.name) in alive else 'no':<7}"
                     if st is None:
                         rows.append(f"{head}{'-':<9}")
                         continue

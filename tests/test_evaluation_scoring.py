@@ -37,15 +37,16 @@ def test_stood_on_counts_contacts_within_one_segment_as_the_decoder_does():
     s = MissionScorer()
     base = sample(m.Proprioception)
     gt = m.GroundTruthFeet(header=_h(0), friction=[0.8] * 4, stiffness=[5] * 4, material_id=[3, 2, 2, 2])
-    # FL touches material 3 at three steps, but the robot is placed anew at the second.
-    for stamp, start in ((10, False), (20, True), (30, False)):
-        s.observe(_env(t.GT_FEET, gt.model_copy(update={"header": _h(stamp)})))
+    # FL touches material 3 at every step, but the robot is placed anew at the second, whose truth
+    # never comes.
+    for stamp, start in ((10, False), (20, True), (30, False), (40, False), (50, False)):
+        if stamp != 20:
+            s.observe(_env(t.GT_FEET, gt.model_copy(update={"header": _h(stamp)})))
         proprio = {"header": _h(stamp), "foot_contact": [True, False, False, False], "segment_start": start}
         s.observe(_env(t.PROPRIOCEPTION, base.model_copy(update=proprio)))
-    assert 3 not in s.visited  # two steps of this segment: not yet stable
-    s.observe(_env(t.GT_FEET, gt.model_copy(update={"header": _h(40)})))
-    s.observe(_env(t.PROPRIOCEPTION, base.model_copy(update={"header": _h(40), "foot_contact": [True] + [False] * 3})))
-    assert s.visited == {3: 40}
+        if stamp == 40:
+            assert 3 not in s.visited  # two matched steps of this segment: not yet stable
+    assert s.visited == {3: 50}
 
 
 def test_a_prediction_that_is_not_a_number_scores_the_worst_error():

@@ -109,6 +109,7 @@ def test_replay_leaves_out_statuses_unless_asked_and_takes_only_the_topics_named
     assert replayed() == [proprio, foothold]
     assert replayed(statuses=True) == [proprio, status, foothold]
     assert replayed(topics={"proprioception"}) == [proprio]
+    assert replayed(topics={"foothold"}, statuses=True) == [status, foothold]
 
 
 def test_a_file_that_is_not_a_recording_is_one_error_line(tmp_path, monkeypatch, capsys):

@@ -99,12 +99,15 @@ def test_no_two_compose_builds_export_one_tag():
 
 def test_constraints_agree_with_the_pinned_requirements():
     # A pin changed in requirements without `make constraints` would make the install fail.
+    from packaging.utils import canonicalize_name
+
     def pins(name):
         lines = (ROOT / name).read_text().splitlines()
-        return dict(line.split("==") for line in lines if "==" in line and not line.startswith("#"))
+        pairs = (line.split("==") for line in lines if "==" in line and not line.startswith("#"))
+        return {canonicalize_name(k): v for k, v in pairs}
 
-    constraints = {k.lower(): v for k, v in pins("constraints.txt").items()}
-    required = {k.lower(): v for f in ("requirements.txt", "requirements-dev.txt") for k, v in pins(f).items()}
+    constraints = pins("constraints.txt")
+    required = pins("requirements.txt") | pins("requirements-dev.txt")
     assert "torch" not in constraints
     assert {k: v for k, v in required.items() if k != "torch"}.items() <= constraints.items()
 

@@ -78,7 +78,7 @@ def _episode_order(path: Path) -> tuple[str, int, str]:
     """Scenario, then seed as a number (the recorder names episodes ``<scenario>_<seed>.h5``), so
     the first N hours of a grown dataset are the episodes a smaller one held."""
     scenario, _, seed = path.stem.rpartition("_")
-    return (scenario, int(seed), path.name) if seed.isdigit() else (path.stem, -1, path.name)
+    return (scenario, int(seed), path.name) if seed.isascii() and seed.isdigit() else (path.stem, -1, path.name)
 
 
 def split_files(root: Path, split: str) -> list[Path]:

@@ -28,13 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
-from proto.messages import CameraModel, Pose
+from proto.messages import DEFAULT_FRAME, CameraModel, Pose
 from services.self_supervision.foothold_projector import camera_position
 
-# Version 1 had no frame_id: its rows were in the one frame the simulator then published,
-# 'world' (the column's default), which no current simulator frame is. The last column, so
+# Version 1 had no frame_id: its rows were in the one frame every producer then published, the
+# default one (the column's default), which no current simulator frame is. The last column, so
 # ALTER TABLE ... ADD COLUMN gives a version 1 store exactly SCHEMA's layout.
-_FRAME_COLUMN = "frame_id TEXT NOT NULL DEFAULT 'world'"
+_FRAME_COLUMN = f"frame_id TEXT NOT NULL DEFAULT '{DEFAULT_FRAME}'"
 _FRAMED_TABLES = ("nodes", "footholds")
 
 SCHEMA = f"""

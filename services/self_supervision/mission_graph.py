@@ -156,7 +156,7 @@ class MissionGraph:
     # --- inputs ----------------------------------------------------------------------------
 
     def add_features(self, msg: DenseFeatures) -> MissionNode | None:
-        """Store ``msg`` as a node if its camera is farther than d_main from the last node's."""
+        """Store ``msg`` as a node if its camera is farther than d_main from the last node of its frame's."""
         pinhole = Pinhole.of(msg.camera)
         position = pinhole.position
         frame = msg.header.frame_id

@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
-from proto.messages import check_aspect
+from proto.messages import INT64_MAX, check_aspect
 from services.simulator.simulation import Simulation
 from services.simulator.simulator_core import CameraSettings, SimulatorCore
 from shared.service_core import ServiceCore
@@ -19,7 +19,7 @@ class Settings(ServiceSettings):
     scenario: Literal["random", "whiteboard", "foam", "outdoor"] = Field(
         default="outdoor", description="terrain and command schedule (see services.simulator.scenarios)"
     )
-    seed: int = Field(default=0, ge=0, le=2**63 - 1, description="terrain layout, materials and random commands")
+    seed: int = Field(default=0, ge=0, le=INT64_MAX, description="terrain layout, materials and random commands")
     camera: bool = Field(default=True, description="render the onboard camera")
     camera_hz: float = Field(default=5.0, gt=0, le=50.0, description="frames per simulated second")
     camera_width: int = Field(default=224, ge=16, le=1024, description="px")
