@@ -81,6 +81,24 @@ def test_streaming_output_equals_the_batch_model(setup):
     assert runner.stats.errors == 0 and runner.stats.rejected == 0
 
 
+def test_a_foot_in_stable_contact_is_labelled_when_it_becomes_stable_and_every_period_after():
+    from services.decoder.stable_contact import StableContactFilter
+
+    filt = StableContactFilter(window=5, min_in=3, period_steps=3)
+    # Foot 0 touches down at step 0 and stays 12 steps, lifts for 3, lands again; foot 1 flickers.
+    contact = np.zeros((20, 4), dtype=bool)
+    contact[:12, 0] = contact[15:, 0] = True
+    contact[::2, 1] = True
+    due = np.array([filt.update(contact[max(0, t - 4) : t + 1]) for t in range(20)])
+    # Stable from the 3rd touching step (3 of the last 5): steps 2, 5, 8, 11; again 17 after landing.
+    assert np.flatnonzero(due[:, 0]).tolist() == [2, 5, 8, 11, 17]
+    # One step in two: 3 of 5 at every touching step from the 5th, so stable there, each a new stance.
+    assert np.flatnonzero(due[:, 1]).tolist() == [4, 6, 8, 10, 12, 14, 16, 18]
+    assert not due[:, 2:].any()
+    filt.reset()  # stability counts from 1 again: due at once, then a period later
+    assert [filt.update(contact[7:12])[0] for _ in range(4)] == [True, False, False, True]
+
+
 def test_foothold_labels_only_for_stable_contacts(setup):
     bus, runner = make_runner(setup, label_period_steps=3)
     pairs = list(episode_messages(setup["episode"], 0, STEPS))

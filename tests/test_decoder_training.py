@@ -172,7 +172,7 @@ def test_evaluation_report_has_every_part(dataset, tmp_path):
     spread = observability["error_by_foot_spread"]
     assert [r["true_spread"] for r in spread] == ["0", "0-0.2", "0.2-0.5", ">=0.5"]
     assert abs(sum(r["share"] for r in spread) - 1.0) < 1e-9
-    shared = observability["shared_error"]  # its values: test_shared_error_is_the_correlation_and_the_average
+    shared = observability["shared_error"]  # its values: test_shared_error_is_the_correlation_of_signed_errors_...
     assert set(shared) == {"error_correlation", "mae_of_the_average"} and -1 <= shared["error_correlation"] <= 1
     for fig in ("histboth.png", "phy_sim.png", "data_curve.png", "friction_observability.png", "report.json"):
         assert (tmp_path / "report" / fig).stat().st_size > 0
@@ -180,16 +180,29 @@ def test_evaluation_report_has_every_part(dataset, tmp_path):
     assert "Test split" in (tmp_path / "models" / "friction.md").read_text()
 
 
-def test_shared_error_is_the_correlation_and_the_average():
-    from services.decoder.friction_observability import shared_error
-
-    truth = np.full((2, 2), 0.5)
-    ours = truth + np.array([[0.1, -0.1], [0.2, -0.2]])
-    same = shared_error(truth, ours, ours)
-    assert same["error_correlation"] == pytest.approx(1.0) and same["mae_of_the_average"] == pytest.approx(0.15)
-    opposite = shared_error(truth, ours, 2 * truth - ours)  # errors that cancel in the average
-    assert opposite["error_correlation"] == pytest.approx(-1.0) and opposite["mae_of_the_average"] == pytest.approx(0)
-    assert shared_error(truth, ours, None) is None
+def test_report_figures_are_the_known_answers_of_hand_made_series():
+    truth = {"friction": np.array([[0.2, 0.4]]), "stiffness": np.array([[5.0, 7.0]])}
+    pred = {"friction": np.array([[0.3, 0.4]]), "baseline_stiffness": np.array([[6.0, 4.0]])}
+    mae = evaluate.mae_by_model(pred, truth)
+    assert mae["friction"] == {"ours": pytest.approx(0.05), "baseline": None}
+    assert mae["stiffness"] == {"ours": None, "baseline": pytest.approx(2.0)}
+    # Front feet's truth drops at step 10, hind feet's at 70; the estimate settles 5 steps after each.
+    steps = 100
+    truth_series = np.ones((steps, 4))
+    truth_series[10:, :2] = 0.0
+    truth_series[70:, 2:] = 0.0
+    estimate = np.ones((steps, 4))
+    estimate[15:, :2] = 0.2
+    estimate[75:, 2:] = 0.2
+    estimate[12, :2] = 0.2  # one step below the level does not settle it
+    rows = evaluate.transition_delays(truth_series, estimate, settle=10)
+    assert [(r["truth_step"], r["pred_step"], r["delay"]) for r in rows] == [(10, 15, 5)] * 2 + [(70, 75, 5)] * 2
+    assert evaluate.lag_between_pairs(rows) == {"truth_steps": 60.0, "estimate_steps": 60.0}
+    by_interval = evaluate.interval_mae(np.array([0.05, 0.15, 0.12]), np.array([0.1, 0.15, 0.1]), None, FRICTION_EDGES)
+    assert [(r["count"], r["mae_ours"]) for r in by_interval[:2]] == [
+        (1, pytest.approx(0.05)),
+        (2, pytest.approx(0.01)),
+    ]
 
 
 def test_stance_steps_count_contact_on_the_labelled_terrain_only():

@@ -45,7 +45,10 @@ def test_core_fills_the_graph_and_serves_batches(tmp_path):
     assert np.isfinite(batch.labels.to_numpy()).all()
     again = core.answer(request(seed=3))
     assert again.features == batch.features  # a seed gives one batch
-    assert core.status_detail()["batches_served"] == 3
+    # Fewer pixels than are labelled: each seed draws its own.
+    three, four = (core.answer(request(seed, max_pixels=100)).features.to_numpy() for seed in (3, 4))
+    assert final.labelled_pixels > 100 and three.shape == four.shape and not np.array_equal(three, four)
+    assert core.status_detail()["batches_served"] == 5
     core.close()
 
 
@@ -55,6 +58,11 @@ def test_feature_maps_above_the_pixel_bound_are_refused(tmp_path):
     for msg in frames:
         assert core.step(Envelope(t.DENSE_FEATURES, "r1", msg)) == []
     assert not core.graph.nodes and core.status_detail()["refused_frames"] == len(frames) > 0
+    core.close()
+    at_the_bound = build_core(Settings(robot="r1", store_path=tmp_path / "h.sqlite", max_node_pixels=24 * 24))
+    assert at_the_bound.step(Envelope(t.DENSE_FEATURES, "r1", frames[0]))  # taken: a node, its graph stats
+    assert len(at_the_bound.graph.nodes) == 1 and at_the_bound.status_detail()["refused_frames"] == 0
+    at_the_bound.close()
 
 
 def test_a_mission_that_starts_over_moves_the_graphs_data_time_back_and_keeps_its_nodes(tmp_path):

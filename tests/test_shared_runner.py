@@ -249,6 +249,23 @@ def test_run_loop_ticks_at_rate_and_stops_promptly():
     assert 3 <= core.ticks <= 8  # 10 Hz for ~0.55 s
 
 
+def test_run_loop_ticks_at_exactly_its_rate_on_its_clock():
+    # Time passes only while the loop waits for input: the loop alone decides when ticks fall.
+    now = [0.0]
+    bus, core, runner = _runner(clock=lambda: now[0])
+    stop = threading.Event()
+
+    def pop(timeout):
+        now[0] += timeout
+        if now[0] >= 10.0:  # 10 s of the clock at the probe's 10 Hz
+            stop.set()
+        return None
+
+    runner.inbox.pop = pop
+    runner.run(stop)
+    assert core.ticks in (100, 101)  # at 0, 0.1, ..., 9.9 s (and 10.0 if the last wait ends on it)
+
+
 class _SlowTickProbe(ProbeCore):
     def __init__(self, tick_s: float):
         super().__init__()
