@@ -92,7 +92,9 @@ def test_a_log_is_set_aside_while_its_service_still_runs(tmp_path, monkeypatch):
         size = path.stat().st_size
         proc.stdin.write("go\n")
         proc.stdin.flush()
+        deadline = time.monotonic() + 20
         while path.stat().st_size == size:  # until the batch is in
+            assert proc.poll() is None and time.monotonic() < deadline, "the writer stopped writing"
             time.sleep(0.01)
         assert launcher_module.set_aside_if_large(path)  # as the launcher's poll does
         assert path.stat().st_size == 0 and (tmp_path / "svc.log.1").read_text().startswith(f"batch {batch} ")
