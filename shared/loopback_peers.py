@@ -10,6 +10,8 @@ import sys
 import time
 from pathlib import Path
 
+from proto.topics import QoS
+from shared.codec import Frame
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
 
@@ -22,6 +24,20 @@ def wait_for(cond, timeout_s: float = 20.0) -> bool:
             return True
         time.sleep(0.02)
     return False
+
+
+def until_connected(sender: ZenohBus, receiver: ZenohBus, timeout_s: float = 10.0) -> bool:
+    """Put a probe from `sender` until `receiver` hears it. Zenoh spreads a peer's declarations
+    in order, so once the probe's subscription has reached the sender, every subscription the
+    receiver declared before it has too: what the sender puts next is heard, not lost."""
+    heard = []
+    probe = f"loopback/probe/{os.getpid()}/{time.monotonic_ns()}"
+    sub = receiver.subscribe(probe, lambda key, frame: heard.append(key))
+    try:
+        # Each poll puts another probe (put returns None) until one is heard.
+        return wait_for(lambda: heard or sender.put(probe, Frame(b"probe", b""), QoS.RELIABLE), timeout_s)
+    finally:
+        sub.close()
 
 
 def free_port() -> int:

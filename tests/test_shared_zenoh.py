@@ -17,7 +17,7 @@ from proto import messages as m
 from proto import topics as t
 from proto.topics import QoS
 from shared.codec import Frame, decode, encode
-from shared.loopback_peers import free_port, peer, wait_for
+from shared.loopback_peers import free_port, peer, until_connected, wait_for
 from shared.service_runner import ServiceRunner
 from shared.settings import ServiceSettings
 from shared.zenoh_config import build_config, session_settings
@@ -54,7 +54,7 @@ def test_every_message_type_crosses_two_real_peers(two_peers):
     a, b = two_peers
     got: dict[str, Frame] = {}
     b.subscribe("ptp/**", lambda k, p: got.__setitem__(k, p))
-    time.sleep(0.5)
+    assert until_connected(a, b)
     sent = {}
     for i, message_type in enumerate(m.ALL_MESSAGES):
         key = f"ptp/r1/test/{message_type.__name__}/v{m.SCHEMA_VERSION}"
@@ -73,7 +73,7 @@ def test_publishers_beyond_the_bound_are_undeclared_and_declared_again_when_used
     a, b = two_peers
     got: list[str] = []
     b.subscribe("ptp/**", lambda k, p: got.append(k))
-    time.sleep(0.5)
+    assert until_connected(a, b)
     robots = [f"r{i}" for i in range(5)]
     for robot in robots:
         a.put(keys.key(t.DECODER_ESTIMATE, robot), encode(sample(m.DecoderEstimate, 0)), QoS.RELIABLE)
@@ -141,7 +141,7 @@ def test_runner_over_zenoh_answers_queries_and_reports_liveliness(two_peers):
     th = threading.Thread(target=runner.run, args=(stop,))
     th.start()
     try:
-        time.sleep(0.5)
+        assert until_connected(a, b)  # the runner's subscriptions, declared at its start, reach a
         assert wait_for(lambda: keys.liveliness("r1", "self_supervision") in a.alive(keys.liveliness_pattern()), 5.0)
         a.put(keys.key(t.FOOTHOLD, "r1"), encode(sample(m.FootholdLabel, 1)), QoS.RELIABLE)
         a.put(keys.key(t.FOOTHOLD, "r1"), Frame(b"", b"\x00bad"), QoS.RELIABLE)
