@@ -21,7 +21,7 @@ def _replay(service: str, tmp_path) -> list[tuple[tuple[str, m.Message], tuple[s
     assert len(outputs) == len(reference)
     for (k_out, out), (k_ref, ref) in zip(outputs, reference, strict=True):
         assert k_out == k_ref and type(out) is type(ref)
-        assert out.header.stamp_ns == ref.header.stamp_ns
+        assert out.header.stamp_ns == ref.header.stamp_ns and out.header.frame_id == ref.header.frame_id
     return [(o[1], r[1]) for o, r in zip(outputs, reference, strict=True)]
 
 
