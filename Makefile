@@ -17,10 +17,13 @@ $(STAMP): requirements.txt requirements-dev.txt constraints.txt pyproject.toml
 
 # The versions of everything the requirements install, dependencies of dependencies too, resolved
 # afresh in a throwaway venv (the old constraints would refuse a changed pin), for the next install.
+CONSTRAINTS_HEADER_1 := \# Every package the venv holds, at the version CI and the image were tested with (make constraints).
+CONSTRAINTS_HEADER_2 := \# torch is pinned in requirements.txt (its CPU build's local version differs by source).
 constraints:
 	tmp=$$(mktemp -d) && python3 -m venv $$tmp/venv \
 	&& $$tmp/venv/bin/python -m pip install -q -r requirements-dev.txt \
-	&& { head -2 constraints.txt; $$tmp/venv/bin/python -m pip freeze --all | grep -v '^torch=='; } > constraints.txt.new \
+	&& { echo "$(CONSTRAINTS_HEADER_1)"; echo "$(CONSTRAINTS_HEADER_2)"; \
+	     $$tmp/venv/bin/python -m pip freeze --all | grep -v '^torch=='; } > constraints.txt.new \
 	&& mv constraints.txt.new constraints.txt; rm -rf $$tmp
 
 test: install

@@ -309,9 +309,7 @@ class ModelWeights(Message):
     supervised_error_mean: Finite = Field(
         description="running mean of reconstruction error on supervised pixels (WVN baseline)"
     )
-    supervised_error_std: Annotated[float, Field(ge=0, le=FLOAT32_MAX, allow_inf_nan=False)] = Field(
-        description="running std of the same"
-    )
+    supervised_error_std: Annotated[Finite, Field(ge=0)] = Field(description="running std of the same")
     architecture: dict[str, int] = Field(description="feature_dim and hidden sizes")
     state: bytes = Field(description="torch state_dict serialised with torch.save", max_length=64 * 1024 * 1024)
     sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]

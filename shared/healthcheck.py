@@ -29,6 +29,7 @@ STATUS_WAIT_S = 2.5  # status comes every second by default
 STATUS_PERIODS_WAITED = 2.5  # a service set to a slower status period is waited for as long...
 TIMEOUT_S = 10  # ...within what the container allows the check (docker-compose.yml's timeout)
 STARTUP_S = 2.0  # what the check takes besides waiting: the interpreter, imports, the Zenoh session
+LIVELINESS_QUERY_S = 2.0  # within the status wait, which is never shorter (STATUS_WAIT_S)
 
 
 def check(bus: ZenohBus, service: str, robot: str, status_period_s: float = 1.0) -> tuple[bool, str]:
@@ -49,7 +50,7 @@ def check(bus: ZenohBus, service: str, robot: str, status_period_s: float = 1.0)
     sub = bus.subscribe(keys.key(topic, robot), on_status)
     deadline = time.monotonic() + wait_s  # the liveliness query runs within the wait, not before it
     try:
-        if keys.liveliness(robot, service) not in bus.alive(keys.liveliness_pattern(), min(2.0, wait_s)):
+        if keys.liveliness(robot, service) not in bus.alive(keys.liveliness_pattern(), LIVELINESS_QUERY_S):
             return False, "not alive (no liveliness token)"
         if not heard.wait(max(0.0, deadline - time.monotonic())):
             return False, f"alive, but no status in {wait_s:g} s (stuck?)"
@@ -64,8 +65,8 @@ def shared_settings_of(service: str) -> ServiceSettings:
     """The fields every service has, read from the environment as the service itself reads them
     (same prefix, same parser), without loading the service's module."""
 
-    class Shared(ServiceSettings):
-        model_config = SettingsConfigDict(**{**service_config(service), "extra": "ignore"})
+    class Shared(ServiceSettings):  # the service's other variables are not read: no field names them
+        model_config = SettingsConfigDict(**service_config(service))
 
     return Shared()
 

@@ -11,7 +11,7 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +22,8 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import MCAP0_MAGIC, Writer
 
 from proto import keys
-from proto.messages import Message
+from proto.messages import Message, ServiceStatus
+from proto.topics import Topic
 from shared.bus import Bus
 from shared.codec import DecodeError, Frame, decode_envelope, encode
 
@@ -206,13 +207,15 @@ def _records(path: Path, f):
         yield record.log_time, channel.topic, record.data
 
 
-def read_recording(path: Path):
-    """(log_time_ns, key, message) in log-time order; RecordingError for a file that is not one."""
+def read_recording(path: Path, wanted: Callable[[Topic], bool] | None = None):
+    """(log_time_ns, key, message) in log-time order, of the topics ``wanted`` takes (all if None;
+    the others are not parsed); RecordingError for a file that is not one."""
     with open(path, "rb") as f:
         try:
             for log_time, key, data in _records(path, f):
                 _robot, topic = keys.topic_of(key)
-                yield log_time, key, topic.message.model_validate_json(data)
+                if wanted is None or wanted(topic):
+                    yield log_time, key, topic.message.model_validate_json(data)
         except RecordingError:
             raise
         except ValueError as exc:  # keys.KeyError_ and pydantic's errors among them
@@ -228,20 +231,20 @@ def replay(
     these topic names (all when None). Service statuses only with ``statuses`` (whatever
     ``topics`` says): replayed beside a live stack, a recorded status would pass for a live
     service's in `ptp status`."""
+
+    def wanted(topic: Topic) -> bool:
+        return statuses if topic.message is ServiceStatus else topics is None or topic.name in topics
+
     start_wall = time.monotonic()
     first = None
     n = 0
-    for log_time, key, message in read_recording(path):
-        _robot, topic = keys.topic_of(key)
-        wanted = statuses if topic.name == "status" else topics is None or topic.name in topics
-        if not wanted:
-            continue
+    for log_time, key, message in read_recording(path, wanted):
         if speed is not None:
             first = log_time if first is None else first
             due = start_wall + (log_time - first) / 1e9 / speed
             delay = due - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-        bus.put(key, encode(message), topic.qos)
+        bus.put(key, encode(message), keys.topic_of(key)[1].qos)
         n += 1
     return n

@@ -306,9 +306,6 @@ class ServiceRunner:
 
     # --- the loop ------------------------------------------------------------------------
 
-    def tick_period_s(self) -> float | None:
-        return tick_period_s(self.spec, self.settings)
-
     def awaited_services(self) -> tuple[str, ...]:
         """The services whose liveliness run() waits for, up to settings.wait_for_s, before its
         first tick: those downstream of it if the table says it waits for them (else none)."""
@@ -328,7 +325,7 @@ class ServiceRunner:
         """Serve inputs, publish status and tick until `stop`; ticking starts once the awaited
         services are alive or wait_for_s has passed (inputs are served and status kept meanwhile,
         as `waiting`)."""
-        period = self.tick_period_s()
+        period = tick_period_s(self.spec, self.settings)
         awaited = self.awaited_services()
         waiting_until = self._clock() + self.settings.wait_for_s if awaited else None
         if awaited:

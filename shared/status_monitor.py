@@ -7,7 +7,7 @@ import threading
 from proto import keys
 from proto import messages as m
 from shared.bus import Bus
-from shared.codec import DecodeError, Frame, decode
+from shared.codec import DecodeError, Frame, decode_envelope
 from shared.service_table import SERVICES
 from shared.settings import ServiceSettings
 from shared.zenoh_bus import ZenohBus
@@ -26,12 +26,11 @@ class StatusMonitor:
 
     def _on_status(self, key: str, frame: Frame) -> None:
         try:
-            robot = keys.parse(key).robot
-            status = decode(frame, m.ServiceStatus, key)
-        except (DecodeError, keys.KeyError_):
+            envelope = decode_envelope(key, frame)  # a bad key is a DecodeError too
+        except DecodeError:
             return
         with self._lock:
-            self.latest[(robot, status.service)] = status
+            self.latest[(envelope.robot, envelope.message.service)] = envelope.message
 
     def alive(self) -> set[tuple[str, str]]:
         """(robot, service) of every liveliness token."""
@@ -40,28 +39,26 @@ class StatusMonitor:
     def table(self) -> str:
         alive = self.alive()
         with self._lock:
-            robots = sorted({r for r, _ in self.latest} | {r for r, _ in alive}) or [DEFAULT_ROBOT]
+            latest = dict(self.latest)
+        robots = sorted({r for r, _ in latest} | {r for r, _ in alive}) or [DEFAULT_ROBOT]
         width = max(10, *(len(r) + 2 for r in robots))  # names may be up to 64 characters
         rows = [
             f"{'robot':<{width}}{'service':<17}{'alive':<7}{'state':<9}{'out Hz':>8}{'target':>8}{'steps/s':>9}{'lat ms':>8}"
             f"{'recv':>8}{'pub':>8}{'rej':>6}  detail"
         ]
-        with self._lock:
-            for robot in robots:
-                for s in SERVICES:
-                    st = self.latest.get((robot, s.name))
-                    head = f"{robot:<{width}}{s.name:<17}{'yes' if (robot, s.name) in alive else 'no':<7}"
-                    if st is None:
-                        rows.append(f"{head}{'-':<9}")
-                        continue
-                    out = "-" if s.rate_topic is None else f"{st.output_hz:.1f}"  # it follows its inputs
-                    detail = " ".join(
-                        f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in st.detail.items()
-                    )
-                    rows.append(
-                        f"{head}{st.state:<9}{out:>8}{s.rate_hz:>8.1f}{st.rate_hz:>9.1f}{st.latency_ms:>8.1f}"
-                        f"{st.received:>8}{st.published:>8}{st.rejected:>6}  {detail}"
-                    )
+        for robot in robots:
+            for s in SERVICES:
+                st = latest.get((robot, s.name))
+                head = f"{robot:<{width}}{s.name:<17}{'yes' if (robot, s.name) in alive else 'no':<7}"
+                if st is None:
+                    rows.append(f"{head}{'-':<9}")
+                    continue
+                out = "-" if s.rate_topic is None else f"{st.output_hz:.1f}"  # it follows its inputs
+                detail = " ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in st.detail.items())
+                rows.append(
+                    f"{head}{st.state:<9}{out:>8}{s.rate_hz:>8.1f}{st.rate_hz:>9.1f}{st.latency_ms:>8.1f}"
+                    f"{st.received:>8}{st.published:>8}{st.rejected:>6}  {detail}"
+                )
         return "\n".join(rows)
 
     def print_every(self, period_s: float, stop: threading.Event) -> threading.Thread:

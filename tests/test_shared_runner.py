@@ -15,7 +15,7 @@ from proto.topics import QoS
 from shared.bus import InMemoryBus, key_matches
 from shared.codec import Frame, decode, encode
 from shared.service_core import Envelope
-from shared.service_runner import Inbox, ServiceRunner
+from shared.service_runner import Inbox, ServiceRunner, tick_period_s
 from shared.settings import ServiceSettings
 from tests.message_samples import restamped, sample
 from tests.probe_core import PROBE_SPEC, ProbeCore
@@ -283,7 +283,7 @@ class _SlowTickProbe(ProbeCore):
 )
 def test_a_ticking_core_that_is_always_due_still_gets_its_messages(tick_hz, tick_s, max_ticks):
     bus, core, runner = _runner(_SlowTickProbe(tick_s), tick_hz=tick_hz)
-    assert runner.tick_period_s() == (0.0 if tick_hz == 0 else 1.0 / tick_hz)
+    assert tick_period_s(runner.spec, runner.settings) == (0.0 if tick_hz == 0 else 1.0 / tick_hz)
     stop = threading.Event()
     th = threading.Thread(target=runner.run, args=(stop,))
     key = keys.key(t.FOOTHOLD, "r1")

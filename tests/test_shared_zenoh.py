@@ -201,7 +201,6 @@ def test_healthcheck_reads_the_robot_and_status_period_as_the_service_does(monke
 
     monkeypatch.setenv("ptp_decoder_robot", "robot3")  # names are not case-sensitive for the service either
     monkeypatch.setenv("PTP_DECODER_STATUS_PERIOD_S", "2")
-    monkeypatch.setenv("PTP_DECODER_CONTACT_MIN", "4")  # the service's own setting: not the check's to refuse
     settings = shared_settings_of("decoder")
     assert (settings.robot, settings.status_period_s) == ("robot3", 2.0)
     monkeypatch.setenv("PTP_DECODER_STATUS_PERIOD_S", "-1")
