@@ -212,7 +212,9 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
         bad.write_bytes(good.read_bytes())
         with sqlite3.connect(bad) as db:
             db.execute(f"UPDATE labels SET pixel = {wrong}")
-        with pytest.raises(StoreError, match="IndexError: node .* has a label pixel outside"):
+        with pytest.raises(
+            StoreError, match=f"{bad}: a stored row this ptp cannot read \\(node .* has a label pixel outside"
+        ):
             MissionGraph(GraphStore(bad), **GRAPH)
 
 

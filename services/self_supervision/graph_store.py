@@ -285,28 +285,29 @@ class GraphStore:
             "FROM nodes ORDER BY id"
         ):
             node_id, stamp_ns, frame_seq, camera, pose, dtype, channels, blob, frame_id = row
-            features = np.frombuffer(blob, dtype=dtype).reshape(-1, channels)
-            nodes.append(
-                StoredNode(
-                    id=node_id,
-                    stamp_ns=stamp_ns,
-                    frame_seq=frame_seq,
-                    camera=CameraModel.model_validate_json(camera),
-                    pose=Pose.model_validate_json(pose),
-                    features=features,
-                    frame_id=frame_id,
-                )
-            )
+            try:  # rows of the right layout can still hold what no write of ours makes
+                features = np.frombuffer(blob, dtype=dtype).reshape(-1, channels)
+                camera_model, pose_model = CameraModel.model_validate_json(camera), Pose.model_validate_json(pose)
+            except (TypeError, ValueError) as exc:  # an unknown dtype, zero channels, bad JSON
+                raise self._unreadable(f"node {node_id}: {type(exc).__name__}: {exc}") from None
+            nodes.append(StoredNode(node_id, stamp_ns, frame_seq, camera_model, pose_model, features, frame_id))
         return nodes
 
-    def load_labels(self, node_id: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def load_labels(self, node: StoredNode) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(pixels, friction sums, stiffness sums, counts) of one node's labelled pixels."""
         rows = self._db.execute(
             "SELECT pixel, friction_sum, stiffness_sum, count FROM labels WHERE node_id = ? ORDER BY pixel",
-            (node_id,),
+            (node.id,),
         ).fetchall()
         a = np.array(rows, dtype=np.float64).reshape(-1, 4)
-        return a[:, 0].astype(np.int64), a[:, 1], a[:, 2], a[:, 3].astype(np.int64)
+        pixels = a[:, 0].astype(np.int64)
+        grid = node.camera.width * node.camera.height
+        if pixels.size and not (pixels.min() >= 0 and pixels.max() < grid):  # numpy would wrap a negative one
+            raise self._unreadable(f"node {node.id} has a label pixel outside its {grid}-pixel grid")
+        return pixels, a[:, 1], a[:, 2], a[:, 3].astype(np.int64)
+
+    def _unreadable(self, why: str) -> StoreError:
+        return StoreError(f"{self.path}: a stored row this ptp cannot read ({why}); move it aside to start anew")
 
     def load_footholds(self) -> list[StoredFoothold]:
         return [

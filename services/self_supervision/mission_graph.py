@@ -30,7 +30,7 @@ import numpy as np
 from proto.arrays import MAX_ARRAY_BYTES
 from proto.messages import CameraModel, DenseFeatures, FootholdLabel, Pose
 from services.self_supervision.foothold_projector import Pinhole, footprint_pixels, footprint_rim
-from services.self_supervision.graph_store import Footprint, GraphStore, StoredFoothold, StoredNode, StoreError
+from services.self_supervision.graph_store import Footprint, GraphStore, StoredFoothold, StoredNode
 
 Eviction = Literal["oldest", "farthest"]
 
@@ -117,26 +117,10 @@ class MissionGraph:
         self._load()
 
     def _load(self) -> None:
-        try:
-            self._load_rows()
-        except StoreError:
-            raise
-        except (
-            TypeError,
-            ValueError,
-            IndexError,
-        ) as exc:  # rows of the right layout holding what no write of ours does
-            raise StoreError(
-                f"{self.store.path}: a stored row this ptp cannot read ({type(exc).__name__}: {exc}); "
-                "move it aside to start anew"
-            ) from None
-
-    def _load_rows(self) -> None:
+        """The stored graph (the store raises StoreError for rows it cannot read)."""
         for stored in self.store.load_nodes():
             node = self._node_from(stored)
-            pixels, f_sum, s_sum, count = self.store.load_labels(stored.id)
-            if pixels.size and not (pixels.min() >= 0 and pixels.max() < node.label_count.size):
-                raise IndexError(f"node {stored.id} has a label pixel outside its {node.label_count.size}-pixel grid")
+            pixels, f_sum, s_sum, count = self.store.load_labels(stored)
             node.label_sum[pixels, 0] = f_sum
             node.label_sum[pixels, 1] = s_sum
             node.label_count[pixels] = count
