@@ -68,6 +68,7 @@ class LockstepMission:
             raise ValueError(problem)
         self._modules = {spec.name: load_service(spec.name)[1] for spec in SERVICES}
         self._settings = {name: m.Settings(**settings.get(name, {})) for name, m in self._modules.items()}
+        self.robot = self._settings["simulator"].robot  # the robot the mission simulates
         # One process stands in for all of them: it gives torch the most threads any of them asks
         # for, until close() gives the caller theirs back.
         torch_services = [s for s in self._settings.values() if isinstance(s, TorchServiceSettings)]
@@ -187,10 +188,10 @@ def run_lockstep(
     with tempfile.TemporaryDirectory(prefix="ptp-lockstep-") as state:
         merged = {name: dict(values) for name, values in (settings or {}).items()}
         merged.setdefault("simulator", {}).update(scenario=scenario, seed=seed)
-        scorer = MissionScorer(robot=merged["simulator"].get("robot", MissionScorer.robot))
         merged.setdefault("self_supervision", {}).setdefault("store_path", str(Path(state) / "graph.sqlite"))
         merged.setdefault("trainer", {}).setdefault("checkpoint_path", str(Path(state) / "trainer.pt"))
         mission = LockstepMission(merged)
+        scorer = MissionScorer(robot=mission.robot)  # as its settings say, the environment's included
         try:
             mission.run(duration_s, scorer.observe)
         finally:

@@ -28,6 +28,7 @@ from proto.topics import Topic
 from services.simulator.scenarios import SCENARIOS
 from shared import service_logging
 from shared.codec import DecodeError, decode_envelope
+from shared.healthcheck import shared_settings_of
 from shared.launcher import Launcher
 from shared.service_core import started_over
 from shared.service_table import SERVICES
@@ -159,7 +160,8 @@ def run_mission(
         "PTP_SELF_SUPERVISION_STORE_PATH": str(run_folder.graph_store(out)),
         "PTP_TRAINER_CHECKPOINT_PATH": str(run_folder.trainer_checkpoint(out)),
     }
-    scorer = MissionScorer()
+    # The robot the launched simulator runs: its settings as it reads them (the environment's robot).
+    scorer = MissionScorer(robot=shared_settings_of("simulator").robot)
     bus = ZenohBus(build_config())
     observer = MissionObserver(bus, scorer)
     launcher = Launcher(env=env, log_dir=out / "logs")

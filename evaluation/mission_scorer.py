@@ -28,7 +28,7 @@ from proto import messages as m
 from proto.messages import FOOT_NAMES, PHYSICAL_RANGE
 from services.decoder.stable_contact import MIN_IN, WINDOW, stable_contact
 from shared.service_core import Envelope
-from shared.settings import ServiceSettings
+from shared.settings import DEFAULT_ROBOT
 
 KEEP = 64  # frames / stamps kept while waiting for their partner message
 # Ground-truth material maps kept for the offline `abl1` run on the mission's graph: 10 minutes
@@ -125,7 +125,7 @@ def appearance_floor(weights: dict[tuple[int, float], float], frames: int) -> fl
 class MissionScorer:
     sample_every_s: float = 20.0
     # One robot's mission: messages are matched by stamp and frame seq, which robots share.
-    robot: str = ServiceSettings.model_fields["robot"].default
+    robot: str = DEFAULT_ROBOT
     other_robots: set[str] = field(default_factory=set)  # heard, not scored
     frames: list[FrameScore] = field(default_factory=list)
     samples: list[SampleFrame] = field(default_factory=list)
@@ -140,7 +140,6 @@ class MissionScorer:
     label_sums: dict[int, list[float]] = field(default_factory=dict)  # material -> [friction sum, count]
     # Confident terrain pixels of frames with trained weights, by (material, true friction).
     floor_weights: dict[tuple[int, float], float] = field(default_factory=dict)  # see appearance_floor
-    floor_frames: int = 0
     # Frame seq -> material id at the prediction pixels, the most recent MATERIAL_MAPS_KEPT frames.
     material_maps: OrderedDict[int, np.ndarray] = field(default_factory=OrderedDict)
 
@@ -273,11 +272,9 @@ class MissionScorer:
         range_err = float(friction_range_error(raw[sel], truth[sel]).mean()) if sel.any() else float("nan")
         if pred.model_version > 0:
             pairs, counts = np.unique(np.stack((material[sel], truth[sel]), axis=1), axis=0, return_counts=True)
-            if counts.size:  # a frame with no confident terrain has no error either
-                self.floor_frames += 1
-            for (mid, value), n in zip(pairs.tolist(), counts.tolist(), strict=True):
+            for (mid, value), share in zip(pairs.tolist(), (counts / max(counts.sum(), 1)).tolist(), strict=True):
                 key = (int(mid), value)
-                self.floor_weights[key] = self.floor_weights.get(key, 0.0) + n / counts.sum()
+                self.floor_weights[key] = self.floor_weights.get(key, 0.0) + share
         label_mean = {mid: total / n for mid, (total, n) in self.label_sums.items()}
         # One lookup per material in view, not per pixel.
         ids, where = np.unique(material, return_inverse=True)
@@ -327,6 +324,12 @@ class MissionScorer:
         self._weights_seen.add(version)
         for frame in self._step_unknown.pop(version, []):
             frame.training_step = step
+
+    @property
+    def floor_frames(self) -> int:
+        """Frames in the appearance floor: those of trained weights with confident terrain (whose
+        error is therefore finite), each weighing one."""
+        return sum(bool(np.isfinite(f.friction_error)) for f in self.trained_frames())
 
     def trained_frames(self) -> list[FrameScore]:
         return [f for f in self.frames if f.model_version > 0]

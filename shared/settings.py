@@ -11,13 +11,15 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from proto.messages import Name
 
+DEFAULT_ROBOT = "robot0"
+
 
 class ServiceSettings(BaseSettings):
     """Fields every service has. Subclasses set ``model_config = service_config("decoder")``."""
 
     model_config = SettingsConfigDict(env_prefix="PTP_", extra="forbid")
 
-    robot: Name = "robot0"
+    robot: Name = DEFAULT_ROBOT
     log_level: str = "INFO"
     status_period_s: float = Field(default=1.0, gt=0)
     tick_hz: float | None = Field(

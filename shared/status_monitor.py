@@ -9,11 +9,9 @@ from proto import messages as m
 from shared.bus import Bus
 from shared.codec import DecodeError, Frame, decode_envelope
 from shared.service_table import SERVICES
-from shared.settings import ServiceSettings
+from shared.settings import DEFAULT_ROBOT
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
-
-DEFAULT_ROBOT = ServiceSettings.model_fields["robot"].default
 
 
 class StatusMonitor:
