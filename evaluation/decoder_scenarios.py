@@ -20,7 +20,7 @@ import numpy as np  # noqa: E402
 from evaluation.range_error import FRICTION_RANGES, friction_range_error, friction_scene  # noqa: E402
 from proto.messages import FOOT_NAMES  # noqa: E402
 from services.decoder.dataset import load_episode  # noqa: E402
-from services.decoder.evaluate import episode_estimates, load_models  # noqa: E402
+from services.decoder.evaluate import episode_estimates, load_models, scenario_mae  # noqa: E402
 from services.decoder.service import SHIPPED_MODELS  # noqa: E402
 from services.simulator.dataset_recorder import SPLIT_SEED_BASE, Episode, write_episode  # noqa: E402
 from services.simulator.scenarios import DECODER_SCENARIOS  # noqa: E402
@@ -102,10 +102,7 @@ def run_decoder_scenarios(out: Path, seconds: float = 60.0, seed: int = SPLIT_SE
                 # Scored where the live decoder publishes valid estimates, as the online scorer does.
                 "scored_steps": int(valid.sum()),
                 "scene_error": table(truth[valid, LH], ours[valid, LH], base[valid, LH]),
-                "mae_all_feet": {
-                    "ours": float(np.abs(ours - truth)[valid].mean()),
-                    "baseline": float(np.abs(base - truth)[valid].mean()),
-                },
+                "mae_all_feet": scenario_mae(parameter, truth, pred, valid),
                 "plot": plot,
             }
     return results

@@ -48,7 +48,7 @@ class CoreParams:
 
     @property
     def evict_after_messages(self) -> int:
-        return 2 * self.max_robots * self.evict_after_steps
+        return int(2 * self.max_robots * self.evict_after_steps)
 
 
 @dataclass
@@ -177,8 +177,10 @@ class DecoderCore(ServiceCore):
         o_p, o_g = observation(live_fields(proprio, heights))
         stamp = proprio.header.stamp_ns
         if o_g.shape[-1] != self.estimator.extero_dim:
+            self.counts["bad_input"] += 1
             why = f"{o_g.shape[-1]} height samples, the decoder was trained on {self.estimator.extero_dim}"
-            return self._bad_input("height samples", f"{robot}: {why}: step dropped")
+            self._log.warning("height samples", f"{robot}: {why}: step dropped")
+            return []
         step = Step(stamp, o_p, o_g, np.asarray(proprio.foot_contact, dtype=bool))
         admitted = r.window.admit(step, new_segment=proprio.segment_start)
         if admitted is Admit.RESET:
@@ -226,11 +228,6 @@ class DecoderCore(ServiceCore):
             )
             self.counts["labels"] += 1
         return out
-
-    def _bad_input(self, kind: str, text: str) -> list[Envelope]:
-        self.counts["bad_input"] += 1
-        self._log.warning(kind, text)
-        return []
 
     def _estimate(self, r: _Robot, admitted: Admit, o_p: np.ndarray, o_g: np.ndarray) -> TwinEstimate:
         """The twin on the window that now ends with (o_p, o_g)."""

@@ -88,14 +88,20 @@ def window_truth(windows: WindowSet, ends: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def mae_by_model(pred: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> dict[str, dict[str, float | None]]:
-    """Per parameter, the MAE of ours and of the baseline (None for a network not evaluated)."""
+    """Per parameter of ``truth``, the MAE of ours and of the baseline (None for a network not
+    evaluated)."""
     return {
         name: {
             who: None if key not in pred else float(np.abs(pred[key] - truth[name]).mean())
             for who, key in (("ours", name), ("baseline", f"baseline_{name}"))
         }
-        for name in ("friction", "stiffness")
+        for name in truth
     }
+
+
+def scenario_mae(parameter: str, truth: np.ndarray, pred: dict, valid: np.ndarray) -> dict[str, float | None]:
+    """A scenario's MAE of ours and of the baseline on the steps the live decoder publishes as valid."""
+    return mae_by_model({k: v[valid] for k, v in pred.items()}, {parameter: truth[valid]})[parameter]
 
 
 def full_history_mae(windows: WindowSet, ends: np.ndarray, pred: dict, truth: dict) -> dict:
@@ -295,10 +301,7 @@ def scenario_series(checkpoints: dict[str, Checkpoint], args: argparse.Namespace
             "parameter": parameter,
             "steps": ep.steps,
             "scored_steps": int(valid.sum()),
-            "mae_ours": float(np.abs(pred[parameter] - truth)[valid].mean()),
-            "mae_baseline": None
-            if f"baseline_{parameter}" not in pred
-            else float(np.abs(pred[f"baseline_{parameter}"] - truth)[valid].mean()),
+            **{f"mae_{who}": v for who, v in scenario_mae(parameter, truth, pred, valid).items()},
             "transitions": transitions,
             "hind_minus_front": lag_between_pairs(transitions),
         }

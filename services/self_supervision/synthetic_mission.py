@@ -10,7 +10,6 @@ the material's friction and stiffness. Everything is deterministic given the see
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -30,6 +29,7 @@ from proto.messages import (
     TrainingBatchRequest,
 )
 from shared.codec import Frame, decode, encode
+from shared.loopback_peers import wait_for
 
 FRICTION = (0.2, 0.8)
 STIFFNESS = (2.0, 8.0)
@@ -175,12 +175,10 @@ class GraphFeeder:
         request = TrainingBatchRequest(
             header=Header(stamp_ns=0, seq=0, source="feeder"), max_pixels=1, max_nodes=1, seed=0
         )
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            if self.bus.query(keys.key(t.TRAINING_BATCH, self.robot), encode(request), 0.5):
-                return
-            time.sleep(0.1)
-        raise TimeoutError("self_supervision did not answer over the bus")
+        if not wait_for(
+            lambda: self.bus.query(keys.key(t.TRAINING_BATCH, self.robot), encode(request), 0.5), timeout_s
+        ):
+            raise TimeoutError("self_supervision did not answer over the bus")
 
     def feed(self, messages, timeout_s: float = 20.0) -> GraphStats:
         for msg in messages:
