@@ -218,61 +218,23 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
             MissionGraph(GraphStore(bad), **GRAPH)
 
 
-VERSION_1_SCHEMA = """
-CREATE TABLE nodes (
-    id INTEGER PRIMARY KEY,
-    stamp_ns INTEGER NOT NULL,
-    frame_seq INTEGER NOT NULL,
-    camera TEXT NOT NULL,
-    pose TEXT NOT NULL,
-    cam_x REAL NOT NULL, cam_y REAL NOT NULL, cam_z REAL NOT NULL,
-    feature_dtype TEXT NOT NULL,
-    channels INTEGER NOT NULL,
-    features BLOB NOT NULL
-);
-CREATE TABLE labels (
-    node_id INTEGER NOT NULL REFERENCES nodes(id) ON DELETE CASCADE,
-    pixel INTEGER NOT NULL,
-    friction_sum REAL NOT NULL,
-    stiffness_sum REAL NOT NULL,
-    count INTEGER NOT NULL,
-    PRIMARY KEY (node_id, pixel)
-) WITHOUT ROWID;
-CREATE TABLE footholds (
-    id INTEGER PRIMARY KEY,
-    stamp_ns INTEGER NOT NULL,
-    foot INTEGER NOT NULL,
-    x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL,
-    friction REAL NOT NULL,
-    stiffness REAL NOT NULL,
-    radius REAL NOT NULL
-);
-"""
+# A store written by version 1's code (ptp at 5027cf1) from SyntheticMission(**MISSION).messages(3.0)
+# into MissionGraph(**GRAPH), journal mode DELETE so the one file holds it all.
+VERSION_1_STORE = ROOT / "tests" / "data" / "graph_store_v1.sqlite"
 
 
 def test_a_version_1_store_is_upgraded_in_place_with_what_it_held(tmp_path):
+    import shutil
     import sqlite3
 
     from services.self_supervision.graph_store import STORE_VERSION
 
-    path = tmp_path / "v2.sqlite"
-    graph = MissionGraph(GraphStore(path), **GRAPH)
-    for msg in SyntheticMission(**MISSION).messages(3.0):
-        (graph.add_features if isinstance(msg, DenseFeatures) else graph.add_foothold)(msg)
-    graph.close()
     reference = MissionGraph(GraphStore(tmp_path / "reference.sqlite"), **GRAPH)
     for msg in SyntheticMission(**MISSION).messages(3.0):
         (reference.add_features if isinstance(msg, DenseFeatures) else reference.add_foothold)(msg)
-    v1 = tmp_path / "v1.sqlite"
-    with sqlite3.connect(v1) as db:  # version 1's layout as it shipped, filled with this graph's rows
-        db.executescript(VERSION_1_SCHEMA)
-        db.execute("ATTACH DATABASE ? AS v2", (str(path),))
-        for table in ("nodes", "labels", "footholds"):
-            columns = ", ".join(c[1] for c in db.execute(f"PRAGMA main.table_info({table})"))
-            db.execute(f"INSERT INTO main.{table} SELECT {columns} FROM v2.{table}")
-        db.commit()
-        db.execute("DETACH DATABASE v2")
-        db.execute("PRAGMA user_version = 1")
+    v1 = shutil.copy(VERSION_1_STORE, tmp_path / "v1.sqlite")
+    with sqlite3.connect(v1) as db:
+        assert db.execute("PRAGMA user_version").fetchone()[0] == 1
     upgraded = MissionGraph(GraphStore(v1), **GRAPH)
     try:
         assert same_graph(upgraded, reference) and len(upgraded.nodes) > 0
