@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
@@ -67,6 +68,8 @@ class LockstepMission:
         if problem:
             raise ValueError(problem)
         self._modules = {spec.name: load_service(spec.name)[1] for spec in SERVICES}
+        for module in self._modules.values():  # the settings read the environment, as the services do
+            module.Settings.refuse_unknown_environment(os.environ)
         self._settings = {name: m.Settings(**settings.get(name, {})) for name, m in self._modules.items()}
         self.robot = self._settings["simulator"].robot  # the robot the mission simulates
         # One process stands in for all of them: it gives torch the most threads any of them asks

@@ -304,6 +304,13 @@ class ModelWeights(Message):
         description="the training run (the data stamp it started at, or one past the previous run's id at the same "
         "checkpoint if that is later): versions count up within a run",
     )
+    run_nonce: int = Field(
+        default=0,
+        ge=0,
+        le=INT64_MAX,
+        description="drawn at random when the run starts and kept when it resumes: two trainers that start "
+        "at one data stamp, so under one run_id, are two runs all the same; inference serves the higher nonce",
+    )
     version: int = Field(ge=0)
     step: int = Field(ge=0, description="training step that produced these weights")
     supervised_error_mean: Finite = Field(

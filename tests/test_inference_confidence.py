@@ -131,9 +131,10 @@ def test_served_model_maps_are_the_networks_per_pixel_output():
         supervised_error_std=0.02,
         header=Header(stamp_ns=0, seq=0, source="trainer"),
         run_id=7,
+        run_nonce=11,
     )
     model = ServedModel.from_weights(weights, feature_dim=6)
-    assert (model.run_id, model.version, model.error_mean, model.error_std) == (7, 3, 0.1, 0.02)
+    assert (model.run, model.version, model.error_mean, model.error_std) == ((7, 11), 3, 0.1, 0.02)
     x = torch.randn(12, 6)
     pixels = model.predict(x, (3, 4))
     recon, friction, stiffness = net.eval().predict_physical(x)

@@ -264,7 +264,20 @@ def test_versions_count_within_a_training_run_and_a_new_run_is_taken():
     _step(core, first.model_copy(update={"run_id": 100, "version": 7}))
     _step(core, first.model_copy(update={"run_id": 900, "version": 2}))
     _step(core, first.model_copy(update={"run_id": 100, "version": 8}))
-    assert core.model.run_id == 900 and core.status_detail()["model_version"] == 2
+    assert core.model.run == (900, 0) and core.status_detail()["model_version"] == 2
+
+
+def test_of_two_runs_of_one_id_the_higher_nonce_is_served_whichever_comes_first():
+    for order in ((5, 9), (9, 5)):
+        core = build_core(Settings(robot=ROBOT))
+        weights, _ = _weights(core, version=1, seed=1)
+        # Two trainers started at one data stamp publish in turn, their versions interleaved.
+        for version in range(1, 6):
+            for nonce in order:
+                _step(core, weights.model_copy(update={"run_id": 100, "run_nonce": nonce, "version": version}))
+        assert core.model.run == (100, 9) and core.status_detail()["model_version"] == 5
+        assert core.weights_accepted == 5 + (order[0] == 5), "the other run's versions never swap in"
+        assert "another training run of the same id" in core.last_rejection
 
 
 def test_after_a_restart_the_next_weights_are_taken_whatever_their_version():

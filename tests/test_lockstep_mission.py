@@ -35,6 +35,12 @@ def test_an_unknown_service_is_refused_before_anything_is_built():
         LockstepMission({"nope": {}})
 
 
+def test_a_misspelled_setting_in_the_environment_is_refused_as_the_service_would(monkeypatch):
+    monkeypatch.setenv("PTP_TRAINER_LERNING_RATE", "0.1")
+    with pytest.raises(ValueError, match="PTP_TRAINER_LERNING_RATE names no setting.*PTP_TRAINER_LEARNING_RATE"):
+        LockstepMission()
+
+
 def test_a_mission_closes_the_loop_and_replays_identically():
     first, _ = run_lockstep(8.0)
     second, _ = run_lockstep(8.0)

@@ -125,7 +125,7 @@ def test_resumes_from_the_last_checkpoint(tmp_path, graph_core, monkeypatch):
     # Resumed with other settings: the skip is the crashed run's (2 versions per checkpoint), not 4 // 4.
     resumed = trainer(tmp_path, checkpoint_every=4, publish_every=4, learning_rate=3e-4, weight_decay=0.0)
     assert resumed.step_count == 8 and resumed.requests == seed_next
-    assert resumed.run_id == core.run_id, "a resumed run is the same run"
+    assert (resumed.run_id, resumed.run_nonce) == (core.run_id, core.run_nonce), "a resumed run is the same run"
     assert all(torch.equal(resumed.net.state_dict()[k], v) for k, v in state.items())
     # This run's settings, not the checkpoint's optimizer state, set the step size.
     assert [(g["lr"], g["weight_decay"]) for g in resumed.optimizer.param_groups] == [(3e-4, 0.0)]
@@ -227,6 +227,20 @@ def test_a_resumed_run_records_its_id_for_the_runs_after_it(tmp_path, graph_core
     (tmp_path / "ckpt.pt.run_id").unlink()  # as a checkpoint written before the record existed
     trainer(tmp_path).close()
     assert (tmp_path / "ckpt.pt.run_id").read_text().strip() == str(core.run_id)
+
+
+def test_two_trainers_starting_at_one_stamp_are_two_runs_of_one_id(tmp_path, graph_core):
+    first, second = trainer(tmp_path / "a"), trainer(tmp_path / "b")  # each its own checkpoint
+    (query,) = first.tick()
+    batch = serve(graph_core, query)
+    weights = [
+        next(e.message for e in core.step(batch) + train(core, graph_core, 1) if e.topic == t.WEIGHTS)
+        for core in (first, second)
+    ]
+    assert weights[0].run_id == weights[1].run_id == batch.message.header.stamp_ns
+    assert weights[0].run_nonce != weights[1].run_nonce, "inference tells them apart by their nonces"
+    for core in (first, second):
+        core.close()
 
 
 def test_an_unreadable_run_record_is_ignored(tmp_path, graph_core):

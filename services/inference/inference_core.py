@@ -22,6 +22,10 @@ from shared.service_core import Envelope, HeaderFactory, ServiceCore
 log = logging.getLogger(__name__)
 
 
+def _run_name(run: tuple[int, int]) -> str:
+    return f"{run[0]} nonce {run[1]:x}"
+
+
 class InferenceCore(ServiceCore):
     name = "inference"
 
@@ -63,19 +67,21 @@ class InferenceCore(ServiceCore):
             return
         self.last_stamp_ns = -1
         # A replayed or relaunched mission trains a new run that may repeat the old one's id.
-        self.model.run_id = None
+        self.model.run = None
 
     def _swap(self, msg: ModelWeights) -> None:
+        run, served = (msg.run_id, msg.run_nonce), self.model.run
         try:
             # Versions count within a training run; a trainer that started anew counts from 1 again.
-            served = self.model.run_id
-            if msg.run_id == served and msg.version <= self.model.version:
+            if run == served and msg.version <= self.model.version:
                 raise WeightsRejected(f"stale version {msg.version} (serving {self.model.version})")
             # The trainer's run ids only grow (one past its recorded last, or a later data stamp), so
             # a lower one is an older run's: an old trainer still publishing, or a replay of one,
-            # would otherwise swap weights back and forth. Whichever order they arrive in.
-            if served is not None and msg.run_id < served:
-                raise WeightsRejected(f"an older training run ({msg.run_id}; serving run {served})")
+            # would otherwise swap weights back and forth. Whichever order they arrive in. Two runs
+            # of one id (two trainers started at one stamp) are ordered by their random nonces.
+            if served is not None and run < served:
+                what = "an older training run" if run[0] < served[0] else "another training run of the same id"
+                raise WeightsRejected(f"{what} ({_run_name(run)}; serving run {_run_name(served)})")
             model = ServedModel.from_weights(msg, self.extractor.feature_dim)
         except WeightsRejected as e:
             self.weights_rejected += 1
@@ -84,8 +90,8 @@ class InferenceCore(ServiceCore):
                 "rejected weights version %d, keeping version %d: %s", msg.version, self.model.version, e.reason
             )
             return
-        if self.model.run_id is not None and msg.run_id != self.model.run_id:
-            log.info("weights of a new training run (%d, was %d)", msg.run_id, self.model.run_id)
+        if served is not None and run != served:
+            log.info("weights of a new training run (%s, was %s)", _run_name(run), _run_name(served))
         self.model = model
         self.weights_accepted += 1
         # Weights come twice a second: the version served is in the status (model_version), not the log.

@@ -29,8 +29,11 @@ class PixelPrediction:
 class ServedModel:
     """The network in service and what came with it."""
 
-    def __init__(self, net: VisualNetwork, run_id: int | None, version: int, error_mean: float, error_std: float):
-        self.net, self.run_id, self.version = net.eval(), run_id, version
+    def __init__(
+        self, net: VisualNetwork, run: tuple[int, int] | None, version: int, error_mean: float, error_std: float
+    ):
+        # run: (run_id, run_nonce) of the training run the weights came from, None if none.
+        self.net, self.run, self.version = net.eval(), run, version
         self.error_mean, self.error_std = error_mean, error_std
 
     @classmethod
@@ -45,7 +48,8 @@ class ServedModel:
     def from_weights(cls, msg: ModelWeights, feature_dim: int) -> ServedModel:
         """The weights as inference loads them; raises WeightsRejected if they are unusable."""
         net = load_weights(msg, feature_dim=feature_dim)
-        return cls(net, msg.run_id, msg.version, msg.supervised_error_mean, msg.supervised_error_std)
+        run = (msg.run_id, msg.run_nonce)
+        return cls(net, run, msg.version, msg.supervised_error_mean, msg.supervised_error_std)
 
     def predict(self, features: torch.Tensor, shape: tuple[int, int]) -> PixelPrediction:
         """features (h * w, C), pixels in row-major order -> the image's (h, w) maps."""

@@ -126,6 +126,7 @@ def weights_message(
     supervised_error_std: float,
     header: Header,
     run_id: int = 0,
+    run_nonce: int = 0,
 ) -> ModelWeights:
     buf = io.BytesIO()
     torch.save({k: v.detach().cpu() for k, v in net.state_dict().items()}, buf)
@@ -133,6 +134,7 @@ def weights_message(
     return ModelWeights(
         header=header,
         run_id=run_id,
+        run_nonce=run_nonce,
         version=version,
         step=step,
         supervised_error_mean=float(supervised_error_mean),

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import logging
 import math
+import secrets
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,6 +39,11 @@ from shared.service_core import Envelope, HeaderFactory, ServiceCore
 log = logging.getLogger(__name__)
 
 RATE_WINDOW_STEPS = 20
+
+
+def random_run_nonce() -> int:
+    """A run's nonce (ModelWeights.run_nonce): random, so that two trainers never share one."""
+    return secrets.randbits(63)
 
 
 @dataclass(frozen=True)
@@ -85,8 +92,9 @@ class RunningError:
 class TrainerCore(ServiceCore):
     name = "trainer"
 
-    def __init__(self, config: TrainerConfig, robot: str):
+    def __init__(self, config: TrainerConfig, robot: str, draw_run_nonce: Callable[[], int] = random_run_nonce):
         self.config = config
+        self._draw_run_nonce = draw_run_nonce
         self.robot = robot
         self._headers = HeaderFactory(self.name)
         self.net: VisualNetwork | None = None
@@ -94,6 +102,7 @@ class TrainerCore(ServiceCore):
         self.step_count = 0
         self.version = 0
         self.run_id = 0  # the first batch's stamp, or one past the last run's id at this checkpoint
+        self.run_nonce = 0  # drawn when the run starts, kept when it resumes
         self.requests = 0
         self.skipped_updates = 0
         self.errors = RunningError(config.error_momentum)
@@ -123,6 +132,7 @@ class TrainerCore(ServiceCore):
             for group in self.optimizer.param_groups:
                 group["lr"], group["weight_decay"] = self.config.learning_rate, self.config.weight_decay
             counters = state["run_id"], state["step"], state["version"], state["requests"]
+            run_nonce = int(state.get("run_nonce", 0))  # 0: a checkpoint from before runs had one
             ahead = int(state.get("versions_ahead", self._versions_ahead(state["step"])))  # older: this run's
         except (OSError, MemoryError):  # the file could not be read, not what it holds: no verdict on it
             raise
@@ -135,6 +145,7 @@ class TrainerCore(ServiceCore):
             return
         self.errors = errors
         self.run_id, self.step_count, self.version, self.requests = counters
+        self.run_nonce = run_nonce
         # Versions published after this checkpoint, before a crash, reached inference with other
         # weights; new ones count on past the most the run that wrote it could publish.
         self.version += ahead
@@ -154,6 +165,7 @@ class TrainerCore(ServiceCore):
                 "optimizer": self.optimizer.state_dict(),
                 "step": self.step_count,
                 "run_id": self.run_id,
+                "run_nonce": self.run_nonce,
                 "version": self.version,
                 "versions_ahead": self._versions_ahead(self.step_count),
                 "requests": self.requests,
@@ -191,6 +203,8 @@ class TrainerCore(ServiceCore):
             last = last_run_id(self.config.checkpoint_path)
             self.run_id = self._stamp_ns if last is None or self._stamp_ns > last else last + 1
             record_run_id(self.config.checkpoint_path, self.run_id)
+            # Another trainer (another checkpoint) starting at this stamp takes this id too.
+            self.run_nonce = self._draw_run_nonce()
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.config.seed)
             self._build(VisualNetwork(feature_dim, self.config.hidden))
@@ -289,6 +303,7 @@ class TrainerCore(ServiceCore):
                     weights_message(
                         net,
                         run_id=self.run_id,
+                        run_nonce=self.run_nonce,
                         version=self.version,
                         step=self.step_count,
                         supervised_error_mean=self.errors.mean,
