@@ -25,13 +25,15 @@ class Topic:
     ground_truth: bool = False
     # A queryable rather than a stream: the producer answers requests of `request`.
     request: type[m.Message] | None = None
+    # Whether header stamps are data time. An operator's tool has none (`ptp command` stamps 0).
+    data_time: bool = True
 
 
 T = Topic
 R, L = QoS.RELIABLE, QoS.LATEST
 
-COMMAND = T("operator", "command", m.VelocityCommand, R)
-COMMAND_RELEASE = T("operator", "release", m.CommandRelease, R)
+COMMAND = T("operator", "command", m.VelocityCommand, R, data_time=False)
+COMMAND_RELEASE = T("operator", "release", m.CommandRelease, R, data_time=False)
 
 PROPRIOCEPTION = T("simulator", "proprioception", m.Proprioception, R)
 HEIGHT_SAMPLES = T("simulator", "height_samples", m.HeightSamples, R)

@@ -213,6 +213,8 @@ class ServiceRunner:
         return envelope
 
     def _note_stamp(self, envelope: Envelope) -> None:
+        if not envelope.topic.data_time:  # a command stamped 0 is not the robot starting over
+            return
         with self._core_lock:  # queries are decoded in the transport's thread
             self.stats.robot_clocks.note(envelope.robot, envelope.message.header.stamp_ns)
 

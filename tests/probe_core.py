@@ -28,6 +28,7 @@ class ProbeCore(ServiceCore):
     def __init__(self, fail_on_foot: int | None = None):
         self.footholds: list[m.FootholdLabel] = []
         self.frames: list[int] = []
+        self.commands = 0
         self.ticks = 0
         # (topic, robot, stamp, newest before, footholds stepped by then)
         self.restarts: list[tuple[str, str, int, int, int]] = []
@@ -38,6 +39,9 @@ class ProbeCore(ServiceCore):
         msg = envelope.message
         if isinstance(msg, m.CameraFrame):
             self.frames.append(msg.header.seq)
+            return []
+        if isinstance(msg, m.VelocityCommand):
+            self.commands += 1
             return []
         assert isinstance(msg, m.FootholdLabel)
         if msg.foot == self.fail_on_foot:

@@ -319,6 +319,15 @@ def test_status_stamp_is_the_newest_data_time_and_follows_a_source_that_starts_o
     assert runner.status().header.stamp_ns == 1_000
 
 
+def test_an_operators_command_stamped_0_leaves_the_status_stamp_at_the_data_time():
+    bus, core, runner = _runner(spec=dataclasses.replace(PROBE_SPEC, reads=(*PROBE_SPEC.reads, t.COMMAND)))
+    bus.put(keys.key(t.FOOTHOLD, "r1"), encode(restamped(_foothold(0), 10_000_000_000)), QoS.RELIABLE)
+    command = m.VelocityCommand(header=m.Header(stamp_ns=0, seq=0, source="operator"), vx=0.5, vy=0, yaw_rate=0)
+    bus.put(keys.key(t.COMMAND, "r1"), encode(command), QoS.RELIABLE)
+    runner.process_pending()
+    assert core.commands == 1 and runner.status().header.stamp_ns == 10_000_000_000
+
+
 def test_the_core_is_told_once_when_an_inputs_source_starts_over_and_each_key_is_its_own():
     bus, core, runner = _runner(spec=dataclasses.replace(PROBE_SPEC, multi_robot=True))
     sent = (
