@@ -107,14 +107,17 @@ class DecoderCore(ServiceCore):
                 self._drop(idle)
                 self.counts["robots_evicted"] += 1
                 self._log.warning("robot evicted", f"{robot}: {idle}, unheard the longest, evicted for it")
-            p = self.params
-            r = self.robots[robot] = _Robot(
-                HistoryWindow(self.estimator.history, p.period_ns, p.gap_factor),
-                StableContactFilter(p.contact_window, p.contact_min, p.label_period_steps),
-                self.estimator.stream() if isinstance(self.estimator, StreamingTwin) else None,
-            )
+            r = self.robots[robot] = self._fresh_state()
         r.heard_at = self._messages
         return r
+
+    def _fresh_state(self) -> _Robot:
+        p = self.params
+        return _Robot(
+            HistoryWindow(self.estimator.history, p.period_ns, p.gap_factor),
+            StableContactFilter(p.contact_window, p.contact_min, p.label_period_steps),
+            self.estimator.stream() if isinstance(self.estimator, StreamingTwin) else None,
+        )
 
     def _drop(self, robot: str) -> None:
         """Forget a robot's state and its sequence counts: if it comes back, it starts afresh."""
@@ -129,9 +132,12 @@ class DecoderCore(ServiceCore):
         # first (the state already follows), or a stray far-future stamp moved only the key's clock.
         if not started_over(newest, stamp):
             return
+        self._restart(envelope.robot)
+
+    def _restart(self, robot: str) -> None:
         self.counts["robot_restarts"] += 1
-        log.info("%s: its window starts over", envelope.robot)
-        self._drop(envelope.robot)
+        log.info("%s: its window starts over", robot)
+        self._drop(robot)
 
     def step(self, envelope: Envelope) -> list[Envelope]:
         msg = envelope.message
@@ -140,6 +146,13 @@ class DecoderCore(ServiceCore):
             return []
         stamp = msg.header.stamp_ns
         newest = r.window.newest_stamp_ns
+        if newest is not None and stamp < newest and isinstance(msg, Proprioception) and msg.segment_start:
+            # A source's first step, behind the window: it started over, but too soon after its
+            # start to tell (STREAM_RESTART_NS). Appended, the new run's
+            # steps would join the old run's window once their stamps passed its newest.
+            self._restart(envelope.robot)
+            r = self.robots[envelope.robot] = self._fresh_state()
+            r.heard_at, newest = self._messages, None
         if newest is not None and stamp <= newest:
             self.counts["stale"] += 1
             self._log.warning(
