@@ -35,6 +35,7 @@ def rendered() -> dict[str, str]:
                 "qos": t.qos.value,
                 "ground_truth": t.ground_truth,
                 "request": t.request.__name__ if t.request else None,
+                "data_time": t.data_time,
             }
             for t in ALL_TOPICS
         ],

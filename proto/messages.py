@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from proto.arrays import NDArray
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 NUM_FEET = 4
 FOOT_NAMES = ("FR", "FL", "RR", "RL")

@@ -140,6 +140,8 @@ class InputDelivery:
         self.restarts = 0
 
     def __call__(self, envelope: Envelope) -> list[Envelope]:
+        if not envelope.topic.data_time:  # an operator's stamps say nothing of a source starting over
+            return self.core.step(envelope)
         key, stamp = (envelope.topic, envelope.robot), envelope.message.header.stamp_ns
         newest = self._clocks.restarted_from(key, stamp)
         if newest is not None:

@@ -323,9 +323,13 @@ def test_an_operators_command_stamped_0_leaves_the_status_stamp_at_the_data_time
     bus, core, runner = _runner(spec=dataclasses.replace(PROBE_SPEC, reads=(*PROBE_SPEC.reads, t.COMMAND)))
     bus.put(keys.key(t.FOOTHOLD, "r1"), encode(restamped(_foothold(0), 10_000_000_000)), QoS.RELIABLE)
     command = m.VelocityCommand(header=m.Header(stamp_ns=0, seq=0, source="operator"), vx=0.5, vy=0, yaw_rate=0)
-    bus.put(keys.key(t.COMMAND, "r1"), encode(command), QoS.RELIABLE)
+    later = command.model_copy(update={"header": restamped(command, 30_000_000_000).header})
+    for sent in (later, command):  # a tool that stamps commands with data time, then `ptp command`
+        bus.put(keys.key(t.COMMAND, "r1"), encode(sent), QoS.RELIABLE)
     runner.process_pending()
-    assert core.commands == 1 and runner.status().header.stamp_ns == 10_000_000_000
+    status = runner.status()
+    assert core.commands == 2 and status.header.stamp_ns == 10_000_000_000
+    assert status.detail["restarts"] == 0, "nor is it a source starting over"
 
 
 def test_the_core_is_told_once_when_an_inputs_source_starts_over_and_each_key_is_its_own():

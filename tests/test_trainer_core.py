@@ -243,6 +243,21 @@ def test_two_trainers_starting_at_one_stamp_are_two_runs_of_one_id(tmp_path, gra
         core.close()
 
 
+def test_a_checkpoint_from_before_run_nonces_resumes_its_run_with_nonce_0(tmp_path, graph_core):
+    from services.trainer.checkpoint import load_checkpoint, save_checkpoint
+
+    core = trainer(tmp_path, checkpoint_every=1)
+    train(core, graph_core, 2)
+    core.close()
+    state = load_checkpoint(tmp_path / "ckpt.pt")
+    del state["run_nonce"]
+    save_checkpoint(tmp_path / "ckpt.pt", state)
+    resumed = trainer(tmp_path)
+    assert (resumed.run_id, resumed.run_nonce, resumed.step_count) == (core.run_id, 0, 2)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt.pt", "ckpt.pt.run_id"], "nothing set aside"
+    resumed.close()
+
+
 def test_an_unreadable_run_record_is_ignored(tmp_path, graph_core):
     (tmp_path / "ckpt.pt.run_id").write_text("not a number")
     core = trainer(tmp_path)

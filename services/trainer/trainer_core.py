@@ -42,7 +42,8 @@ RATE_WINDOW_STEPS = 20
 
 
 def random_run_nonce() -> int:
-    """A run's nonce (ModelWeights.run_nonce): random, so that two trainers never share one."""
+    """A run's nonce (ModelWeights.run_nonce): random, so that two runs started apart never share
+    one (two trainers resumed from copies of one checkpoint are one run twice, and still do)."""
     return secrets.randbits(63)
 
 
