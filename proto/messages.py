@@ -75,12 +75,16 @@ class Message(BaseModel):
 # --- robot ---------------------------------------------------------------------------------
 
 
+VELOCITY_LIMIT = 3.0  # of any command component on the wire; a robot may take less (the simulator: COMMAND_LIMITS)
+_Velocity = Annotated[float, Field(ge=-VELOCITY_LIMIT, le=VELOCITY_LIMIT)]
+
+
 class VelocityCommand(Message):
     """Base-frame velocity command (m/s, m/s, rad/s)."""
 
-    vx: Annotated[float, Field(ge=-3.0, le=3.0)]
-    vy: Annotated[float, Field(ge=-3.0, le=3.0)]
-    yaw_rate: Annotated[float, Field(ge=-3.0, le=3.0)]
+    vx: _Velocity
+    vy: _Velocity
+    yaw_rate: _Velocity
 
 
 class CommandRelease(Message):

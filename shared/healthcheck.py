@@ -85,6 +85,8 @@ def main() -> int:
     bus = ZenohBus(build_config())
     try:
         healthy, why = check(bus, service, robot, settings.status_period_s)
+    except ValueError as exc:  # a robot name that is no key chunk
+        healthy, why = False, f"unhealthy: {exc}"
     finally:
         bus.close()
     print(f"{service} ({robot}): {why}")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from shared import service_logging
 from shared.atomic_file import replaced_on_success
-from shared.service_table import EXIT_CANNOT_START, SERVICES, ServiceSpec, spec
+from shared.service_table import EXIT_CANNOT_START, SERVICES, ServiceSpec, spec, unknown_services
 
 log = logging.getLogger("launcher")
 ROOT = Path(__file__).resolve().parents[1]
@@ -179,7 +179,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("services", nargs="*", help="subset to start (default: all)")
     parser.add_argument("--log-dir", type=Path, default=None, help="write each service's output here")
     parser.add_argument("--no-status", action="store_true", help="do not print the status table")
-    return parser.parse_intermixed_args(argv)  # options before, after or between the names
+    args = parser.parse_intermixed_args(argv)  # options before, after or between the names
+    twice = sorted({n for n in args.services if args.services.count(n) > 1})
+    problem = unknown_services(args.services) or (twice and f"named more than once: {', '.join(twice)}")
+    if problem:
+        parser.error(problem)
+    return args
 
 
 def main(argv: Sequence[str] | None = None) -> None:

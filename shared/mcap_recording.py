@@ -106,10 +106,16 @@ class SequenceGaps:
 
 
 class McapRecorder:
+    """Records into ``<path>.part``, renamed to ``path`` when closed: a file already at ``path``
+    stays as it was until the new recording is finished, and one that cannot start (a bad key
+    expression) leaves nothing. A recorder killed mid-way leaves its ``.part``, whose whole
+    chunks read_recording reads."""
+
     def __init__(self, bus: Bus, path: Path, key_exprs: Sequence[str] = (keys.everything(),)):
         self.path = Path(path)
+        self.part = self.path.with_name(self.path.name + ".part")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._file = open(self.part, "wb")  # noqa: SIM115 - closed in close()
         # Chunks of 256 KB: a recorder killed before it finishes its file loses at most its last one
         # (a status-only recording fills one in minutes, not in the hour a 1 MB chunk would take).
         self._writer = Writer(self._file, chunk_size=256 * 1024)
@@ -121,7 +127,16 @@ class McapRecorder:
         self.skipped = 0
         self.gaps = SequenceGaps()
         self._last_log_time = 0
-        self._subs = [bus.subscribe(k, self._on_sample) for k in key_exprs]
+        self._subs = []
+        try:
+            for k in key_exprs:
+                self._subs.append(bus.subscribe(k, self._on_sample))
+        except BaseException:
+            for sub in self._subs:
+                sub.close()
+            self._file.close()
+            self.part.unlink()
+            raise
 
     def _channel(self, key: str, message_type: type[Message]) -> int:
         if message_type not in self._schemas:
@@ -165,6 +180,7 @@ class McapRecorder:
         with self._lock:
             self._writer.finish()
             self._file.close()
+        os.replace(self.part, self.path)
 
 
 class RecordingError(ValueError):

@@ -44,7 +44,8 @@ def cmd_status(args) -> None:
 
     monitor = StatusMonitor()
     try:
-        time.sleep(args.wait)
+        with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C: the table of what was heard so far
+            time.sleep(args.wait)
         print(monitor.table())
     finally:  # its Zenoh session would keep the process alive
         monitor.close()
@@ -78,6 +79,8 @@ def cmd_echo(args) -> None:
 def cmd_record(args) -> None:
     from shared.mcap_recording import McapRecorder
 
+    if args.out.exists() and not args.force:
+        raise ValueError(f"{args.out} exists (--force replaces it once the new recording is finished)")
     # A SIGTERM (kill, timeout, docker stop) ends it as Ctrl-C does: the file is finished, readable.
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     bus = ZenohBus(build_config())
@@ -108,7 +111,8 @@ def cmd_replay(args) -> None:
         time.sleep(0.5)  # let subscribers connect before the first message
         only = set(args.topic) if args.topic else None
         n = replay(bus, args.recording, speed=None if args.fast else args.speed, topics=only, statuses=args.statuses)
-        print(f"{n} messages replayed", file=sys.stderr)
+        named = f" of the topics named ({', '.join(sorted(only))})" if only else ""
+        print(f"{n} messages replayed{named}", file=sys.stderr)
     except KeyboardInterrupt:
         print("replay stopped", file=sys.stderr)
     finally:
@@ -157,6 +161,29 @@ def _positive(text: str) -> float:
     return value
 
 
+def _at_least_0(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"{text}: must be a number, 0 or more")
+    return value
+
+
+def _count(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text}: must be 0 or more")
+    return value
+
+
+def _velocity(text: str) -> float:
+    """A command component, within what VelocityCommand takes (the simulator refuses, and logs,
+    what its robot cannot do)."""
+    value = float(text)
+    if not (math.isfinite(value) and abs(value) <= m.VELOCITY_LIMIT):
+        raise argparse.ArgumentTypeError(f"{text}: must be a number from {-m.VELOCITY_LIMIT:g} to {m.VELOCITY_LIMIT:g}")
+    return value
+
+
 def main(argv=None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["up"]:  # the launcher parses its own options, before or after the names
@@ -172,18 +199,20 @@ def main(argv=None) -> None:
     p.set_defaults(fn=cmd_status)
     p = sub.add_parser("echo", help="decode and print a key expression")
     p.add_argument("key", help=f"key expression, e.g. {keys.pattern(t.FOOTHOLD)} or {keys.everything()}")
-    p.add_argument("--count", type=int, default=0)
-    p.add_argument("--timeout", type=float, default=0)
+    p.add_argument("--count", type=_count, default=0, help="stop after this many messages; 0 = no limit")
+    p.add_argument("--timeout", type=_at_least_0, default=0, help="seconds; 0 = until Ctrl-C")
     p.set_defaults(fn=cmd_echo)
     p = sub.add_parser("record", help="record keys to MCAP (Foxglove-viewable JSON)")
     p.add_argument("out", type=Path)
     p.add_argument("--key", default=keys.everything())
-    p.add_argument("--duration", type=float, default=0, help="seconds; 0 = until Ctrl-C")
+    p.add_argument("--duration", type=_at_least_0, default=0, help="seconds; 0 = until Ctrl-C")
+    p.add_argument("--force", action="store_true", help="replace an existing file")
     p.set_defaults(fn=cmd_record)
     p = sub.add_parser("replay", help="publish an MCAP recording back in time order")
     p.add_argument("recording", type=Path)
-    p.add_argument("--speed", type=_positive, default=1.0, help="times real time (--fast: as fast as possible)")
-    p.add_argument("--fast", action="store_true", help="as fast as possible")
+    pace = p.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=_positive, default=1.0, help="times real time (--fast: as fast as possible)")
+    pace.add_argument("--fast", action="store_true", help="as fast as possible")
     p.add_argument(
         "--topic",
         action="append",
@@ -195,9 +224,9 @@ def main(argv=None) -> None:
     )
     p.set_defaults(fn=cmd_replay)
     p = sub.add_parser("command", help="send a velocity command (operator override)")
-    p.add_argument("vx", type=float)
-    p.add_argument("vy", type=float)
-    p.add_argument("yaw_rate", type=float)
+    p.add_argument("vx", type=_velocity, help="m/s")
+    p.add_argument("vy", type=_velocity, help="m/s")
+    p.add_argument("yaw_rate", type=_velocity, help="rad/s")
     p.add_argument("--robot", default="robot0")
     p.set_defaults(fn=cmd_command)
     p = sub.add_parser("release", help="end the operator override: back to the scenario's schedule")

@@ -186,3 +186,44 @@ def test_ptp_record_stopped_by_sigterm_leaves_a_finished_file(tmp_path):
     assert "0 messages written (0 undecodable skipped; 0 missed in sequence gaps; 0 streams" in proc.stderr.read()
     assert out.read_bytes().endswith(b"\x89MCAP0\r\n")  # finished: footer and closing magic
     assert list(read_recording(out)) == []
+
+
+def test_a_recording_is_written_beside_its_name_and_takes_it_when_finished(tmp_path):
+    path = tmp_path / "rec.mcap"
+    path.write_bytes(b"an earlier recording")
+    bus = InMemoryBus()
+    recorder = McapRecorder(bus, path)
+    bus.put(keys.key(t.FOOTHOLD, "robot0"), encode(sample(m.FootholdLabel)), t.FOOTHOLD.qos)
+    assert path.read_bytes() == b"an earlier recording" and recorder.part.exists()
+    recorder.close()
+    assert not recorder.part.exists() and [type(msg) for _t, _k, msg in read_recording(path)] == [m.FootholdLabel]
+
+
+def _ptp(*args, timeout=30):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from shared.loopback_peers import free_port, peer_env
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root), **peer_env(free_port(), [])}
+    return subprocess.run(
+        [sys.executable, "-m", "shared.ptp_command", *args],
+        cwd=root,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def test_ptp_record_keeps_an_existing_file_unless_forced_and_a_bad_key_loses_nothing(tmp_path):
+    out = tmp_path / "rec.mcap"
+    out.write_bytes(b"an earlier recording")
+    refused = _ptp("record", str(out), "--duration", "0.1")
+    assert refused.returncode == 2 and "exists (--force replaces it" in refused.stderr
+    bad_key = _ptp("record", str(out), "--force", "--key", "ptp//robot0")
+    assert bad_key.returncode == 2 and "ptp record: error:" in bad_key.stderr
+    assert out.read_bytes() == b"an earlier recording" and sorted(p.name for p in tmp_path.iterdir()) == ["rec.mcap"]

@@ -48,6 +48,27 @@ def test_ptp_up_takes_its_options_between_the_names_too():
     assert args.services == ["decoder", "inference"] and args.no_status and str(args.log_dir) == "logs"
 
 
+@pytest.mark.parametrize(
+    "names, says",
+    [(["decoder", "decoder"], "named more than once: decoder"), (["decodr"], "no such service: decodr")],
+)
+def test_ptp_up_refuses_a_service_named_twice_or_unknown_before_starting_any(names, says, capsys):
+    from shared.launcher import parse_args
+
+    with pytest.raises(SystemExit) as exit_:
+        parse_args(names)
+    assert exit_.value.code == 2 and f"ptp up: error: {says}" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("vx", ["9", "nan", "-3.5"])
+def test_ptp_command_refuses_a_velocity_no_command_can_carry_in_one_line(vx, capsys):
+    from shared.ptp_command import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main(["command", vx, "0", "0"])
+    assert exit_.value.code == 2 and f"argument vx: {vx}: must be a number from -3 to 3" in capsys.readouterr().err
+
+
 def test_launcher_restarts_a_crashing_service_with_back_off(tmp_path, monkeypatch):
     from shared import launcher as launcher_module
 
