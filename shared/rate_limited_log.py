@@ -13,6 +13,11 @@ class RateLimitedLog:
         self._logger, self._period, self._clock = logger, period_s, clock
         self._last: dict[str, tuple[float, int]] = {}
 
+    def forget(self, reason: str) -> None:
+        """Drop a reason's record (its next line is logged at once): for reasons made per source,
+        whose source is gone, so that the records stay as many as the sources kept."""
+        self._last.pop(reason, None)
+
     def warning(self, reason: str, message: str) -> None:
         self._log(logging.WARNING, reason, message, exc_info=False)
 

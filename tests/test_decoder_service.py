@@ -162,9 +162,19 @@ def test_gaps_late_and_malformed_input_repair_the_window_without_crashing(setup,
     assert "history window reset" in text and "not newer than the window" in text and "height samples" in text
     core = runner.core
     # the dropped step 45 leaves a gap before 46: a second reset
-    assert core.counts["resets"] == 2 and core.counts["stale"] >= 2 and core.counts["bad_input"] == 1
+    assert core.counts["resets"] == 2 and core.counts["stale"] == 4 and core.counts["bad_input"] == 1
     assert len(core.robots["robot0"].proprio) <= core.params.max_pending
     assert runner.stats.errors == 0
+
+
+def test_each_robots_gap_is_logged_though_another_robots_came_just_before(setup, caplog):
+    bus, runner = make_runner(setup)
+    pairs = list(episode_messages(setup["episode"], 0, STEPS))
+    with caplog.at_level(logging.WARNING):
+        for robot in ("robot0", "robot1"):
+            feed(bus, runner, pairs[:10] + pairs[20:22], robot=robot)  # a 10-step gap each
+    gaps = [r.getMessage() for r in caplog.records if "history window reset" in r.getMessage()]
+    assert runner.core.counts["resets"] == 2 and [g.split(":")[0] for g in gaps] == ["robot0", "robot1"]
 
 
 def test_robots_have_separate_windows(setup):

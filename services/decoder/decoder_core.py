@@ -30,6 +30,10 @@ from shared.service_core import Envelope, HeaderFactory, ServiceCore, started_ov
 
 log = logging.getLogger(__name__)
 
+# Warnings about one robot's input, limited per robot (one robot's flood must not hide another's gap);
+# those about robots refused or evicted, per reason (new names are unbounded).
+ROBOT_LOG_REASONS = ("stale", "pending overflow", "height samples", "gap")
+
 
 @dataclass(frozen=True)
 class CoreParams:
@@ -75,7 +79,8 @@ class DecoderCore(ServiceCore):
         self.headers = HeaderFactory(self.name)
         self.robots: dict[str, _Robot] = {}
         self._messages = 0  # messages stepped: the clock of robot idleness, the same in a replay
-        # A flood of one kind of bad input (a fast replay, a wrong height pattern) logs a line every 5 s.
+        # A flood of one kind of bad input (a fast replay, a wrong height pattern) logs a line every 5 s
+        # per robot (ROBOT_LOG_REASONS).
         self._log = RateLimitedLog(log)
         self.counts = {
             "steps": 0,
@@ -123,6 +128,8 @@ class DecoderCore(ServiceCore):
         """Forget a robot's state and its sequence counts: if it comes back, it starts afresh."""
         del self.robots[robot]
         self.headers.forget(robot)
+        for reason in ROBOT_LOG_REASONS:
+            self._log.forget(f"{reason}:{robot}")
 
     def source_restarted(self, envelope: Envelope, newest_ns: int) -> None:
         r = self.robots.get(envelope.robot)
@@ -156,7 +163,7 @@ class DecoderCore(ServiceCore):
         if newest is not None and stamp <= newest:
             self.counts["stale"] += 1
             self._log.warning(
-                "stale",
+                f"stale:{envelope.robot}",
                 f"{envelope.robot}: {envelope.topic.name} at {stamp} ns is not newer than the window "
                 f"({newest} ns): dropped",
             )
@@ -182,7 +189,7 @@ class DecoderCore(ServiceCore):
                 del d[max(d, key=lambda s: abs(s - stamp))]
                 self.counts["unpaired_dropped"] += 1
                 self._log.warning(
-                    "pending overflow",
+                    f"pending overflow:{robot}",
                     f"{robot}: message without its pair dropped (pending > {self.params.max_pending})",
                 )
 
@@ -192,7 +199,7 @@ class DecoderCore(ServiceCore):
         if o_g.shape[-1] != self.estimator.extero_dim:
             self.counts["bad_input"] += 1
             why = f"{o_g.shape[-1]} height samples, the decoder was trained on {self.estimator.extero_dim}"
-            self._log.warning("height samples", f"{robot}: {why}: step dropped")
+            self._log.warning(f"height samples:{robot}", f"{robot}: {why}: step dropped")
             return []
         step = Step(stamp, o_p, o_g, np.asarray(proprio.foot_contact, dtype=bool))
         admitted = r.window.admit(step, new_segment=proprio.segment_start)
@@ -203,7 +210,9 @@ class DecoderCore(ServiceCore):
                 log.debug("%s: placed anew at %d ns: history window restarted", robot, stamp)
             else:
                 self.counts["resets"] += 1
-                self._log.warning("gap", f"{robot}: gap in the input stream before {stamp} ns: history window reset")
+                self._log.warning(
+                    f"gap:{robot}", f"{robot}: gap in the input stream before {stamp} ns: history window reset"
+                )
         self.counts["steps"] += 1
         est = self._estimate(r, admitted, o_p, o_g)
         valid = len(r.window) >= min(self.params.min_valid_steps, r.window.history)
