@@ -307,6 +307,35 @@ def test_a_checkpoint_of_another_kind_or_role_is_refused_at_start(setup, tmp_pat
         service.build_core(service.Settings(friction_checkpoint=tmp_path / "f.pt", stiffness_checkpoint=stiffness))
 
 
+def test_height_samples_of_another_pattern_than_trained_on_are_refused(setup, tmp_path, caplog):
+    pairs = list(episode_messages(setup["episode"], 0, 30))
+    trained = pairs[0][1].pattern_xy.to_numpy()
+    paths = {}
+    for role in ("friction", "stiffness"):
+        ckpt = Checkpoint.load(setup["paths"][role])
+        paths[role] = tmp_path / f"{role}.pt"
+        dataclasses.replace(ckpt, height_pattern=trained.tolist()).save(paths[role])
+    settings = service.Settings(friction_checkpoint=paths["friction"], stiffness_checkpoint=paths["stiffness"])
+    core = service.build_core(settings)
+    assert np.array_equal(core.height_pattern, trained)
+    bus = InMemoryBus()
+    runner = ServiceRunner(core, spec("decoder"), bus, settings)
+    runner.start()
+    wider = NDArray.from_numpy((trained * 1.5).astype(np.float32))  # as many samples, farther out
+    with caplog.at_level(logging.WARNING):
+        feed(bus, runner, pairs[:10])
+        feed(bus, runner, [(p, h.model_copy(update={"pattern_xy": wider})) for p, h in pairs[10:20]])
+        feed(bus, runner, pairs[20:])
+    stamps = [e.header.stamp_ns // 20_000_000 for e in outputs(bus, topics.DECODER_ESTIMATE)]
+    assert stamps == [*range(10), *range(20, 30)] and core.counts["bad_input"] == 10
+    assert "from where the decoder was trained to read them" in caplog.text
+    # The twin's two networks must have read the same pattern.
+    ckpt = Checkpoint.load(paths["stiffness"])
+    dataclasses.replace(ckpt, height_pattern=(trained * 1.5).tolist()).save(paths["stiffness"])
+    with pytest.raises(ValueError, match="trained on height samples of other patterns"):
+        service.build_core(settings)
+
+
 def test_a_contact_rule_no_foot_can_meet_is_refused_at_start(setup):
     paths = {"friction_checkpoint": setup["paths"]["friction"], "stiffness_checkpoint": setup["paths"]["stiffness"]}
     with pytest.raises(ValueError, match="contact_min 5 exceeds the contact window"):

@@ -173,3 +173,10 @@ def test_decoder_core_compiled_and_torch_runtimes_publish_the_same():
             np.testing.assert_allclose(
                 [a.friction, a.stiffness], [b.friction, b.stiffness], rtol=0, atol=ATOL, equal_nan=False
             )
+
+
+def test_shipped_checkpoints_read_the_height_pattern_the_simulator_samples():
+    from services.simulator.height_sampler import circular_pattern
+
+    twin = TwinEstimator.load(service.SHIPPED_MODELS / "friction.pt", service.SHIPPED_MODELS / "stiffness.pt")
+    np.testing.assert_array_equal(twin.height_pattern, circular_pattern().astype(np.float32))

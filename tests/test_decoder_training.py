@@ -11,6 +11,7 @@ from services.decoder import data_curve, evaluate, train
 from services.decoder.dataset import FRICTION_EDGES, IntervalWeights, WindowSet, load_split
 from services.decoder.episode_replay import episode_messages
 from services.decoder.observation import live_fields, observation, proprio_dim
+from services.decoder.physical_decoder import Checkpoint
 from services.decoder.synthetic_dataset import DT, SAMPLES_PER_FOOT, write_dataset
 
 torch.set_num_threads(1)
@@ -104,6 +105,21 @@ def test_training_lowers_the_loss_and_resumes(dataset, tmp_path):
     # The card lists both runs, so the shipped checkpoint says how it was reached.
     assert [r["from_epoch"] for r in resumed["state"]["runs"]] == [0, 4]
     assert "each resuming the one before" in (tmp_path / "models" / "friction.md").read_text()
+    # The exported checkpoint says where its height samples lay, for the live decoder to check.
+    episode = next(iter(sorted((dataset / "train").glob("*.h5"))))
+    with h5py.File(episode) as f:
+        trained_on = f["pattern_xy"][()]
+    exported = Checkpoint.load(tmp_path / "models" / "friction.pt")
+    np.testing.assert_array_equal(exported.height_pattern, trained_on)
+
+
+def test_training_on_episodes_of_two_height_patterns_is_refused_before_it_starts(tmp_path):
+    root = write_dataset(tmp_path / "data", steps=200)
+    episode = sorted((root / "train").glob("*.h5"))[-1]
+    with h5py.File(episode, "r+") as f:
+        f["pattern_xy"][...] = 2 * f["pattern_xy"][()]
+    with pytest.raises(ValueError, match=f"{episode.stem}: its height samples lie elsewhere"):
+        _train(root, tmp_path, "friction", 1)
 
 
 def test_evaluation_report_has_every_part(dataset, tmp_path):

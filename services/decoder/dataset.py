@@ -39,6 +39,7 @@ class Episode:
     segment_first: np.ndarray  # (T,) index of the first step of t's segment
     path: Path | None = None  # the recording it was read from
     material: np.ndarray | None = None  # (T, 4) material id under each foot (evaluation only)
+    pattern_xy: np.ndarray | None = None  # (N, 2) where the height samples lie around each foot
 
     @property
     def steps(self) -> int:
@@ -53,6 +54,7 @@ class Episode:
 def load_episode(path: Path) -> Episode:
     with h5py.File(path, "r") as f:
         fields = {name: f[name][()] for name in f if name != "pattern_xy"}
+        pattern = f["pattern_xy"][()].astype(np.float32) if "pattern_xy" in f else None
         attrs = dict(f.attrs)
     proprio, extero = observation(fields)
     steps = proprio.shape[0]
@@ -71,7 +73,18 @@ def load_episode(path: Path) -> Episode:
         segment_first=segment_first,
         path=path,
         material=fields["gt_material"].astype(np.int16),
+        pattern_xy=pattern,
     )
+
+
+def height_pattern(episodes: list[Episode]) -> np.ndarray | None:
+    """The height-sample pattern the episodes share (None if they record none): a network trained
+    on them reads heights at those offsets. ValueError if two differ: the data would be mixed."""
+    patterns = [e.pattern_xy for e in episodes if e.pattern_xy is not None]
+    for e in episodes:
+        if e.pattern_xy is not None and not np.array_equal(e.pattern_xy, patterns[0]):
+            raise ValueError(f"{e.name}: its height samples lie elsewhere than the other episodes'")
+    return patterns[0] if patterns else None
 
 
 def _episode_order(path: Path) -> tuple[str, int, str]:

@@ -33,6 +33,8 @@ log = logging.getLogger(__name__)
 # Warnings about one robot's input, limited per robot (one robot's flood must not hide another's gap);
 # those about robots refused or evicted, per reason (new names are unbounded).
 ROBOT_LOG_REASONS = ("stale", "pending overflow", "height samples", "gap")
+# How far a live height sample may lie from its trained offset: float32 rounding, not a new layout.
+PATTERN_TOLERANCE_M = 1e-4
 
 
 @dataclass(frozen=True)
@@ -68,7 +70,12 @@ class _Robot:
 class DecoderCore(ServiceCore):
     name = "decoder"
 
-    def __init__(self, estimator: StreamingTwin | TwinEstimator, params: CoreParams = CoreParams()):
+    def __init__(
+        self,
+        estimator: StreamingTwin | TwinEstimator,
+        params: CoreParams = CoreParams(),
+        height_pattern: np.ndarray | None = None,
+    ):
         if params.contact_min > min(params.contact_window, estimator.history):
             raise ValueError(
                 f"contact_min {params.contact_min} exceeds the contact window ({params.contact_window} steps, "
@@ -76,6 +83,10 @@ class DecoderCore(ServiceCore):
             )
         self.estimator = estimator
         self.params = params
+        # The pattern the networks were trained on (None: not recorded, only the sample count is
+        # checked), and the last pattern bytes found equal to it, so each step compares bytes.
+        self.height_pattern = height_pattern
+        self._pattern_seen = None if height_pattern is None else np.asarray(height_pattern, np.float32).tobytes()
         self.headers = HeaderFactory(self.name)
         self.robots: dict[str, _Robot] = {}
         self._messages = 0  # messages stepped: the clock of robot idleness, the same in a replay
@@ -196,9 +207,9 @@ class DecoderCore(ServiceCore):
     def _process(self, robot: str, r: _Robot, proprio: Proprioception, heights: HeightSamples) -> list[Envelope]:
         o_p, o_g = observation(live_fields(proprio, heights))
         stamp = proprio.header.stamp_ns
-        if o_g.shape[-1] != self.estimator.extero_dim:
+        why = self._unlike_training(heights, o_g.shape[-1])
+        if why:
             self.counts["bad_input"] += 1
-            why = f"{o_g.shape[-1]} height samples, the decoder was trained on {self.estimator.extero_dim}"
             self._log.warning(f"height samples:{robot}", f"{robot}: {why}: step dropped")
             return []
         step = Step(stamp, o_p, o_g, np.asarray(proprio.foot_contact, dtype=bool))
@@ -250,6 +261,21 @@ class DecoderCore(ServiceCore):
             )
             self.counts["labels"] += 1
         return out
+
+    def _unlike_training(self, heights: HeightSamples, samples: int) -> str:
+        """Why these height samples are not what the networks were trained on; '' if they are."""
+        if samples != self.estimator.extero_dim:
+            return f"{samples} height samples, the decoder was trained on {self.estimator.extero_dim}"
+        if self.height_pattern is None or heights.pattern_xy.data == self._pattern_seen:
+            return ""
+        pattern, trained = heights.pattern_xy.to_numpy(), self.height_pattern
+        if pattern.shape != trained.shape:
+            return f"a height pattern of shape {pattern.shape}, the decoder was trained on {trained.shape}"
+        apart = float(np.abs(pattern - trained).max())
+        if apart > PATTERN_TOLERANCE_M:
+            return f"height samples up to {apart:.3f} m from where the decoder was trained to read them"
+        self._pattern_seen = heights.pattern_xy.data
+        return ""
 
     def _estimate(self, r: _Robot, admitted: Admit, o_p: np.ndarray, o_g: np.ndarray) -> TwinEstimate:
         """The twin on the window that now ends with (o_p, o_g)."""

@@ -193,6 +193,8 @@ class Checkpoint:
     config: DecoderConfig
     state: dict
     card: dict = field(default_factory=dict)
+    # (N, 2) offsets of the height samples it was trained on; None: not recorded (older checkpoints).
+    height_pattern: list[list[float]] | None = None
 
     def build(self) -> _WindowModel:
         """The model; ValueError for an unknown kind or weights that do not fit its config."""
@@ -212,11 +214,13 @@ class Checkpoint:
             "config": self.config.to_dict(),
             "state": self.state,
             "card": self.card,
+            "height_pattern": self.height_pattern,
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> Checkpoint:
-        return cls(d["name"], d["kind"], DecoderConfig.from_dict(d["config"]), d["state"], d.get("card", {}))
+        config = DecoderConfig.from_dict(d["config"])
+        return cls(d["name"], d["kind"], config, d["state"], d.get("card", {}), d.get("height_pattern"))
 
     def save(self, path) -> None:
         torch.save(self.to_dict(), path)

@@ -62,4 +62,4 @@ def build_core(settings: Settings) -> DecoderCore:
             estimator = StreamingTwin(twin.friction, twin.stiffness)
         except ValueError as e:
             log.warning("the compiled twin does not support these networks (%s): running them in torch", e)
-    return DecoderCore(estimator, params)
+    return DecoderCore(estimator, params, twin.height_pattern)

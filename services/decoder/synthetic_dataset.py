@@ -48,6 +48,8 @@ def _episode(rng: np.random.Generator, steps: int, scenario: str, samples: int) 
     segment_start[steps // 3] = 1
     foot_xy = np.cumsum(np.full((steps, 4, 3), [0.01, 0.0, 0.0]), axis=0)
     f32 = np.float32
+    # One pattern for every episode, as the simulator's: a ring of `samples` points 10 cm out.
+    ring = np.linspace(0, 2 * np.pi, samples, endpoint=False)
     return {
         "command": np.tile([0.5, 0.0, 0.0], (steps, 1)).astype(f32),
         "base_linear_velocity": rng.normal(0.5, 0.05, (steps, 3)).astype(f32),
@@ -60,7 +62,7 @@ def _episode(rng: np.random.Generator, steps: int, scenario: str, samples: int) 
         "foot_contact": contact,
         "foot_position_world": foot_xy.astype(f32),
         "heights": heights.astype(f32),
-        "pattern_xy": rng.normal(0, 0.1, (samples, 2)).astype(f32),
+        "pattern_xy": (0.1 * np.stack([np.cos(ring), np.sin(ring)], axis=1)).astype(f32),
         "gt_friction": friction,
         "gt_stiffness": stiffness,
         # Generic terrain under every foot for the first third, then a library material, so that

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from services.decoder.dataset import LABEL_FIELDS, WindowSet, label_weights, load_split, manifest
+from services.decoder.dataset import LABEL_FIELDS, WindowSet, height_pattern, label_weights, load_split, manifest
 from services.decoder.model_card import write_card
 from services.decoder.physical_decoder import MODEL_CLASSES, Checkpoint, DecoderConfig
 from services.decoder.report_figures import plot_training_curve
@@ -103,6 +103,7 @@ def train(args: argparse.Namespace) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     train_set = WindowSet(load_split(args.data, "train", args.max_train_hours), args.history, args.model)
     val_set = WindowSet(load_split(args.data, "val"), args.history, args.model)
+    pattern = height_pattern(train_set.episodes + val_set.episodes)  # before training: mixed data fails now
     print(
         f"[{args.model}] train {train_set.hours:.2f} h ({len(train_set)} steps), val {val_set.hours:.2f} h",
         file=sys.stderr,
@@ -208,6 +209,7 @@ def train(args: argparse.Namespace) -> dict:
         "val_hours": val_set.hours,
         "train_seeds": sorted({e.seed for e in train_set.episodes}),
         "val_seeds": sorted({e.seed for e in val_set.episodes}),
+        "height_pattern": pattern,
     }
     if not args.no_export:
         export(args, result)
@@ -248,7 +250,15 @@ def export(args: argparse.Namespace, result: dict) -> None:
         "validation": {k: round(v, 5) for k, v in best.items() if k.startswith("val_")},
     }
     args.export.parent.mkdir(parents=True, exist_ok=True)
-    Checkpoint(args.model, KIND[args.model], result["config"], state["best_state"], card).save(args.export)
+    pattern = result["height_pattern"]
+    Checkpoint(
+        args.model,
+        KIND[args.model],
+        result["config"],
+        state["best_state"],
+        card,
+        None if pattern is None else pattern.tolist(),
+    ).save(args.export)
     plot_training_curve(state["history"], args.export.with_name(f"{args.model}_training.png"), args.model)
     write_card(args.export, card)
     print(f"[{args.model}] exported {args.export}", file=sys.stderr)

@@ -43,9 +43,10 @@ def check_twin(friction: PhysicalDecoder, stiffness: PhysicalDecoder) -> None:
 
 
 class TwinEstimator:
-    def __init__(self, friction: PhysicalDecoder, stiffness: PhysicalDecoder):
+    def __init__(self, friction: PhysicalDecoder, stiffness: PhysicalDecoder, height_pattern: np.ndarray | None = None):
         check_twin(friction, stiffness)
         self.friction, self.stiffness = friction.eval(), stiffness.eval()
+        self.height_pattern = height_pattern  # (N, 2) the networks were trained on; None: not recorded
         self.history = friction.cfg.history
         self.proprio_dim, self.extero_dim = friction.cfg.proprio_dim, friction.cfg.extero_dim
 
@@ -53,7 +54,7 @@ class TwinEstimator:
     def load(cls, friction_path: Path, stiffness_path: Path) -> TwinEstimator:
         """The twin from its two checkpoints; ValueError for one of another kind or role (the
         baseline, or friction and stiffness swapped), which would otherwise run and be wrong."""
-        nets = []
+        nets, patterns = [], []
         for role, path in (("friction", friction_path), ("stiffness", stiffness_path)):
             ckpt = Checkpoint.load(path)
             if (ckpt.kind, ckpt.name) != (PhysicalDecoder.kind, role):
@@ -61,7 +62,11 @@ class TwinEstimator:
                     f"{path}: a {ckpt.kind} network for {ckpt.name}, not the {PhysicalDecoder.kind} network for {role}"
                 )
             nets.append(ckpt.build())
-        return cls(*nets)
+            if ckpt.height_pattern is not None:
+                patterns.append(np.asarray(ckpt.height_pattern, np.float32))
+        if len(patterns) == 2 and not np.array_equal(*patterns):
+            raise ValueError(f"{friction_path} and {stiffness_path} were trained on height samples of other patterns")
+        return cls(*nets, height_pattern=patterns[0] if patterns else None)
 
     @torch.inference_mode()
     def estimate(self, proprio: np.ndarray, extero: np.ndarray, valid: np.ndarray) -> TwinEstimate:
