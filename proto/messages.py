@@ -351,7 +351,9 @@ class TrainingBatch(Message):
     labels: NDArray = Field(description="float32 (N, 2) friction, stiffness; NaN = unlabelled channel")
     context_features: NDArray = Field(description="float32 (M, C) features of random pixels of the same nodes")
     node_count: int = Field(ge=0)
-    supervised_node_count: int = Field(ge=0)
+    supervised_node_count: int = Field(
+        ge=0, description="supervised nodes the batch could draw from: those of the newest node's feature width"
+    )
 
     @model_validator(mode="after")
     def _shapes(self) -> TrainingBatch:

@@ -169,6 +169,9 @@ def test_missing_dinov2_checkpoint_says_where_and_how(tmp_path):
     (tmp_path / "hf" / "config.json").write_text("{}")
     with pytest.raises(CheckpointMissing, match="transformers"):
         load_dinov2(tmp_path / "hf")
+    renamed = tmp_path / "dinov2_vits14.pt"  # a checkpoint file by another name is taken as it is
+    torch.save(_tiny_dinov2().state_dict(), renamed)
+    assert load_dinov2(renamed).embed_dim == 64
     bad = tmp_path / "bad.pth"
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="cannot read"):
@@ -181,3 +184,22 @@ def test_missing_dinov2_checkpoint_says_where_and_how(tmp_path):
     torch.save(state, bad)
     with pytest.raises(ValueError, match="registers are not supported.*register_tokens"):
         load_dinov2(bad)
+
+
+@pytest.mark.parametrize("size", [(480, 640), (100, 150), (224, 224)])
+@pytest.mark.parametrize("resize, crop, out", [(224, 224, 56), (256, 224, 56), (225, 225, 45)])
+def test_image_content_lands_in_the_features_where_their_camera_model_puts_it(size, resize, crop, out):
+    # A bright square's lightness centroid in the feature map against the output camera's projection
+    # of its centre: the resize, crop and pooling must move content as camera() moves intrinsics.
+    h, w = size
+    extractor = FilterBankExtractor(resize=resize, crop=crop, out=out)
+    unit = CameraModel(width=w, height=h, fx=1, fy=1, cx=0, cy=0, T_world_camera=list(np.eye(4).ravel()))
+    cam = extractor.geometry(h, w).camera(unit)  # pixel u of the input lies at fx * u + cx of the output
+    u, v, r = int(w * 0.55), int(h * 0.45), 6 if min(h, w) > 200 else 3
+    image = np.zeros((h, w, 3), np.uint8)
+    image[v - r : v + r + 1, u - r : u + r + 1] = 255
+    lightness = extractor(image)[0]
+    lightness -= lightness.min()
+    rows, cols = np.mgrid[: lightness.shape[0], : lightness.shape[1]]
+    centroid = np.array([(lightness * cols).sum(), (lightness * rows).sum()]) / lightness.sum()
+    np.testing.assert_allclose(centroid, [cam.fx * u + cam.cx, cam.fy * v + cam.cy], atol=0.15)

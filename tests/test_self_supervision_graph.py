@@ -130,6 +130,14 @@ def test_farthest_eviction_takes_nodes_of_another_world_frame_first(make_graph):
     assert sorted((n.frame_id, n.stamp_ns) for n in g.nodes.values()) == [("world", 1), ("world", 3)]
 
 
+def test_a_frame_whose_last_node_was_evicted_is_not_measured_from_the_node_given_its_id(make_graph):
+    g = make_graph(d_main=0.5, max_nodes=1)
+    first = g.add_features(features_at(0.0, 1))
+    other = g.add_features(features_at(0.0, 2, frame="another-world"))  # evicts first; SQLite reuses its id
+    assert other.id == first.id
+    assert g.add_features(features_at(0.3, 3)) is not None, "world's last node is gone: nothing to be near"
+
+
 def test_a_foothold_labels_only_nodes_of_its_own_world_frame(tmp_path):
     path = tmp_path / "graph.sqlite"
     g = MissionGraph(GraphStore(path), d_main=1.0)
@@ -210,6 +218,10 @@ def test_batch_holds_supervised_pixels_with_their_features_and_labels(make_graph
     # features identify the node (1.0 or 2.0), labels are the footholds'
     assert set(np.unique(batch.features)) == {1.0, 2.0}
     assert {tuple(r) for r in batch.labels.tolist()} == {(0.25, 3.0), (0.75, 9.0)}
+    # ...each with its own node's features: the foothold b does not see labels a's pixels only
+    of_b, only_a = batch.features[:, 0] == 2.0, (batch.labels == (0.25, 3.0)).all(axis=1)
+    assert of_b.any() and (batch.labels[of_b] == (0.75, 9.0)).all()
+    assert only_a.any() and (batch.features[only_a] == 1.0).all()
     assert batch.context_features.shape == batch.features.shape
     assert 3.0 not in batch.context_features  # context comes from the chosen nodes only
 

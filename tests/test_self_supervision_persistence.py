@@ -162,7 +162,7 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
 
     import pytest
 
-    from services.self_supervision.graph_store import STORE_VERSION, StoreError
+    from services.self_supervision.graph_store import SCHEMA, STORE_VERSION, StoreError
 
     corrupt = tmp_path / "corrupt.sqlite"
     corrupt.write_bytes(b"not a database at all" * 100)
@@ -177,12 +177,16 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
     with sqlite3.connect(other_v1) as db:
         db.execute("CREATE TABLE nodes (id INTEGER PRIMARY KEY, stamp_ns INTEGER)")
         db.execute("PRAGMA user_version = 1")
+    no_cascade = tmp_path / "no_cascade.sqlite"  # the columns all right, but evictions would keep labels
+    with sqlite3.connect(no_cascade) as db:
+        db.executescript(SCHEMA.replace("ON DELETE CASCADE", ""))
+        db.execute(f"PRAGMA user_version = {STORE_VERSION}")
 
     def contents(path):  # the file and its WAL: a write may land in the WAL first
         wal = path.with_name(path.name + "-wal")
         return path.read_bytes(), wal.read_bytes() if wal.exists() else None
 
-    for path in (corrupt, newer, other, other_v1):
+    for path in (corrupt, newer, other, other_v1, no_cascade):
         before = contents(path)
         with pytest.raises(StoreError, match=str(path)):
             GraphStore(path)

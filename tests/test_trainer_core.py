@@ -258,6 +258,33 @@ def test_a_checkpoint_from_before_run_nonces_resumes_its_run_with_nonce_0(tmp_pa
     resumed.close()
 
 
+def test_a_checkpoint_that_cannot_be_written_costs_no_weights_or_stats(tmp_path, graph_core, monkeypatch):
+    from services.trainer import trainer_core
+
+    core = trainer(tmp_path, checkpoint_every=2, publish_every=2)
+    train(core, graph_core, 1)
+
+    def disk_full(path, state):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(trainer_core, "save_checkpoint", disk_full)
+    out = train(core, graph_core, 1)  # step 2: publishes and checkpoints
+    assert [e.topic for e in out] == [t.TRAINING_STATS, t.WEIGHTS] and out[1].message.version == 1
+    assert core.status_detail()["checkpoint_failures"] == 1
+    monkeypatch.undo()
+    core.close()
+
+
+def test_error_statistics_not_yet_measured_resume_as_not_measured(tmp_path, graph_core):
+    core = trainer(tmp_path)
+    core.close()  # nothing trained: no checkpoint
+    core = trainer(tmp_path, checkpoint_every=1)
+    train(core, graph_core, 1)
+    core.errors.seen = False  # as after a first step whose every update was skipped
+    core.close()
+    assert not trainer(tmp_path).errors.seen
+
+
 def test_an_unreadable_run_record_is_ignored(tmp_path, graph_core):
     (tmp_path / "ckpt.pt.run_id").write_text("not a number")
     core = trainer(tmp_path)

@@ -148,7 +148,7 @@ def resolve_checkpoint(path: Path | None) -> Path:
     p = default_checkpoint() if path is None else Path(path).expanduser()
     candidates = (
         [p]
-        if p.suffix == ".pth"
+        if p.suffix == ".pth" or p.is_file()  # a checkpoint by another name is taken as it is
         else [p / CHECKPOINT_NAME, p / "checkpoints" / CHECKPOINT_NAME, p / "hub" / "checkpoints" / CHECKPOINT_NAME]
     )
     for c in candidates:

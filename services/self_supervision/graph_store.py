@@ -117,7 +117,9 @@ class StoreError(ValueError):
     """A store file this code cannot use as it is; the file is left untouched."""
 
 
-def _columns(db: sqlite3.Connection) -> dict[str, list[tuple]]:
+def _layout(db: sqlite3.Connection) -> dict[str, tuple[list[tuple], list[tuple]]]:
+    """Each table's columns and foreign keys: a labels table without ON DELETE CASCADE would keep
+    an evicted node's labels, for the next node given its id."""
     # sqlite_* tables are SQLite's own (ANALYZE statistics, for one), not the store's layout.
     tables = [
         r[0]
@@ -125,13 +127,19 @@ def _columns(db: sqlite3.Connection) -> dict[str, list[tuple]]:
             "SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite\\_%' ESCAPE '\\' ORDER BY name"
         )
     ]
-    return {t: [tuple(c[1:]) for c in db.execute(f"PRAGMA table_info({t})")] for t in tables}
+    return {
+        t: (
+            [tuple(c[1:]) for c in db.execute(f"PRAGMA table_info({t})")],
+            sorted(tuple(k[2:]) for k in db.execute(f"PRAGMA foreign_key_list({t})")),
+        )
+        for t in tables
+    }
 
 
-def _expected_columns() -> dict[str, list[tuple]]:
+def _expected_layout() -> dict[str, tuple[list[tuple], list[tuple]]]:
     with closing(sqlite3.connect(":memory:")) as db:
         db.executescript(SCHEMA)
-        return _columns(db)
+        return _layout(db)
 
 
 class GraphStore:
@@ -172,7 +180,7 @@ class GraphStore:
             self._db.execute(f"PRAGMA user_version = {STORE_VERSION}")
 
     def _check_layout(self) -> None:
-        found, expected = _columns(self._db), _expected_columns()
+        found, expected = _layout(self._db), _expected_layout()
         if any(table not in expected or columns != expected[table] for table, columns in found.items()):
             raise StoreError(
                 f"{self.path}: its tables are not the layout this ptp writes; move it aside or point store_path elsewhere"

@@ -87,7 +87,7 @@ class BatchArrays:
     labels: np.ndarray  # (N, 2) float32
     context_features: np.ndarray  # (M, C) float32, random pixels of the same nodes
     node_count: int
-    supervised_node_count: int
+    supervised_node_count: int  # those the batch could draw from (of the newest feature width)
 
 
 class MissionGraph:
@@ -163,6 +163,8 @@ class MissionGraph:
         )
         for victim in evicted:
             del self.nodes[victim]
+        # SQLite may give the new node an evicted one's id: no frame may keep that id as its last.
+        self._last_in_frame = {f: i for f, i in self._last_in_frame.items() if i not in evicted}
         node = MissionNode(node_id, msg.header.stamp_ns, msg.frame_seq, msg.camera, msg.pose, features, frame, pinhole)
         for fp in footprints:
             node.add(fp)
@@ -272,7 +274,7 @@ class MissionGraph:
         for k, node in enumerate(chosen):
             sel = context_owner == k
             context[sel] = node.features[rng.integers(0, node.features.shape[0], size=int(sel.sum()))]
-        return BatchArrays(features, labels, context, len(self.nodes), len(supervised))
+        return BatchArrays(features, labels, context, len(self.nodes), len(candidates))
 
 
 def _footprint(

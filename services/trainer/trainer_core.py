@@ -106,6 +106,7 @@ class TrainerCore(ServiceCore):
         self.run_nonce = 0  # drawn when the run starts, kept when it resumes
         self.requests = 0
         self.skipped_updates = 0
+        self.checkpoint_failures = 0
         self.errors = RunningError(config.error_momentum)
         self._stamp_ns = 0
         self._stamps: deque[int] = deque(maxlen=RATE_WINDOW_STEPS)
@@ -126,7 +127,9 @@ class TrainerCore(ServiceCore):
             net = network_from_state(state["architecture"], state["model"])
             if net.hidden != tuple(self.config.hidden):  # this run asks for another network
                 raise ValueError(f"its hidden layers {net.hidden} are not this run's {tuple(self.config.hidden)}")
-            errors = RunningError(self.config.error_momentum, state["error_mean"], state["error_second_moment"], True)
+            # A checkpoint from before `error_seen` was kept had measured errors unless its mean is 0.
+            seen = bool(state.get("error_seen", state["error_mean"] != 0.0))
+            errors = RunningError(self.config.error_momentum, state["error_mean"], state["error_second_moment"], seen)
             self._build(net)
             self.optimizer.load_state_dict(state["optimizer"])
             # Adam's saved state keeps the old run's lr and weight decay; the settings say this run's.
@@ -172,6 +175,7 @@ class TrainerCore(ServiceCore):
                 "requests": self.requests,
                 "error_mean": self.errors.mean,
                 "error_second_moment": self.errors.second_moment,
+                "error_seen": self.errors.seen,
             },
         )
 
@@ -314,7 +318,11 @@ class TrainerCore(ServiceCore):
                 )
             )
         if self.step_count % self.config.checkpoint_every == 0:
-            self.checkpoint()
+            try:
+                self.checkpoint()
+            except OSError as exc:  # a full disk: this step's weights and stats still go out
+                self.checkpoint_failures += 1
+                log.error("checkpoint at step %d not written (%s); training goes on", self.step_count, exc)
         return out
 
     @torch.no_grad()
@@ -341,6 +349,7 @@ class TrainerCore(ServiceCore):
             "step": self.step_count,
             "model_version": self.version,
             "skipped_updates": self.skipped_updates,
+            "checkpoint_failures": self.checkpoint_failures,
             "supervised_error_mean": self.errors.mean,
             "supervised_error_std": self.errors.std,
         }
