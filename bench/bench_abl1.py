@@ -22,7 +22,7 @@ def run() -> list[tuple[str, str, str]]:
     op, level = TARGETS["iou_gmm_at_step_20"]
 
     def reached(which: str) -> str:
-        step = ablation.first_step_reaching(level, which)
+        step = ablation.step_staying_at(level, which)
         return f"step {step}" if step is not None else f"not by step {STEPS}"
 
     where = f"lockstep outdoor mission, {SECONDS:.0f} s, {ablation.images} held-out images"

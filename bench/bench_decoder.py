@@ -46,13 +46,13 @@ def _timed(fn, repeats: int) -> float:
     return (time.perf_counter() - t0) / repeats * 1e3
 
 
-def _core_ms(estimator: StreamingTwin | TwinEstimator, envelopes: list[Envelope]) -> float:
-    """ms per step of a fresh service core once its window is full (the first 60 steps fill it)."""
+def _core_ms(estimator: StreamingTwin | TwinEstimator, envelopes: list[Envelope], untimed: int) -> float:
+    """ms per step of a fresh service core on the steps after the first `untimed`."""
     core = DecoderCore(estimator)
-    for e in envelopes[:120]:
+    for e in envelopes[: 2 * untimed]:
         core.step(e)
-    rest = iter(envelopes[120:])
-    return _timed(lambda: (core.step(next(rest)), core.step(next(rest))), (len(envelopes) - 120) // 2)
+    rest = iter(envelopes[2 * untimed :])
+    return _timed(lambda: (core.step(next(rest)), core.step(next(rest))), len(envelopes) // 2 - untimed)
 
 
 def run() -> list[tuple[str, str, str]]:
@@ -62,8 +62,10 @@ def run() -> list[tuple[str, str, str]]:
     default = Settings().runtime
     samples = estimator.extero_dim // 4
     with tempfile.TemporaryDirectory() as tmp:
-        write_dataset(Path(tmp), steps=300, seeds={"train": [1]}, samples_per_foot=samples)
+        write_dataset(Path(tmp), steps=600, seeds={"train": [1]}, samples_per_foot=samples)
         pairs = list(episode_messages(next((Path(tmp) / "train").glob("*.h5"))))
+    # Timed once the window is full after the episode's last segment start (which restarts it).
+    untimed = max(t for t, (p, _h) in enumerate(pairs) if p.segment_start) + estimator.history + 10
     print(f"bench_decoder: {which}, {samples} height samples per foot, 1 torch thread", file=sys.stderr)
 
     envelopes = [
@@ -74,11 +76,11 @@ def run() -> list[tuple[str, str, str]]:
     core_ms = dict.fromkeys(runtimes, math.inf)
     for _ in range(ROUNDS):
         for name, twin in runtimes.items():
-            core_ms[name] = min(core_ms[name], _core_ms(twin, envelopes))
+            core_ms[name] = min(core_ms[name], _core_ms(twin, envelopes, untimed))
     ratio = core_ms["torch"] / core_ms["compiled"]
     print(
         f"  service core, one robot: compiled {core_ms['compiled']:.2f} ms/step, torch {core_ms['torch']:.2f} ms/step"
-        f" ({ratio:.1f}x), best of {ROUNDS} rounds of {(len(envelopes) - 120) // 2} steps",
+        f" ({ratio:.1f}x), best of {ROUNDS} rounds of {len(pairs) - untimed} steps",
         file=sys.stderr,
     )
 

@@ -210,14 +210,14 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
         fric_err.extend(np.abs(pixels.friction.ravel()[ok] - lab[ok, 0]))
         known = ok & np.isin(mat, list(material_mean))
         floor_err.extend(np.abs(np.array([material_mean[m] for m in mat[known]]) - lab[known, 0]))
-    print(f"  GMM IoU {np.mean(iou_gmm):.3f}, WVN IoU {np.mean(iou_wvn):.3f}", file=sys.stderr)
+    print(f"  GMM IoU {np.nanmean(iou_gmm):.3f}, WVN IoU {np.nanmean(iou_wvn):.3f}", file=sys.stderr)
     return [
         (
             "vision proxy (filterbank, rendered outdoor): GMM mask IoU",
             "(closed loop: >= 0.82)",
-            f"{np.mean(iou_gmm):.3f}",
+            f"{np.nanmean(iou_gmm):.3f}",
         ),
-        ("vision proxy: WVN baseline (mean + 2 std) mask IoU", "(report)", f"{np.mean(iou_wvn):.3f}"),
+        ("vision proxy: WVN baseline (mean + 2 std) mask IoU", "(report)", f"{np.nanmean(iou_wvn):.3f}"),
         (
             "vision proxy: friction error on GMM-confident pixels",
             "(closed loop: <= 0.05)",

@@ -72,9 +72,13 @@ class AblationCurve:
         before = [v for s, v in zip(self.steps, values, strict=True) if s <= step]
         return before[-1] if before else None
 
-    def first_step_reaching(self, level: float, which: str = "gmm") -> int | None:
+    def step_staying_at(self, level: float, which: str = "gmm") -> int | None:
+        """The first step from which the IoU never falls below `level` again (None if it ends below)."""
         values = self.iou_gmm if which == "gmm" else self.iou_baseline
-        return next((s for s, v in zip(self.steps, values, strict=True) if v >= level), None)
+        since = None
+        for s, v in zip(self.steps, values, strict=True):
+            since = (since if since is not None else s) if v >= level else None
+        return since
 
     def summary(self) -> dict[str, float | int | None]:
         return {
@@ -85,8 +89,8 @@ class AblationCurve:
             "materials": self.materials,
             "iou_gmm_at_step_20": self.at_step(20),
             "iou_baseline_at_step_20": self.at_step(20, "baseline"),
-            "first_step_gmm_iou_0.8": self.first_step_reaching(0.8),
-            "first_step_baseline_iou_0.8": self.first_step_reaching(0.8, "baseline"),
+            "gmm_iou_0.8_from_step": self.step_staying_at(0.8),
+            "baseline_iou_0.8_from_step": self.step_staying_at(0.8, "baseline"),
             "iou_gmm_final": self.iou_gmm[-1] if self.iou_gmm else None,
             "iou_baseline_final": self.iou_baseline[-1] if self.iou_baseline else None,
         }
@@ -215,7 +219,13 @@ def _score(weights: ModelWeights, dataset: list[_Image], confidence: ConfidenceR
         mask, baseline = model.masks(model.predict(image.features, image.shape).errors, confidence)
         gmm_iou.append(iou(mask.mask, image.truth))
         baseline_iou.append(iou(baseline.mask, image.truth))
-    return weights.step, float(np.mean(gmm_iou)), float(np.mean(baseline_iou))
+    # An image whose truth and mask are both empty has no IoU (NaN): it is left out of the mean.
+    return weights.step, _mean_iou(gmm_iou), _mean_iou(baseline_iou)
+
+
+def _mean_iou(values: list[float]) -> float:
+    scored = [v for v in values if np.isfinite(v)]
+    return float(np.mean(scored)) if scored else float("nan")
 
 
 def plot_ablation(curve: AblationCurve, path: Path) -> None:
@@ -274,7 +284,7 @@ def main(argv=None) -> int:
 
     print(
         f"abl1 ({args.hold_out}): IoU at step 20 {iou_text('iou_gmm_at_step_20')} "
-        f"(WVN {iou_text('iou_baseline_at_step_20')}), first >= 0.8 at step {summary['first_step_gmm_iou_0.8']}; "
+        f"(WVN {iou_text('iou_baseline_at_step_20')}), >= 0.8 from step {summary['gmm_iou_0.8_from_step']}; "
         f"wrote {figure}",
         file=sys.stderr,
     )

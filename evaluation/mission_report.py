@@ -156,6 +156,12 @@ def write_report(
         name: {"target": f"{op} {value}", "measured": measured[name], "met": _met(op, value, measured[name])}
         for name, (op, value) in TARGETS.items()
     }
+    pixels, constant = vision["friction_range_pixels"], vision["friction_range_error_constant_label"]
+    targets["friction_range_error_confident"]["note"] = (
+        f"scored pixels by the range their truth is in: {_fmt(pixels)}; one constant, the mean decoder label, "
+        f"scores {_fmt(constant)}"
+        + ("; with no WB pixel any prediction in GROUND's (0.3, 1.0) scores 0" if not pixels["WB"] else "")
+    )
     # The same IoU read online, where it also waits for the robot to reach each material.
     targets["iou_gmm_at_step_20_online"] = {
         "target": "(reported)",
@@ -237,6 +243,7 @@ def _markdown(report: dict, scorer: MissionScorer) -> str:
     for name, t in report["targets"].items():
         met = {True: "yes", False: "**no**", None: "-"}[t["met"]]
         lines.append(f"| {name} | {t['target']} | {_fmt(t['measured'])} | {met} |")
+    lines += [""] + [f"- {name}: {t['note']}" for name, t in report["targets"].items() if "note" in t]
     lines += [
         "",
         "## Vision (confidence mask and dense prediction)",

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from evaluation.range_error import friction_range_error
+from evaluation.range_error import FRICTION_RANGES, friction_range_error
 from proto import messages as m
 from proto.messages import FOOT_NAMES, PHYSICAL_RANGE
 from services.decoder.stable_contact import MIN_IN, WINDOW, stable_contact
@@ -47,6 +47,8 @@ class FrameScore:
     iou_baseline: float
     friction_error: float  # mean |pred - truth| on confident terrain pixels (NaN if none)
     friction_range_error: float  # the paper's range-based error on the same pixels
+    # The same error of one constant, the mean decoder label so far: what reading no image scores.
+    friction_range_error_constant: float
     friction_error_vs_labels: float  # |pred - mean decoder label of the pixel's material|
     stiffness_error: float
     confident_fraction: float
@@ -73,9 +75,11 @@ def scored_prediction(pred: np.ndarray, truth: np.ndarray, parameter: str) -> np
 
 
 def iou(mask: np.ndarray, truth: np.ndarray) -> float:
+    """NaN when both are empty (nothing known in view, nothing confident): no overlap to score,
+    and counting it as 1 would flatter a mean."""
     union = np.logical_or(mask, truth).sum()
     if union == 0:
-        return 1.0
+        return float("nan")
     return float(np.logical_and(mask, truth).sum() / union)
 
 
@@ -138,6 +142,10 @@ class MissionScorer:
     status: dict[str, m.ServiceStatus] = field(default_factory=dict)
     footholds: int = 0
     label_sums: dict[int, list[float]] = field(default_factory=dict)  # material -> [friction sum, count]
+    # The range error's pixels (confident terrain, trained weights) by the range their truth is in:
+    # with no WB pixel the error says nothing of low friction, and with GROUND alone any
+    # prediction in (0.3, 1.0) scores 0.
+    range_scene_pixels: dict[str, int] = field(default_factory=lambda: {"WB": 0, "between": 0, "GROUND": 0})
     # Confident terrain pixels of frames with trained weights, by (material, true friction).
     floor_weights: dict[tuple[int, float], float] = field(default_factory=dict)  # see appearance_floor
     # Frame seq -> material id at the prediction pixels, the most recent MATERIAL_MAPS_KEPT frames.
@@ -270,7 +278,16 @@ class MissionScorer:
         # physical value could lie inside one).
         raw = pred.friction.to_numpy()
         range_err = float(friction_range_error(raw[sel], truth[sel]).mean()) if sel.any() else float("nan")
+        labelled = sum(n for _total, n in self.label_sums.values())
+        range_constant = float("nan")
+        if sel.any() and labelled:
+            constant = np.full(int(sel.sum()), sum(total for total, _n in self.label_sums.values()) / labelled)
+            range_constant = float(friction_range_error(constant, truth[sel]).mean())
         if pred.model_version > 0:
+            wb, ground = truth[sel] <= FRICTION_RANGES["WB"][1], truth[sel] >= FRICTION_RANGES["GROUND"][0]
+            self.range_scene_pixels["WB"] += int(wb.sum())
+            self.range_scene_pixels["GROUND"] += int(ground.sum())
+            self.range_scene_pixels["between"] += int((~wb & ~ground).sum())
             pairs, counts = np.unique(np.stack((material[sel], truth[sel]), axis=1), axis=0, return_counts=True)
             for (mid, value), share in zip(pairs.tolist(), (counts / max(counts.sum(), 1)).tolist(), strict=True):
                 key = (int(mid), value)
@@ -291,6 +308,7 @@ class MissionScorer:
             iou_baseline=iou(baseline, truth_id),
             friction_error=friction_error,
             friction_range_error=range_err,
+            friction_range_error_constant=range_constant,
             friction_error_vs_labels=label_err,
             stiffness_error=stiffness_error,
             confident_fraction=float(confident.mean()),
@@ -334,6 +352,18 @@ class MissionScorer:
     def trained_frames(self) -> list[FrameScore]:
         return [f for f in self.frames if f.model_version > 0]
 
+    def _iou_per_period(self, frames: list[FrameScore], period_s: float) -> list[float | None]:
+        """Mean GMM IoU of `frames` in each `period_s` of data time from the first frame scored (None
+        for a period without a scored frame)."""
+        if not frames:
+            return []
+        start = self.frames[0].stamp_ns
+        bins: dict[int, list[float]] = {}
+        for f in frames:
+            bins.setdefault(int((f.stamp_ns - start) / 1e9 // period_s), []).append(f.iou_gmm)
+        means = [[v for v in bins.get(i, []) if np.isfinite(v)] for i in range(max(bins) + 1)]
+        return [round(float(np.mean(v)), 3) if v else None for v in means]
+
     def vision_summary(self) -> dict[str, float | int | None]:
         trained = self.trained_frames()
         late = trained[len(trained) // 2 :]
@@ -353,10 +383,13 @@ class MissionScorer:
             "iou_gmm_second_half": mean(f.iou_gmm for f in late),
             "iou_baseline_second_half": mean(f.iou_baseline for f in late),
             "friction_range_error_confident": mean(f.friction_range_error for f in trained),
+            "friction_range_error_constant_label": mean(f.friction_range_error_constant for f in trained),
+            "friction_range_pixels": dict(self.range_scene_pixels),
             "friction_error_confident": mean(f.friction_error for f in trained),
             "friction_error_vs_labels": mean(f.friction_error_vs_labels for f in trained),
             "friction_appearance_floor": appearance_floor(self.floor_weights, self.floor_frames),
             "stiffness_error_confident": mean(f.stiffness_error for f in trained),
+            "iou_gmm_per_15s": self._iou_per_period(trained, 15.0),
             "iou_gmm_at_step_20_online": mean(around_20),
             "iou_baseline_at_step_20_online": mean(around_20_baseline),
             "materials_visited": len(self.visited),

@@ -304,3 +304,14 @@ def test_shared_error_is_the_correlation_of_signed_errors_and_the_error_of_the_a
     assert opposite["error_correlation"] == pytest.approx(-1.0)
     assert opposite["mae_of_the_average"] == pytest.approx(0.0)  # opposite errors cancel
     assert shared_error(truth, ours, None) is None
+
+
+def test_models_of_two_history_lengths_are_not_scored_on_one_window_set():
+    from services.decoder.physical_decoder import DecoderConfig
+
+    def checkpoint(history):
+        return Checkpoint("friction", "twin", DecoderConfig(proprio_dim=4, extero_dim=4, history=history), {})
+
+    assert evaluate.one_history({"friction": checkpoint(50), "baseline": checkpoint(50)}) == 50
+    with pytest.raises(ValueError, match="need one history length"):
+        evaluate.one_history({"friction": checkpoint(50), "baseline": checkpoint(20)})

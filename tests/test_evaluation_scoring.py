@@ -63,6 +63,7 @@ def test_iou():
     a = np.array([[1, 1, 0, 0]], bool)
     b = np.array([[0, 1, 1, 0]], bool)
     assert iou(a, b) == 1 / 3 and iou(a, a) == 1.0
+    assert np.isnan(iou(a & False, b & False)), "nothing known, nothing confident: no IoU, not a perfect one"
 
 
 def _env(topic, msg):
@@ -99,6 +100,9 @@ def test_scorer_matches_by_stamp_and_seq_and_scores_against_visited_materials():
         s.observe(_env(t.GT_FEET, gt.model_copy(update={"header": _h(stamp)})))
         s.observe(_env(t.PROPRIOCEPTION, proprio.model_copy(update={"header": _h(stamp), "foot_contact": contact})))
     assert s.visited == {1: 30}  # stable contact (3 of the last 5 steps, in contact now) visits
+    # One foothold label, 0.1 on material 1: the constant the range error is compared with.
+    label = sample(m.FootholdLabel).model_copy(update={"header": _h(30), "foot": 0, "friction": 0.1})
+    s.observe(_env(t.FOOTHOLD, label))
 
     # A 4x4 camera frame: left half material 1 (visited), right half material 2, top row scenery.
     material = np.array([[-1, -1, -1, -1], [1, 1, 2, 2], [1, 1, 2, 2], [1, 1, 2, 2]], np.int32)
@@ -138,6 +142,9 @@ def test_scorer_matches_by_stamp_and_seq_and_scores_against_visited_materials():
     # The overlay's image is sampled at the prediction's pixels as the truth is (here the same grid).
     np.testing.assert_array_equal(s.samples[0].image_at_prediction, frame.image.to_numpy())
     assert abs(f.friction_error - 0.1) < 1e-6 and f.friction_range_error == 0.0
+    # The constant 0.1 lies 0.2 below GROUND, where every scored truth is.
+    assert f.friction_range_error_constant == pytest.approx(0.2)
+    assert s.range_scene_pixels == {"WB": 0, "between": 0, "GROUND": 7}
     assert s.floor_frames == 1
     assert s.floor_weights == pytest.approx({(1, np.float32(0.8).item()): 6 / 7, (2, np.float32(0.8).item()): 1 / 7})
     assert s.vision_summary()["friction_appearance_floor"] == 0.0  # one friction per material
@@ -154,6 +161,9 @@ def test_scorer_matches_by_stamp_and_seq_and_scores_against_visited_materials():
     for topic, msg in ((t.DENSE_PREDICTION, nan_pred), (t.GT_IMAGE, gt_04), (t.CAMERA, frame_8)):
         s.observe(_env(topic, msg))
     assert s.frames[1].friction_range_error == pytest.approx(0.3) and s.frames[1].friction_error == pytest.approx(0.6)
+    summary = s.vision_summary()
+    assert summary["friction_range_pixels"] == {"WB": 0, "between": 0, "GROUND": 14}
+    assert summary["iou_gmm_per_15s"] == [round(6 / 7, 3)]  # both frames in the first 15 s
 
 
 def test_appearance_floor_is_the_spread_of_truth_within_each_material():
@@ -183,8 +193,10 @@ def test_ablation_curve_reads_the_iou_of_the_weights_served_at_a_step():
     )
     assert curve.at_step(1) is None  # no weights published yet
     assert curve.at_step(5) == 0.85 and curve.at_step(5, "baseline") == 0.5
-    assert curve.first_step_reaching(0.8) == 4 and curve.first_step_reaching(0.8, "baseline") == 6
-    assert curve.first_step_reaching(0.95) is None
+    assert curve.step_staying_at(0.8) == 4 and curve.step_staying_at(0.8, "baseline") == 6
+    assert curve.step_staying_at(0.95) is None
+    dips = AblationCurve(**{**curve.__dict__, "steps": [2, 4, 6, 8], "iou_gmm": [0.85, 0.7, 0.82, 0.9]})
+    assert dips.step_staying_at(0.8) == 6, "from the step after which it stays, not its first crossing"
     assert curve.at_step(20) is None  # the run stopped at step 6
     assert curve.at_step(6) == 0.9 and curve.summary()["iou_gmm_final"] == 0.9
 

@@ -123,13 +123,21 @@ def curve_point(mae: dict[str, dict[str, float | None]]) -> dict[str, float | No
     }
 
 
+def one_history(checkpoints: dict[str, Checkpoint]) -> int:
+    """The history length of every model compared: one window set scores them all, the same
+    windows for each."""
+    histories = {name: c.config.history for name, c in checkpoints.items()}
+    if len(set(histories.values())) > 1:
+        raise ValueError(f"the models compared need one history length, got {histories}")
+    return next(iter(histories.values()))
+
+
 def episode_estimates(checkpoints: dict[str, Checkpoint], episode: Episode) -> tuple[str, np.ndarray, dict, np.ndarray]:
     """A decoder scenario's episode at every step: the parameter it shows, its truth (steps, 4),
     predict()'s output, and the (steps,) steps the live decoder would publish as valid (a full
     history since the segment began; the earlier ones are plotted, not scored)."""
     parameter = DECODER_SCENARIOS[episode.scenario].parameter
-    history = checkpoints[parameter].config.history
-    windows = WindowSet([episode], history, "baseline")
+    windows = WindowSet([episode], one_history(checkpoints), "baseline")
     truth = episode.friction if parameter == "friction" else episode.stiffness
     ends = windows.ends(1)
     return (
@@ -188,10 +196,7 @@ def evaluate(args: argparse.Namespace) -> dict:
     torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     checkpoints = load_models(args.models)
-    histories = {name: c.config.history for name, c in checkpoints.items()}
-    if len(set(histories.values())) > 1:  # one window set scores them all: the same windows for each
-        raise ValueError(f"the models compared need one history length, got {histories}")
-    history = next(iter(histories.values()))
+    history = one_history(checkpoints)
     test = WindowSet(load_split(args.data, "test"), history, "baseline")
     ends = test.ends(args.stride)
     print(f"evaluating {sorted(checkpoints)} on {len(ends)} test windows ({test.hours:.2f} h)", file=sys.stderr)
