@@ -153,7 +153,7 @@ def _train_like_the_trainer(x: np.ndarray, y: np.ndarray, context: np.ndarray) -
 
 
 def _vision_proxy_rows() -> list[tuple[str, str, str]]:
-    from evaluation.mission_scorer import iou
+    from evaluation.mission_scorer import finite_mean, iou
     from services.inference.served_model import ServedModel
     from services.inference.service import build_extractor, confidence_rule
     from services.simulator.materials import BY_NAME
@@ -210,14 +210,14 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
         fric_err.extend(np.abs(pixels.friction.ravel()[ok] - lab[ok, 0]))
         known = ok & np.isin(mat, list(material_mean))
         floor_err.extend(np.abs(np.array([material_mean[m] for m in mat[known]]) - lab[known, 0]))
-    print(f"  GMM IoU {np.nanmean(iou_gmm):.3f}, WVN IoU {np.nanmean(iou_wvn):.3f}", file=sys.stderr)
+    print(f"  GMM IoU {finite_mean(iou_gmm):.3f}, WVN IoU {finite_mean(iou_wvn):.3f}", file=sys.stderr)
     return [
         (
             "vision proxy (filterbank, rendered outdoor): GMM mask IoU",
             "(closed loop: >= 0.82)",
-            f"{np.nanmean(iou_gmm):.3f}",
+            f"{finite_mean(iou_gmm):.3f}",
         ),
-        ("vision proxy: WVN baseline (mean + 2 std) mask IoU", "(report)", f"{np.nanmean(iou_wvn):.3f}"),
+        ("vision proxy: WVN baseline (mean + 2 std) mask IoU", "(report)", f"{finite_mean(iou_wvn):.3f}"),
         (
             "vision proxy: friction error on GMM-confident pixels",
             "(closed loop: <= 0.05)",

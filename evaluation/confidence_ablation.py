@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from evaluation import run_folder
-from evaluation.mission_scorer import in_distribution, iou
+from evaluation.mission_scorer import finite_mean, in_distribution, iou
 from proto import topics as t
 from proto.messages import ModelWeights
 from services.inference.confidence import ConfidenceRule
@@ -220,12 +220,7 @@ def _score(weights: ModelWeights, dataset: list[_Image], confidence: ConfidenceR
         gmm_iou.append(iou(mask.mask, image.truth))
         baseline_iou.append(iou(baseline.mask, image.truth))
     # An image whose truth and mask are both empty has no IoU (NaN): it is left out of the mean.
-    return weights.step, _mean_iou(gmm_iou), _mean_iou(baseline_iou)
-
-
-def _mean_iou(values: list[float]) -> float:
-    scored = [v for v in values if np.isfinite(v)]
-    return float(np.mean(scored)) if scored else float("nan")
+    return weights.step, finite_mean(gmm_iou), finite_mean(baseline_iou)
 
 
 def plot_ablation(curve: AblationCurve, path: Path) -> None:

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from evaluation.confidence_ablation import AblationCurve, run_confidence_ablation
-from evaluation.mission_scorer import MissionScorer
+from evaluation.mission_scorer import MissionScorer, finite_mean
 from services.simulator.scenarios import SCENARIOS
 from shared.codec import through_the_wire
 from shared.service_core import Envelope, InputDelivery, ServiceCore
@@ -235,8 +235,7 @@ def main(argv=None) -> int:
     for f in scorer.trained_frames():
         by_step[min(f.training_step // 10 * 10, 100)].append(f)
     for step, frames in sorted(by_step.items()):
-        gmm = sum(f.iou_gmm for f in frames) / len(frames)
-        wvn = sum(f.iou_baseline for f in frames) / len(frames)
+        gmm, wvn = finite_mean(f.iou_gmm for f in frames), finite_mean(f.iou_baseline for f in frames)
         print(f"{step:4d}  {len(frames):6d}  {gmm:7.3f}  {wvn:7.3f}")
     return 0
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from evaluation import run_folder
 from evaluation.confidence_ablation import AblationCurve, run_confidence_ablation
-from evaluation.mission_scorer import MissionScorer
+from evaluation.mission_scorer import MissionScorer, finite_mean
 from proto import keys
 from proto import topics as t
 from proto.topics import Topic
@@ -129,7 +129,7 @@ def progress_line(obs: MissionObserver, wall_s: float) -> str:
     s = obs.scorer
     with obs.lock:
         recent = s.trained_frames()[-10:]
-        iou = np.mean([f.iou_gmm for f in recent]) if recent else float("nan")
+        iou = finite_mean(f.iou_gmm for f in recent)
         fric = np.nanmean([f.friction_error for f in recent]) if recent else float("nan")
         step = s.training[-1].step if s.training else 0
         mae = s.decoder_mae()

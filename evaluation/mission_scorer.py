@@ -83,6 +83,12 @@ def iou(mask: np.ndarray, truth: np.ndarray) -> float:
     return float(np.logical_and(mask, truth).sum() / union)
 
 
+def finite_mean(values) -> float:
+    """The mean of the finite values (an IoU of NaN is no IoU); NaN if there are none."""
+    scored = [v for v in values if np.isfinite(v)]
+    return float(np.mean(scored)) if scored else float("nan")
+
+
 def _bounded_put(d: OrderedDict, key, value, limit: int = KEEP) -> None:
     d[key] = value
     while len(d) > limit:
@@ -361,16 +367,16 @@ class MissionScorer:
         bins: dict[int, list[float]] = {}
         for f in frames:
             bins.setdefault(int((f.stamp_ns - start) / 1e9 // period_s), []).append(f.iou_gmm)
-        means = [[v for v in bins.get(i, []) if np.isfinite(v)] for i in range(max(bins) + 1)]
-        return [round(float(np.mean(v)), 3) if v else None for v in means]
+        means = [finite_mean(bins.get(i, [])) for i in range(max(bins) + 1)]
+        return [round(v, 3) if np.isfinite(v) else None for v in means]
 
     def vision_summary(self) -> dict[str, float | int | None]:
         trained = self.trained_frames()
         late = trained[len(trained) // 2 :]
 
-        def mean(values):
-            values = [v for v in values if np.isfinite(v)]
-            return float(np.mean(values)) if values else None
+        def mean(values):  # None, not NaN, in the summary's plain JSON
+            value = finite_mean(values)
+            return value if np.isfinite(value) else None
 
         # The IoU the model reaches by learning step 20: frames served by weights of steps 16-25.
         around_20 = [f.iou_gmm for f in trained if 15 < f.training_step <= 25]

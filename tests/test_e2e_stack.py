@@ -9,6 +9,7 @@ from evaluation import run_folder
 from evaluation.confidence_ablation import run_confidence_ablation
 from evaluation.mission_demo import confidence_ablation, run_mission
 from evaluation.mission_report import write_report
+from evaluation.mission_scorer import finite_mean
 
 pytestmark = pytest.mark.e2e
 
@@ -24,9 +25,9 @@ def test_closed_loop_labels_graph_weights_and_iou(tmp_path):
     assert trained, "inference hot-swapped to trained weights"
     untrained = [f.iou_gmm for f in scorer.frames if f.model_version == 0]
     late = [f.iou_gmm for f in trained[len(trained) // 2 :]]
-    assert np.mean(late) > 0.5, f"IoU rose above the floor: {np.mean(late):.2f}"
+    assert finite_mean(late) > 0.5, f"IoU rose above the floor: {finite_mean(late):.2f}"
     assert untrained, "frames before the first weights are scored too"
-    assert np.mean(late) > np.mean(untrained)
+    assert finite_mean(late) > finite_mean(untrained)
     assert all(n == 0 for n in facts["restarts"].values()), facts["restarts"]
     assert facts["cannot_start"] == []
     # Figure abl1 on the graph the stack left, and the report around it.
