@@ -23,7 +23,7 @@ def run() -> list[tuple[str, str, str]]:
 
     def reached(which: str) -> str:
         step = ablation.step_staying_at(level, which)
-        return f"step {step}" if step is not None else f"not by step {STEPS}"
+        return f"step {step}" if step is not None else f"not staying there by step {STEPS}"
 
     where = f"lockstep outdoor mission, {SECONDS:.0f} s, {ablation.images} held-out images"
     return [

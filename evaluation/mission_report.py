@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from evaluation.confidence_ablation import HOLD_OUTS, AblationCurve, plot_ablation  # noqa: E402
-from evaluation.mission_scorer import MissionScorer  # noqa: E402
+from evaluation.mission_scorer import MissionScorer, finite_mean  # noqa: E402
 from proto.messages import FOOT_NAMES  # noqa: E402
 from shared.atomic_file import replaced_on_success  # noqa: E402
 from shared.service_table import SERVICES  # noqa: E402
@@ -56,7 +56,7 @@ def _plot_iou(scorer: MissionScorer, path: Path) -> None:
         for attr, label in (("iou_gmm", "GMM threshold (ours)"), ("iou_baseline", "Gaussian threshold (WVN)")):
             values = np.array([getattr(f, attr) for f in frames])
             uniq = np.unique(steps)
-            ax[0].plot(uniq, [values[steps == s].mean() for s in uniq], marker=".", label=label)
+            ax[0].plot(uniq, [finite_mean(values[steps == s]) for s in uniq], marker=".", label=label)
         ax[0].axhline(0.82, color="gray", ls="--", lw=0.8, label="paper: 0.82")
         ax[0].set(
             xlabel="learning step",
@@ -158,9 +158,13 @@ def write_report(
     }
     pixels, constant = vision["friction_range_pixels"], vision["friction_range_error_constant_label"]
     targets["friction_range_error_confident"]["note"] = (
-        f"scored pixels by the range their truth is in: {_fmt(pixels)}; one constant, the mean decoder label, "
-        f"scores {_fmt(constant)}"
-        + ("; with no WB pixel any prediction in GROUND's (0.3, 1.0) scores 0" if not pixels["WB"] else "")
+        f"scored pixels by the range their truth is in: {_fmt(pixels)}; one constant per frame, the mean decoder "
+        f"label so far, scores {_fmt(constant)}"
+        + (
+            "; with GROUND pixels alone any prediction in (0.3, 1.0) scores 0"
+            if not pixels["WB"] + pixels["between"]
+            else ""
+        )
     )
     # The same IoU read online, where it also waits for the robot to reach each material.
     targets["iou_gmm_at_step_20_online"] = {

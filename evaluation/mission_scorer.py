@@ -47,7 +47,7 @@ class FrameScore:
     iou_baseline: float
     friction_error: float  # mean |pred - truth| on confident terrain pixels (NaN if none)
     friction_range_error: float  # the paper's range-based error on the same pixels
-    # The same error of one constant, the mean decoder label so far: what reading no image scores.
+    # The same error of one constant, the mean of the decoder's labels so far: what reading no image scores.
     friction_range_error_constant: float
     friction_error_vs_labels: float  # |pred - mean decoder label of the pixel's material|
     stiffness_error: float
@@ -360,14 +360,17 @@ class MissionScorer:
 
     def _iou_per_period(self, frames: list[FrameScore], period_s: float) -> list[float | None]:
         """Mean GMM IoU of `frames` in each `period_s` of data time from the first frame scored (None
-        for a period without a scored frame)."""
+        for a period without a scored frame); a last period the frames span less than half of is
+        left out (a 180 s mission's frames at 180 s are not a period of their own)."""
         if not frames:
             return []
         start = self.frames[0].stamp_ns
         bins: dict[int, list[float]] = {}
         for f in frames:
             bins.setdefault(int((f.stamp_ns - start) / 1e9 // period_s), []).append(f.iou_gmm)
-        means = [finite_mean(bins.get(i, [])) for i in range(max(bins) + 1)]
+        span_s = (frames[-1].stamp_ns - start) / 1e9
+        periods = int(span_s // period_s) + (span_s % period_s >= period_s / 2)
+        means = [finite_mean(bins.get(i, [])) for i in range(max(periods, 1))]
         return [round(v, 3) if np.isfinite(v) else None for v in means]
 
     def vision_summary(self) -> dict[str, float | int | None]:

@@ -79,8 +79,9 @@ def cmd_echo(args) -> None:
 def cmd_record(args) -> None:
     from shared.mcap_recording import McapRecorder
 
-    if args.out.exists() and not args.force:
-        raise ValueError(f"{args.out} exists (--force replaces it once the new recording is finished)")
+    part = args.out.with_name(args.out.name + ".part")  # a killed recorder's data, as McapRecorder names it
+    for existing in (p for p in (args.out, part) if p.exists() and not args.force):
+        raise ValueError(f"{existing} exists (--force replaces it once the new recording is finished)")
     # A SIGTERM (kill, timeout, docker stop) ends it as Ctrl-C does: the file is finished, readable.
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     bus = ZenohBus(build_config())

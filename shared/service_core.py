@@ -127,7 +127,9 @@ class InputDelivery:
 
     It keeps the newest stamp on each input key (topic and robot) and, when a stamp is far
     behind it, calls the core's ``source_restarted`` before stepping: one place decides what a
-    restart is, each core what of its state follows data time. The clock moves only once the
+    restart is by its stamps, each core what of its state follows data time (a core may also tell
+    one from its content: the decoder restarts a robot at a segment start behind its window, a
+    relaunch too soon for its stamps to be far behind, and counts it in its own robot_restarts). The clock moves only once the
     core has been told, so a hook that raised is called again on the next input. It counts and
     logs each restart (``restarts``, in every service's status), so the hooks only reset state.
     ``max_keys`` must exceed the keys a core keeps state for (the decoder: 2 x its 64 robots),

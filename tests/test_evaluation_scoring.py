@@ -260,3 +260,30 @@ def test_scoring_ends_where_the_simulator_starts_over():
     assert observer.simulator_restarted_at_s == 4.5 and observer.sim_time_s == 4.5
     assert len(observer.arrivals[t.PROPRIOCEPTION.name]) == 10  # the new run's messages are not scored
     observer.close()
+
+
+def test_iou_per_period_counts_from_the_first_frame_and_leaves_out_a_sliver_at_the_end():
+    from evaluation.mission_scorer import FrameScore
+
+    def frame(t_s, iou_gmm):
+        return FrameScore(
+            stamp_ns=int(t_s * 1e9),
+            frame_seq=0,
+            model_version=1,
+            training_step=1,
+            iou_gmm=iou_gmm,
+            iou_baseline=0.0,
+            friction_error=0.0,
+            friction_range_error=0.0,
+            friction_range_error_constant=0.0,
+            friction_error_vs_labels=0.0,
+            stiffness_error=0.0,
+            confident_fraction=0.0,
+            in_distribution_fraction=0.0,
+        )
+
+    s = MissionScorer()
+    s.frames = [frame(t, v) for t, v in ((2, 0.5), (10, np.nan), (17, 0.7), (20, 0.9), (32.01, 0.1))]
+    assert s._iou_per_period(s.frames, 15.0) == [0.5, 0.8]  # NaN left out; 32 s is 0.01 s into a third
+    s.frames.append(frame(42, 0.3))
+    assert s._iou_per_period(s.frames, 15.0) == [0.5, 0.8, 0.2]  # 10 of its 15 s: a period of its own

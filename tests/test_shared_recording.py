@@ -227,3 +227,8 @@ def test_ptp_record_keeps_an_existing_file_unless_forced_and_a_bad_key_loses_not
     bad_key = _ptp("record", str(out), "--force", "--key", "ptp//robot0")
     assert bad_key.returncode == 2 and "ptp record: error:" in bad_key.stderr
     assert out.read_bytes() == b"an earlier recording" and sorted(p.name for p in tmp_path.iterdir()) == ["rec.mcap"]
+    # A killed recorder's .part holds its data: kept as well.
+    other = tmp_path / "other.mcap"
+    (tmp_path / "other.mcap.part").write_bytes(b"a killed recording")
+    refused = _ptp("record", str(other), "--duration", "0.1")
+    assert refused.returncode == 2 and "other.mcap.part exists" in refused.stderr

@@ -283,6 +283,15 @@ def test_error_statistics_not_yet_measured_resume_as_not_measured(tmp_path, grap
     core.errors.seen = False  # as after a first step whose every update was skipped
     core.close()
     assert not trainer(tmp_path).errors.seen
+    # A checkpoint from before `error_seen` was kept: measured if its mean is not 0.
+    from services.trainer.checkpoint import load_checkpoint, save_checkpoint
+
+    state = load_checkpoint(tmp_path / "ckpt.pt")
+    del state["error_seen"]
+    save_checkpoint(tmp_path / "ckpt.pt", {**state, "error_mean": 0.25})
+    assert trainer(tmp_path).errors.seen
+    save_checkpoint(tmp_path / "ckpt.pt", {**state, "error_mean": 0.0})
+    assert not trainer(tmp_path).errors.seen
 
 
 def test_an_unreadable_run_record_is_ignored(tmp_path, graph_core):
