@@ -251,9 +251,16 @@ def test_run_loop_ticks_at_rate_and_stops_promptly():
 
 
 def test_run_loop_ticks_at_exactly_its_rate_on_its_clock():
-    # Time passes only while the loop waits for input: the loop alone decides when ticks fall.
+    # Time passes while the loop waits for input and while a tick runs (30 ms of the 100 ms period):
+    # ticks fall on the schedule, not a period after the last one ended (which gives about 77).
     now = [0.0]
-    bus, core, runner = _runner(clock=lambda: now[0])
+
+    class TakesTime(ProbeCore):
+        def tick(self):
+            now[0] += 0.03
+            return super().tick()
+
+    bus, core, runner = _runner(TakesTime(), clock=lambda: now[0])
     stop = threading.Event()
 
     def pop(timeout):
