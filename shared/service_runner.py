@@ -209,7 +209,8 @@ class ServiceRunner:
         except DecodeError as exc:
             self._reject(key, str(exc))
             return None
-        self._note_stamp(envelope)
+        if not want_request:  # a request is stamped with its asker's clock, not this robot's data time
+            self._note_stamp(envelope)
         return envelope
 
     def _note_stamp(self, envelope: Envelope) -> None:

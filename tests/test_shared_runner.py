@@ -338,6 +338,10 @@ def test_an_operators_command_stamped_0_leaves_the_status_stamp_at_the_data_time
     status = runner.status()
     assert core.commands == 2 and status.header.stamp_ns == 10_000_000_000
     assert status.detail["restarts"] == 0, "nor is it a source starting over"
+    # Nor does a query: it carries its asker's clock (a trainer's is 0 at its start).
+    request = m.TrainingBatchRequest(header=m.Header(stamp_ns=0, seq=0, source="t"), max_pixels=1, max_nodes=1, seed=0)
+    assert bus.query(keys.key(t.TRAINING_BATCH, "r1"), encode(request), 1.0)
+    assert runner.status().header.stamp_ns == 10_000_000_000
 
 
 def test_the_core_is_told_once_when_an_inputs_source_starts_over_and_each_key_is_its_own():
