@@ -6,6 +6,7 @@ so a subscriber of one version never matches a publisher of another.
 
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 
@@ -75,6 +76,7 @@ def parse(key_expr: str) -> ParsedKey:
     return ParsedKey(robot, service, name, int(version.group(1)))
 
 
+@functools.lru_cache(maxsize=4096)  # every message's key is parsed (decode, replay): a stack has few keys
 def topic_of(key_expr: str) -> tuple[str, Topic]:
     """The robot and topic a concrete key belongs to; rejects other schema versions."""
     parsed = parse(key_expr)

@@ -105,6 +105,11 @@ class SequenceGaps:
         return f"{self.total} missed in sequence gaps{keys_text}; {self.restarts} streams started over"
 
 
+def part_path(path: Path) -> Path:
+    """Where a recording to `path` is written until it is finished (and what a killed one leaves)."""
+    return path.with_name(path.name + ".part")
+
+
 class McapRecorder:
     """Records into ``<path>.part``, renamed to ``path`` when closed: a file already at ``path``
     stays as it was until the new recording is finished, and one that cannot start (a bad key
@@ -113,7 +118,7 @@ class McapRecorder:
 
     def __init__(self, bus: Bus, path: Path, key_exprs: Sequence[str] = (keys.everything(),)):
         self.path = Path(path)
-        self.part = self.path.with_name(self.path.name + ".part")
+        self.part = part_path(self.path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.part, "wb")  # noqa: SIM115 - closed in close()
         # Chunks of 256 KB: a recorder killed before it finishes its file loses at most its last one

@@ -18,6 +18,7 @@ from proto import keys
 from proto import messages as m
 from proto import topics as t
 from shared.codec import DecodeError, Frame, decode_envelope, encode
+from shared.settings import DEFAULT_ROBOT
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
 
@@ -77,10 +78,10 @@ def cmd_echo(args) -> None:
 
 
 def cmd_record(args) -> None:
-    from shared.mcap_recording import McapRecorder
+    from shared.mcap_recording import McapRecorder, part_path
 
-    part = args.out.with_name(args.out.name + ".part")  # a killed recorder's data, as McapRecorder names it
-    for existing in (p for p in (args.out, part) if p.exists() and not args.force):
+    existing = next((p for p in (args.out, part_path(args.out)) if p.exists()), None)  # a killed one's .part too
+    if existing is not None and not args.force:
         raise ValueError(f"{existing} exists (--force replaces it once the new recording is finished)")
     # A SIGTERM (kill, timeout, docker stop) ends it as Ctrl-C does: the file is finished, readable.
     signal.signal(signal.SIGTERM, signal.default_int_handler)
@@ -228,10 +229,10 @@ def main(argv=None) -> None:
     p.add_argument("vx", type=_velocity, help="m/s")
     p.add_argument("vy", type=_velocity, help="m/s")
     p.add_argument("yaw_rate", type=_velocity, help="rad/s")
-    p.add_argument("--robot", default="robot0")
+    p.add_argument("--robot", default=DEFAULT_ROBOT)
     p.set_defaults(fn=cmd_command)
     p = sub.add_parser("release", help="end the operator override: back to the scenario's schedule")
-    p.add_argument("--robot", default="robot0")
+    p.add_argument("--robot", default=DEFAULT_ROBOT)
     p.set_defaults(fn=cmd_release)
     args = parser.parse_args(argv)
     try:
