@@ -5,27 +5,32 @@ from __future__ import annotations
 import logging
 import time
 
+# A reason: a string, or (reason, source) for a reason limited per source (one robot's flood must
+# not hide another's).
+Reason = str | tuple[str, str]
+
 
 class RateLimitedLog:
     """At most one line per reason every `period_s`, with how many were suppressed."""
 
     def __init__(self, logger: logging.Logger, period_s: float = 5.0, clock=time.monotonic):
         self._logger, self._period, self._clock = logger, period_s, clock
-        self._last: dict[str, tuple[float, int]] = {}
+        self._last: dict[Reason, tuple[float, int]] = {}
 
-    def forget(self, reason: str) -> None:
-        """Drop a reason's record (its next line is logged at once): for reasons made per source,
-        whose source is gone, so that the records stay as many as the sources kept."""
-        self._last.pop(reason, None)
+    def forget_source(self, source: str) -> None:
+        """Drop the records of a source's reasons (their next lines are logged at once): for a
+        source that is gone, so that the records stay as many as the sources kept."""
+        for reason in [r for r in self._last if isinstance(r, tuple) and r[1] == source]:
+            del self._last[reason]
 
-    def warning(self, reason: str, message: str) -> None:
+    def warning(self, reason: Reason, message: str) -> None:
         self._log(logging.WARNING, reason, message, exc_info=False)
 
-    def exception(self, reason: str, message: str) -> None:
+    def exception(self, reason: Reason, message: str) -> None:
         """An error line with the traceback being handled."""
         self._log(logging.ERROR, reason, message, exc_info=True)
 
-    def _log(self, level: int, reason: str, message: str, exc_info: bool) -> None:
+    def _log(self, level: int, reason: Reason, message: str, exc_info: bool) -> None:
         now = self._clock()
         last, suppressed = self._last.get(reason, (-1e18, 0))
         if now - last >= self._period:

@@ -251,18 +251,25 @@ def test_a_source_that_starts_over_restarts_the_robot_instead_of_going_stale(set
     assert outputs(bus, topics.DECODER_ESTIMATE)[-1].valid  # a full window again after 20 steps
 
 
-def test_a_source_that_starts_over_within_a_second_restarts_the_robot_at_its_first_step(setup):
+@pytest.mark.parametrize("heights_first", [False, True])
+def test_a_source_that_starts_over_within_a_second_restarts_the_robot_at_its_first_step(setup, heights_first):
     # Too soon for a stamp far behind to tell (STREAM_RESTART_NS); the relaunched simulator's first
-    # step is a segment start, which does. Its window must not join the old run's.
+    # step is a segment start, which does. Its window must not join the old run's, and its first
+    # height samples, on another key, may come before that step's proprioception.
     bus, runner = make_runner(setup, min_valid_steps=10)
     pairs = list(episode_messages(setup["episode"], 0, STEPS))
     assert pairs[0][0].segment_start
     feed(bus, runner, pairs[:50])  # 1 s of a first run
-    feed(bus, runner, pairs[:60])  # relaunched
+    if heights_first:  # relaunched
+        bus.put(keys.key(topics.HEIGHT_SAMPLES, "robot0"), encode(pairs[0][1]), topics.HEIGHT_SAMPLES.qos)
+        bus.put(keys.key(topics.PROPRIOCEPTION, "robot0"), encode(pairs[0][0]), topics.PROPRIOCEPTION.qos)
+        feed(bus, runner, pairs[1:60])
+    else:
+        feed(bus, runner, pairs[:60])
     estimates = outputs(bus, topics.DECODER_ESTIMATE)
     assert [e.header.stamp_ns for e in estimates] == [p.header.stamp_ns for p, _ in pairs[:50] + pairs[:60]]
     assert [e.valid for e in estimates[50:]] == [False] * 9 + [True] * 51, "valid again after 10 steps"
-    assert runner.core.counts["robot_restarts"] == 1 and runner.core.counts["stale"] == 0
+    assert runner.core.counts["robot_restarts"] == 1 and runner.core.counts["stale"] == int(heights_first)
     assert estimates[50].header.seq == 0
 
 

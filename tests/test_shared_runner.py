@@ -479,16 +479,16 @@ def test_a_service_waited_for_in_vain_is_started_without_after_wait_for_s():
     assert plain.awaited_services() == ()
 
 
-def test_rate_limited_log_says_one_line_per_reason_per_period_and_a_forgotten_reason_at_once(caplog):
+def test_rate_limited_log_says_one_line_per_reason_per_period_and_a_forgotten_sources_at_once(caplog):
     from shared.rate_limited_log import RateLimitedLog
 
     now = [0.0]
     limited = RateLimitedLog(logging.getLogger("probe"), period_s=5.0, clock=lambda: now[0])
     with caplog.at_level(logging.WARNING):
-        for reason in ("gap:r1", "gap:r1", "gap:r2", "gap:r1"):
-            limited.warning(reason, reason)
-        limited.forget("gap:r2")
-        limited.warning("gap:r2", "gap:r2 again")
+        for robot in ("r1", "r1", "r2", "r1"):
+            limited.warning(("gap", robot), f"gap:{robot}")
+        limited.forget_source("r2")
+        limited.warning(("gap", "r2"), "gap:r2 again")
         now[0] = 5.0
-        limited.warning("gap:r1", "gap:r1 later")
+        limited.warning(("gap", "r1"), "gap:r1 later")
     assert caplog.messages == ["gap:r1", "gap:r2", "gap:r2 again", "gap:r1 later (2 more suppressed)"]

@@ -30,9 +30,6 @@ from shared.service_core import Envelope, HeaderFactory, ServiceCore, started_ov
 
 log = logging.getLogger(__name__)
 
-# Warnings about one robot's input, limited per robot (one robot's flood must not hide another's gap);
-# those about robots refused or evicted, per reason (new names are unbounded).
-ROBOT_LOG_REASONS = ("stale", "pending overflow", "height samples", "gap")
 # How far a live height sample may lie from its trained offset: float32 rounding, not a new layout.
 PATTERN_TOLERANCE_M = 1e-4
 
@@ -65,6 +62,9 @@ class _Robot:
     proprio: dict[int, Proprioception] = field(default_factory=dict)
     heights: dict[int, HeightSamples] = field(default_factory=dict)
     heard_at: int = 0  # the decoder's message count when this robot was last heard
+    # The newest height samples not newer than the window: a relaunched source's first ones, if its
+    # first proprioception (a segment start, behind the window) follows at their stamp.
+    behind: HeightSamples | None = None
 
 
 class DecoderCore(ServiceCore):
@@ -90,8 +90,8 @@ class DecoderCore(ServiceCore):
         self.headers = HeaderFactory(self.name)
         self.robots: dict[str, _Robot] = {}
         self._messages = 0  # messages stepped: the clock of robot idleness, the same in a replay
-        # A flood of one kind of bad input (a fast replay, a wrong height pattern) logs a line every 5 s
-        # per robot (ROBOT_LOG_REASONS).
+        # A flood of one kind of bad input (a fast replay, a wrong height pattern) logs a line every 5 s:
+        # per robot about its input, per reason about robots refused or evicted (names are unbounded).
         self._log = RateLimitedLog(log)
         self.counts = {
             "steps": 0,
@@ -123,24 +123,20 @@ class DecoderCore(ServiceCore):
                 self._drop(idle)
                 self.counts["robots_evicted"] += 1
                 self._log.warning("robot evicted", f"{robot}: {idle}, unheard the longest, evicted for it")
-            r = self.robots[robot] = self._fresh_state()
+            p = self.params
+            r = self.robots[robot] = _Robot(
+                HistoryWindow(self.estimator.history, p.period_ns, p.gap_factor),
+                StableContactFilter(p.contact_window, p.contact_min, p.label_period_steps),
+                self.estimator.stream() if isinstance(self.estimator, StreamingTwin) else None,
+            )
         r.heard_at = self._messages
         return r
-
-    def _fresh_state(self) -> _Robot:
-        p = self.params
-        return _Robot(
-            HistoryWindow(self.estimator.history, p.period_ns, p.gap_factor),
-            StableContactFilter(p.contact_window, p.contact_min, p.label_period_steps),
-            self.estimator.stream() if isinstance(self.estimator, StreamingTwin) else None,
-        )
 
     def _drop(self, robot: str) -> None:
         """Forget a robot's state and its sequence counts: if it comes back, it starts afresh."""
         del self.robots[robot]
         self.headers.forget(robot)
-        for reason in ROBOT_LOG_REASONS:
-            self._log.forget(f"{reason}:{robot}")
+        self._log.forget_source(robot)
 
     def source_restarted(self, envelope: Envelope, newest_ns: int) -> None:
         r = self.robots.get(envelope.robot)
@@ -166,15 +162,20 @@ class DecoderCore(ServiceCore):
         newest = r.window.newest_stamp_ns
         if newest is not None and stamp < newest and isinstance(msg, Proprioception) and msg.segment_start:
             # A source's first step, behind the window: it started over, but too soon after its
-            # start to tell (STREAM_RESTART_NS). Appended, the new run's
-            # steps would join the old run's window once their stamps passed its newest.
+            # start to tell (STREAM_RESTART_NS). Appended, the new run's steps would join the old
+            # run's window once their stamps passed its newest. Its first heights may have come first.
+            held = r.behind
             self._restart(envelope.robot)
-            r = self.robots[envelope.robot] = self._fresh_state()
-            r.heard_at, newest = self._messages, None
+            self._messages -= 1  # the same message, heard again by the robot's new state
+            r, newest = self._robot(envelope.robot), None
+            if held is not None and held.header.stamp_ns == stamp:
+                r.heights[stamp] = held
         if newest is not None and stamp <= newest:
+            if isinstance(msg, HeightSamples):
+                r.behind = msg
             self.counts["stale"] += 1
             self._log.warning(
-                f"stale:{envelope.robot}",
+                ("stale", envelope.robot),
                 f"{envelope.robot}: {envelope.topic.name} at {stamp} ns is not newer than the window "
                 f"({newest} ns): dropped",
             )
@@ -200,7 +201,7 @@ class DecoderCore(ServiceCore):
                 del d[max(d, key=lambda s: abs(s - stamp))]
                 self.counts["unpaired_dropped"] += 1
                 self._log.warning(
-                    f"pending overflow:{robot}",
+                    ("pending overflow", robot),
                     f"{robot}: message without its pair dropped (pending > {self.params.max_pending})",
                 )
 
@@ -210,7 +211,7 @@ class DecoderCore(ServiceCore):
         why = self._unlike_training(heights, o_g.shape[-1])
         if why:
             self.counts["bad_input"] += 1
-            self._log.warning(f"height samples:{robot}", f"{robot}: {why}: step dropped")
+            self._log.warning(("height samples", robot), f"{robot}: {why}: step dropped")
             return []
         step = Step(stamp, o_p, o_g, np.asarray(proprio.foot_contact, dtype=bool))
         admitted = r.window.admit(step, new_segment=proprio.segment_start)
@@ -222,7 +223,7 @@ class DecoderCore(ServiceCore):
             else:
                 self.counts["resets"] += 1
                 self._log.warning(
-                    f"gap:{robot}", f"{robot}: gap in the input stream before {stamp} ns: history window reset"
+                    ("gap", robot), f"{robot}: gap in the input stream before {stamp} ns: history window reset"
                 )
         self.counts["steps"] += 1
         est = self._estimate(r, admitted, o_p, o_g)
