@@ -3,8 +3,10 @@ there, and the reopened graph equals a clean replay of the acknowledged inputs."
 
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
+from contextlib import closing, contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +16,15 @@ from services.self_supervision.graph_store import GraphStore
 from services.self_supervision.mission_graph import MissionGraph
 from services.self_supervision.synthetic_mission import GraphFeeder, SyntheticMission
 from shared.loopback_peers import free_port, peer, peer_env
+
+
+@contextmanager
+def _sqlite(path):
+    """A connection committed and closed when the block ends: sqlite3's own `with` only commits, and
+    a connection left open keeps the store's WAL from being folded in when the store closes."""
+    with closing(sqlite3.connect(path)) as db, db:
+        yield db
+
 
 ROOT = Path(__file__).resolve().parents[1]
 GRAPH = {"max_nodes": 6, "d_main": 0.5}
@@ -158,7 +169,6 @@ def test_kill_9_of_the_service_process_loses_no_acknowledged_write(tmp_path):
 
 
 def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
-    import sqlite3
 
     import pytest
 
@@ -168,17 +178,17 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
     corrupt.write_bytes(b"not a database at all" * 100)
     newer = tmp_path / "newer.sqlite"
     GraphStore(newer).close()
-    with sqlite3.connect(newer) as db:
+    with _sqlite(newer) as db:
         db.execute(f"PRAGMA user_version = {STORE_VERSION + 1}")
     other = tmp_path / "other.sqlite"
-    with sqlite3.connect(other) as db:
+    with _sqlite(other) as db:
         db.execute("CREATE TABLE nodes (id INTEGER PRIMARY KEY, stamp_ns INTEGER)")
     other_v1 = tmp_path / "other_v1.sqlite"  # tagged version 1, whose upgrade must not touch it
-    with sqlite3.connect(other_v1) as db:
+    with _sqlite(other_v1) as db:
         db.execute("CREATE TABLE nodes (id INTEGER PRIMARY KEY, stamp_ns INTEGER)")
         db.execute("PRAGMA user_version = 1")
     no_cascade = tmp_path / "no_cascade.sqlite"  # the columns all right, but evictions would keep labels
-    with sqlite3.connect(no_cascade) as db:
+    with _sqlite(no_cascade) as db:
         db.executescript(SCHEMA.replace("ON DELETE CASCADE", ""))
         db.execute(f"PRAGMA user_version = {STORE_VERSION}")
 
@@ -198,7 +208,7 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
         (graph.add_features if isinstance(msg, DenseFeatures) else graph.add_foothold)(msg)
     nodes = len(graph.nodes)
     graph.close()
-    with sqlite3.connect(good) as db:
+    with _sqlite(good) as db:
         db.execute("ANALYZE")  # SQLite's own statistics tables are not a layout mismatch
     reopened = MissionGraph(GraphStore(good), **GRAPH)
     assert len(reopened.nodes) == nodes > 0
@@ -207,14 +217,14 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
     for column, value in (("feature_dtype", "no-such-dtype"), ("channels", 0)):
         bad = tmp_path / f"bad_{column}.sqlite"
         bad.write_bytes(good.read_bytes())
-        with sqlite3.connect(bad) as db:
+        with _sqlite(bad) as db:
             db.execute(f"UPDATE nodes SET {column} = ?", (value,))
         with pytest.raises(StoreError, match=f"{bad}: a stored row this ptp cannot read"):
             MissionGraph(GraphStore(bad), **GRAPH)
     for wrong in ("pixel + 10000000", "-1 - pixel"):  # beyond the grid; negative (numpy would wrap it round)
         bad = tmp_path / "bad_pixel.sqlite"
         bad.write_bytes(good.read_bytes())
-        with sqlite3.connect(bad) as db:
+        with _sqlite(bad) as db:
             db.execute(f"UPDATE labels SET pixel = {wrong}")
         with pytest.raises(
             StoreError, match=f"{bad}: a stored row this ptp cannot read \\(node .* has a label pixel outside"
@@ -229,7 +239,6 @@ VERSION_1_STORE = ROOT / "tests" / "data" / "graph_store_v1.sqlite"
 
 def test_a_version_1_store_is_upgraded_in_place_with_what_it_held(tmp_path):
     import shutil
-    import sqlite3
 
     from services.self_supervision.graph_store import STORE_VERSION
 
@@ -237,7 +246,7 @@ def test_a_version_1_store_is_upgraded_in_place_with_what_it_held(tmp_path):
     for msg in SyntheticMission(**MISSION).messages(3.0):
         (reference.add_features if isinstance(msg, DenseFeatures) else reference.add_foothold)(msg)
     v1 = shutil.copy(VERSION_1_STORE, tmp_path / "v1.sqlite")
-    with sqlite3.connect(v1) as db:
+    with _sqlite(v1) as db:
         assert db.execute("PRAGMA user_version").fetchone()[0] == 1
     upgraded = MissionGraph(GraphStore(v1), **GRAPH)
     try:
@@ -249,14 +258,11 @@ def test_a_version_1_store_is_upgraded_in_place_with_what_it_held(tmp_path):
     finally:
         upgraded.close()
         reference.close()
-    with sqlite3.connect(v1) as db:
+    with _sqlite(v1) as db:
         assert db.execute("PRAGMA user_version").fetchone()[0] == STORE_VERSION
 
 
 def test_a_write_whose_commit_fails_is_rolled_back_and_the_store_goes_on(tmp_path):
-    import sqlite3
-
-    import numpy as np
     import pytest
 
     from services.self_supervision.graph_store import Footprint
