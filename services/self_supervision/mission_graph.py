@@ -113,7 +113,6 @@ class MissionGraph:
         self.max_footholds = max_footholds
         self.nodes: dict[int, MissionNode] = {}
         self.footholds: deque[StoredFoothold] = deque()
-        self._last_in_frame: dict[str, int] = {}  # each world frame's d_main reference
         self._load()
 
     def _load(self) -> None:
@@ -125,7 +124,6 @@ class MissionGraph:
             node.label_sum[pixels, 1] = s_sum
             node.label_count[pixels] = count
             self.nodes[node.id] = node
-            self._last_in_frame[node.frame_id] = node.id
         self.footholds.extend(self.store.load_footholds())
 
     @staticmethod
@@ -144,7 +142,9 @@ class MissionGraph:
         pinhole = Pinhole.of(msg.camera)
         position = pinhole.position
         frame = msg.header.frame_id
-        last = self.nodes.get(self._last_in_frame.get(frame, -1))
+        # d_main counts from the frame's newest node: its highest id (SQLite gives a new row one
+        # more than the highest present), a scan of at most max_nodes at the camera's rate.
+        last = max((n for n in self.nodes.values() if n.frame_id == frame), key=lambda n: n.id, default=None)
         if last is not None and np.linalg.norm(position - last.position) <= self.d_main:
             return None
         chw = msg.features.to_numpy()
@@ -163,13 +163,10 @@ class MissionGraph:
         )
         for victim in evicted:
             del self.nodes[victim]
-        # SQLite may give the new node an evicted one's id: no frame may keep that id as its last.
-        self._last_in_frame = {f: i for f, i in self._last_in_frame.items() if i not in evicted}
         node = MissionNode(node_id, msg.header.stamp_ns, msg.frame_seq, msg.camera, msg.pose, features, frame, pinhole)
         for fp in footprints:
             node.add(fp)
         self.nodes[node_id] = node
-        self._last_in_frame[frame] = node_id
         return node
 
     def _eviction_victims(self, new_position: np.ndarray, frame: str) -> list[int]:
