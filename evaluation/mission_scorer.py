@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from evaluation.range_error import FRICTION_RANGES, friction_range_error
+from evaluation.range_error import friction_range_error, friction_range_of
 from proto import messages as m
 from proto.messages import FOOT_NAMES, PHYSICAL_RANGE
 from services.decoder.stable_contact import MIN_IN, WINDOW, stable_contact
@@ -290,10 +290,8 @@ class MissionScorer:
             constant = np.full(int(sel.sum()), sum(total for total, _n in self.label_sums.values()) / labelled)
             range_constant = float(friction_range_error(constant, truth[sel]).mean())
         if pred.model_version > 0:
-            wb, ground = truth[sel] <= FRICTION_RANGES["WB"][1], truth[sel] >= FRICTION_RANGES["GROUND"][0]
-            self.range_scene_pixels["WB"] += int(wb.sum())
-            self.range_scene_pixels["GROUND"] += int(ground.sum())
-            self.range_scene_pixels["between"] += int((~wb & ~ground).sum())
+            for name, in_range in friction_range_of(truth[sel]).items():
+                self.range_scene_pixels[name] += int(in_range.sum())
             pairs, counts = np.unique(np.stack((material[sel], truth[sel]), axis=1), axis=0, return_counts=True)
             for (mid, value), share in zip(pairs.tolist(), (counts / max(counts.sum(), 1)).tolist(), strict=True):
                 key = (int(mid), value)

@@ -32,10 +32,19 @@ def range_error(pred: np.ndarray, low, high) -> np.ndarray:
     return np.where(np.isfinite(pred), err, np.maximum(np.subtract(low, lo), np.subtract(hi, high)))
 
 
+def friction_range_of(truth: np.ndarray) -> dict[str, np.ndarray]:
+    """Masks of the truths in WB's range, in GROUND's, and between the two."""
+    truth = np.asarray(truth)
+    wb, ground = truth <= FRICTION_RANGES["WB"][1], truth >= FRICTION_RANGES["GROUND"][0]
+    return {"WB": wb, "between": ~wb & ~ground, "GROUND": ground}
+
+
 def friction_range_error(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
     truth = np.asarray(truth)
-    wb, ground = FRICTION_RANGES["WB"], FRICTION_RANGES["GROUND"]
+    ranges = friction_range_of(truth)
     own = range_error(pred, truth, truth)  # a truth in the gap: its own one-point range
     return np.where(
-        truth <= wb[1], range_error(pred, *wb), np.where(truth >= ground[0], range_error(pred, *ground), own)
+        ranges["WB"],
+        range_error(pred, *FRICTION_RANGES["WB"]),
+        np.where(ranges["GROUND"], range_error(pred, *FRICTION_RANGES["GROUND"]), own),
     )

@@ -18,7 +18,6 @@ import logging
 import math
 import secrets
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -93,9 +92,8 @@ class RunningError:
 class TrainerCore(ServiceCore):
     name = "trainer"
 
-    def __init__(self, config: TrainerConfig, robot: str, draw_run_nonce: Callable[[], int] = random_run_nonce):
+    def __init__(self, config: TrainerConfig, robot: str):
         self.config = config
-        self._draw_run_nonce = draw_run_nonce
         self.robot = robot
         self._headers = HeaderFactory(self.name)
         self.net: VisualNetwork | None = None
@@ -209,7 +207,7 @@ class TrainerCore(ServiceCore):
             self.run_id = self._stamp_ns if last is None or self._stamp_ns > last else last + 1
             record_run_id(self.config.checkpoint_path, self.run_id)
             # Another trainer (another checkpoint) starting at this stamp takes this id too.
-            self.run_nonce = self._draw_run_nonce()
+            self.run_nonce = random_run_nonce()
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.config.seed)
             self._build(VisualNetwork(feature_dim, self.config.hidden))
