@@ -152,10 +152,10 @@ class WindowSet:
     def hours(self) -> float:
         return sum(e.steps * e.dt for e in self.episodes) / 3600.0
 
-    def published_valid(self, ends: np.ndarray, min_valid_steps: int) -> np.ndarray:
-        """Which windows the live decoder publishes as valid: those of at least
-        min(min_valid_steps, history) steps since their segment began (DecoderCore's rule)."""
-        return ends - self.segment_first[ends] + 1 >= min(min_valid_steps, self.history)
+    def published_valid(self, ends: np.ndarray, valid_from: int) -> np.ndarray:
+        """Which windows the live decoder publishes as valid: those of at least `valid_from` steps
+        since their segment began (CoreParams.valid_from)."""
+        return ends - self.segment_first[ends] + 1 >= valid_from
 
     def ends(self, stride: int = 1, offset: int = 0) -> np.ndarray:
         return np.arange(offset % stride, len(self), stride)

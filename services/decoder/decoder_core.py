@@ -53,6 +53,10 @@ class CoreParams:
     def evict_after_messages(self) -> int:
         return int(2 * self.max_robots * self.evict_after_steps)
 
+    def valid_from(self, history: int) -> int:
+        """Steps since its segment began from which a window's estimate is published as valid."""
+        return min(self.min_valid_steps, history)
+
 
 @dataclass
 class _Robot:
@@ -227,7 +231,7 @@ class DecoderCore(ServiceCore):
                 )
         self.counts["steps"] += 1
         est = self._estimate(r, admitted, o_p, o_g)
-        valid = len(r.window) >= min(self.params.min_valid_steps, r.window.history)
+        valid = len(r.window) >= self.params.valid_from(r.window.history)
         out = [
             Envelope(
                 topics.DECODER_ESTIMATE,

@@ -107,7 +107,7 @@ def scenario_mae(parameter: str, truth: np.ndarray, pred: dict, valid: np.ndarra
 def full_history_mae(windows: WindowSet, ends: np.ndarray, pred: dict, truth: dict) -> dict:
     """mae_by_model on the windows the live decoder publishes as valid (at its defaults, a full
     history), and their share of all."""
-    full = windows.published_valid(ends, CoreParams.min_valid_steps)
+    full = windows.published_valid(ends, CoreParams().valid_from(windows.history))
     return {
         "share": float(full.mean()),
         **mae_by_model({k: v[full] for k, v in pred.items()}, {k: v[full] for k, v in truth.items()}),
@@ -144,7 +144,7 @@ def episode_estimates(checkpoints: dict[str, Checkpoint], episode: Episode) -> t
         parameter,
         truth,
         predict(checkpoints, windows, ends),
-        windows.published_valid(ends, CoreParams.min_valid_steps),
+        windows.published_valid(ends, CoreParams().valid_from(windows.history)),
     )
 
 
