@@ -14,6 +14,10 @@ from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
 
 
+def _heard(service: str, heard: set[tuple[str, str]]) -> bool:
+    return any(name == service for _robot, name in heard)
+
+
 class StatusMonitor:
     def __init__(self, bus: Bus | None = None):
         self._own_bus = bus is None
@@ -44,8 +48,13 @@ class StatusMonitor:
             f"{'robot':<{width}}{'service':<17}{'alive':<7}{'state':<9}{'out Hz':>8}{'target':>8}{'steps/s':>9}{'lat ms':>8}"
             f"{'recv':>8}{'pub':>8}{'rej':>6}  detail"
         ]
+        heard = set(latest) | alive
         for robot in robots:
             for s in SERVICES:
+                # A multi-robot service (the decoder) serves every robot under its own name: a row
+                # only there, or under the first robot while none is heard.
+                if s.multi_robot and (robot, s.name) not in heard and (robot != robots[0] or _heard(s.name, heard)):
+                    continue
                 st = latest.get((robot, s.name))
                 head = f"{robot:<{width}}{s.name:<17}{'yes' if (robot, s.name) in alive else 'no':<7}"
                 if st is None:

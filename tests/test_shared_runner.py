@@ -418,6 +418,14 @@ def test_status_table_rates_each_service_by_its_rated_output():
     assert rows[("robot0", "decoder")][3:7] == ["running", "50.0", "50.0", "100.0"]  # out Hz, target, steps/s
     assert rows[("robot0", "self_supervision")][4:7] == ["-", "5.0", "33.0"], "it follows its inputs: no rated output"
     assert rows[("robot1", "decoder")][3] == "error" and rows[("robot1", "trainer")][3] == "-"
+    # The decoder serves every robot under its own name: no row of it under a robot it is not heard as.
+    bus.put(
+        keys.key(t.status_topic("trainer"), "robot2"),
+        encode(status.model_copy(update={"service": "trainer"})),
+        QoS.LATEST,
+    )
+    rows = {tuple(line.split()[:2]) for line in monitor.table().splitlines()[1:]}
+    assert ("robot2", "trainer") in rows and ("robot2", "decoder") not in rows and ("robot2", "inference") in rows
     assert "a_long_detail_field=kept whole" in monitor.table()
     monitor.close()
 
