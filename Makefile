@@ -19,11 +19,13 @@ $(STAMP): requirements.txt requirements-dev.txt constraints.txt pyproject.toml
 # afresh in a throwaway venv (the old constraints would refuse a changed pin), for the next install.
 CONSTRAINTS_HEADER_1 := \# Every package the venv holds, at the version CI and the image were tested with (make constraints).
 CONSTRAINTS_HEADER_2 := \# torch is pinned in requirements.txt (its CPU build's local version differs by source).
+# Where pip finds no CPU wheel of torch it takes the CUDA build, whose nvidia-* and triton
+# packages the CPU build never installs: they are left out with torch.
 constraints:
 	tmp=$$(mktemp -d) && python3 -m venv $$tmp/venv \
 	&& $$tmp/venv/bin/python -m pip install -q -r requirements-dev.txt \
 	&& { echo "$(CONSTRAINTS_HEADER_1)"; echo "$(CONSTRAINTS_HEADER_2)"; \
-	     $$tmp/venv/bin/python -m pip freeze --all | grep -v '^torch=='; } > constraints.txt.new \
+	     $$tmp/venv/bin/python -m pip freeze --all | grep -Ev '^(torch|triton|nvidia-[a-z0-9-]+)=='; } > constraints.txt.new \
 	&& mv constraints.txt.new constraints.txt; rm -rf $$tmp
 
 test: install
