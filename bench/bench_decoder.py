@@ -52,13 +52,20 @@ def _core_ms(estimator: StreamingTwin | TwinEstimator, envelopes: list[Envelope]
     for e in envelopes[: 2 * untimed]:
         core.step(e)
     rest = iter(envelopes[2 * untimed :])
-    return _timed(lambda: (core.step(next(rest)), core.step(next(rest))), len(envelopes) // 2 - untimed)
+    ms = _timed(lambda: (core.step(next(rest)), core.step(next(rest))), len(envelopes) // 2 - untimed)
+    # Each timed step ran both networks: a step dropped as bad input would time nothing.
+    if core.counts["steps"] != len(envelopes) // 2 or core.counts["bad_input"]:
+        raise RuntimeError(f"the decoder core did not step every pair: {core.counts}")
+    return ms
 
 
 def run() -> list[tuple[str, str, str]]:
     torch.set_num_threads(1)
     estimator, which = _estimator(4 * SAMPLES_PER_FOOT)
-    runtimes = {"compiled": StreamingTwin(estimator.friction, estimator.stiffness), "torch": estimator}
+    runtimes = {
+        "compiled": StreamingTwin(estimator.friction, estimator.stiffness, estimator.height_pattern),
+        "torch": estimator,
+    }
     default = Settings().runtime
     samples = estimator.extero_dim // 4
     with tempfile.TemporaryDirectory() as tmp:

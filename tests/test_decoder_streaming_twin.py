@@ -156,7 +156,8 @@ def test_decoder_core_compiled_and_torch_runtimes_publish_the_same():
     # 10 steps missing (a reset), later one step again (stale), and more than a window after the reset.
     fed = [e for step in [*steps[:60], *steps[70:100], steps[99], *steps[100:150]] for e in step]
     torch_twin = TwinEstimator.load(service.SHIPPED_MODELS / "friction.pt", service.SHIPPED_MODELS / "stiffness.pt")
-    cores = DecoderCore(StreamingTwin(torch_twin.friction, torch_twin.stiffness)), DecoderCore(torch_twin)
+    compiled_twin = StreamingTwin(torch_twin.friction, torch_twin.stiffness, torch_twin.height_pattern)
+    cores = DecoderCore(compiled_twin), DecoderCore(torch_twin)
     compiled, reference = ([out for e in fed for out in core.step(e)] for core in cores)
     assert cores[0].counts == cores[1].counts
     assert cores[0].counts["resets"] == 1 and cores[0].counts["stale"] == 2 and cores[0].counts["labels"] > 0

@@ -74,12 +74,7 @@ class _Robot:
 class DecoderCore(ServiceCore):
     name = "decoder"
 
-    def __init__(
-        self,
-        estimator: StreamingTwin | TwinEstimator,
-        params: CoreParams = CoreParams(),
-        height_pattern: np.ndarray | None = None,
-    ):
+    def __init__(self, estimator: StreamingTwin | TwinEstimator, params: CoreParams = CoreParams()):
         if params.contact_min > min(params.contact_window, estimator.history):
             raise ValueError(
                 f"contact_min {params.contact_min} exceeds the contact window ({params.contact_window} steps, "
@@ -89,8 +84,8 @@ class DecoderCore(ServiceCore):
         self.params = params
         # The pattern the networks were trained on (None: not recorded, only the sample count is
         # checked), and the last pattern bytes found equal to it, so each step compares bytes.
-        self.height_pattern = height_pattern
-        self._pattern_seen = None if height_pattern is None else np.asarray(height_pattern, np.float32).tobytes()
+        self.height_pattern = estimator.height_pattern
+        self._pattern_seen = None if self.height_pattern is None else self.height_pattern.tobytes()
         self.headers = HeaderFactory(self.name)
         self.robots: dict[str, _Robot] = {}
         self._messages = 0  # messages stepped: the clock of robot idleness, the same in a replay

@@ -59,7 +59,7 @@ def build_core(settings: Settings) -> DecoderCore:
     estimator: StreamingTwin | TwinEstimator = twin
     if settings.runtime == "compiled":
         try:
-            estimator = StreamingTwin(twin.friction, twin.stiffness)
+            estimator = StreamingTwin(twin.friction, twin.stiffness, twin.height_pattern)
         except ValueError as e:
             log.warning("the compiled twin does not support these networks (%s): running them in torch", e)
-    return DecoderCore(estimator, params, twin.height_pattern)
+    return DecoderCore(estimator, params)

@@ -345,8 +345,9 @@ class _CompiledDecoder:
 class StreamingTwin:
     """Both networks, compiled; :meth:`stream` gives one robot's streaming state."""
 
-    def __init__(self, friction: PhysicalDecoder, stiffness: PhysicalDecoder):
+    def __init__(self, friction: PhysicalDecoder, stiffness: PhysicalDecoder, height_pattern: np.ndarray | None = None):
         check_twin(friction, stiffness)
+        self.height_pattern = height_pattern  # as TwinEstimator's: the one the networks were trained on
         fc = friction.cfg
         self.friction, self.stiffness = _CompiledDecoder(friction), _CompiledDecoder(stiffness)
         self.history, self.proprio_dim, self.extero_dim = fc.history, fc.proprio_dim, fc.extero_dim

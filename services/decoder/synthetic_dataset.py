@@ -14,11 +14,22 @@ import h5py
 import numpy as np
 
 from services.decoder.dataset import CONTROL_DT_S
+from services.simulator.height_sampler import circular_pattern
 from services.simulator.materials import BY_NAME
 from services.simulator.scenarios import DECODER_SCENARIOS
 
 SAMPLES_PER_FOOT = 8
 DT = CONTROL_DT_S
+
+
+def height_pattern(samples: int) -> np.ndarray:
+    """One pattern for every episode, as the simulator has: its own where it has as many samples
+    (so the shipped checkpoints read these episodes as they read it), else a ring 10 cm out."""
+    simulator = circular_pattern().astype(np.float32)
+    if len(simulator) == samples:
+        return simulator
+    ring = np.linspace(0, 2 * np.pi, samples, endpoint=False)
+    return (0.1 * np.stack([np.cos(ring), np.sin(ring)], axis=1)).astype(np.float32)
 
 
 def _episode(rng: np.random.Generator, steps: int, scenario: str, samples: int) -> dict[str, np.ndarray]:
@@ -48,8 +59,6 @@ def _episode(rng: np.random.Generator, steps: int, scenario: str, samples: int) 
     segment_start[steps // 3] = 1
     foot_xy = np.cumsum(np.full((steps, 4, 3), [0.01, 0.0, 0.0]), axis=0)
     f32 = np.float32
-    # One pattern for every episode, as the simulator's: a ring of `samples` points 10 cm out.
-    ring = np.linspace(0, 2 * np.pi, samples, endpoint=False)
     return {
         "command": np.tile([0.5, 0.0, 0.0], (steps, 1)).astype(f32),
         "base_linear_velocity": rng.normal(0.5, 0.05, (steps, 3)).astype(f32),
@@ -62,7 +71,7 @@ def _episode(rng: np.random.Generator, steps: int, scenario: str, samples: int) 
         "foot_contact": contact,
         "foot_position_world": foot_xy.astype(f32),
         "heights": heights.astype(f32),
-        "pattern_xy": (0.1 * np.stack([np.cos(ring), np.sin(ring)], axis=1)).astype(f32),
+        "pattern_xy": height_pattern(samples),
         "gt_friction": friction,
         "gt_stiffness": stiffness,
         # Generic terrain under every foot for the first third, then a library material, so that

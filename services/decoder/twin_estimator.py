@@ -46,7 +46,7 @@ class TwinEstimator:
     def __init__(self, friction: PhysicalDecoder, stiffness: PhysicalDecoder, height_pattern: np.ndarray | None = None):
         check_twin(friction, stiffness)
         self.friction, self.stiffness = friction.eval(), stiffness.eval()
-        self.height_pattern = height_pattern  # (N, 2) the networks were trained on; None: not recorded
+        self.height_pattern = height_pattern  # float32 (N, 2) the networks were trained on; None: not recorded
         self.history = friction.cfg.history
         self.proprio_dim, self.extero_dim = friction.cfg.proprio_dim, friction.cfg.extero_dim
 
