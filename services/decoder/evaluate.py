@@ -87,12 +87,15 @@ def window_truth(windows: WindowSet, ends: np.ndarray) -> dict[str, np.ndarray]:
     return {"friction": windows.labels[ends, :4], "stiffness": windows.labels[ends, 4:]}
 
 
-def mae_by_model(pred: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> dict[str, dict[str, float | None]]:
+def mae_by_model(
+    pred: dict[str, np.ndarray], truth: dict[str, np.ndarray], where: np.ndarray | None = None
+) -> dict[str, dict[str, float | None]]:
     """Per parameter of ``truth``, the MAE of ours and of the baseline (None for a network not
-    evaluated)."""
+    evaluated), on the rows ``where`` selects (all if None)."""
+    rows = slice(None) if where is None else where
     return {
         name: {
-            who: None if key not in pred else float(np.abs(pred[key] - truth[name]).mean())
+            who: None if key not in pred else float(np.abs(pred[key][rows] - truth[name][rows]).mean())
             for who, key in (("ours", name), ("baseline", f"baseline_{name}"))
         }
         for name in truth
@@ -101,17 +104,14 @@ def mae_by_model(pred: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> d
 
 def scenario_mae(parameter: str, truth: np.ndarray, pred: dict, valid: np.ndarray) -> dict[str, float | None]:
     """A scenario's MAE of ours and of the baseline on the steps the live decoder publishes as valid."""
-    return mae_by_model({k: v[valid] for k, v in pred.items()}, {parameter: truth[valid]})[parameter]
+    return mae_by_model(pred, {parameter: truth}, valid)[parameter]
 
 
 def full_history_mae(windows: WindowSet, ends: np.ndarray, pred: dict, truth: dict) -> dict:
     """mae_by_model on the windows the live decoder publishes as valid (at its defaults, a full
     history), and their share of all."""
     full = windows.published_valid(ends, CoreParams().valid_from(windows.history))
-    return {
-        "share": float(full.mean()),
-        **mae_by_model({k: v[full] for k, v in pred.items()}, {k: v[full] for k, v in truth.items()}),
-    }
+    return {"share": float(full.mean()), **mae_by_model(pred, truth, full)}
 
 
 def curve_point(mae: dict[str, dict[str, float | None]]) -> dict[str, float | None]:
