@@ -197,7 +197,7 @@ def test_robots_have_separate_windows(setup):
     assert set(runner.core.robots) == {"robot0", "robot1"} and runner.core.counts["robots_refused"] == 4
     assert outputs(bus, topics.DECODER_ESTIMATE, "robot2") == []
     # Once the least recent has gone unheard for evict_after_messages, a newcomer takes its place.
-    feed(bus, runner, later[1:4], robot="robot0")  # robot1 now unheard for 6 + 4 refused messages
+    feed(bus, runner, later[1:4], robot="robot0")  # robot1 now unheard for 8 of the kept robots' messages
     feed(bus, runner, pairs[:2], robot="robot2")
     assert set(runner.core.robots) == {"robot0", "robot2"} and runner.core.counts["robots_evicted"] == 1
     assert len(runner.core.robots["robot0"].window) == 9 and len(runner.core.robots["robot2"].window) == 2
@@ -218,6 +218,30 @@ def test_one_robot_too_many_does_not_thrash_the_kept_windows(setup):
         assert len(estimates) == 30 and estimates[-1].valid
     assert outputs(bus, topics.DECODER_ESTIMATE, "robot2") == []
     assert runner.core.counts["robots_evicted"] == 0 and runner.core.counts["robots_refused"] == 60
+
+
+def test_a_flood_of_new_robot_names_does_not_push_out_robots_still_heard(setup):
+    bus, runner = make_runner(setup, min_valid_steps=10)
+    runner.core.params = dataclasses.replace(runner.core.params, max_robots=2, evict_after_steps=1.5)  # 6 messages
+    pairs = list(episode_messages(setup["episode"], 0, 30))
+    for robot in ("robot0", "robot1"):
+        feed(bus, runner, pairs[:1], robot=robot)
+    for i, pair in enumerate(pairs[1:20]):
+        # After each kept robot's step, two newcomers, each once: in each step more messages from
+        # newcomers than evict_after_messages, though fewer than that between two kept robots' messages.
+        for robot in ("robot0", "robot1"):
+            feed(bus, runner, [pair], robot=robot)
+            for n in range(2):
+                feed(bus, runner, [pair], robot=f"stray_{i}_{robot}_{n}")
+    for robot in ("robot0", "robot1"):
+        estimates = outputs(bus, topics.DECODER_ESTIMATE, robot)
+        assert len(estimates) == 20 and estimates[-1].valid
+    assert runner.core.counts["robots_evicted"] == 0 and runner.core.counts["robots_refused"] == 19 * 4 * 2
+    # Once every kept robot has fallen silent, newcomers take their places: the first when the
+    # kept robots have gone unheard for as many messages, the next when the first outlived the other.
+    feed(bus, runner, pairs[:3], robot="robot2")
+    feed(bus, runner, pairs[:4], robot="robot3")
+    assert set(runner.core.robots) == {"robot2", "robot3"} and runner.core.counts["robots_evicted"] == 2
 
 
 def _restamped(pair, stamp_ns):

@@ -46,7 +46,9 @@ class CoreParams:
     max_pending: int = 8  # unpaired stamps kept per robot and kind
     max_robots: int = 64  # robots with a window; a newcomer beyond them takes the least recent one's place...
     # ...only if that one has gone unheard for this many control steps of a full fleet (two messages
-    # per robot each); otherwise the newcomer is refused, so one robot too many cannot thrash every window.
+    # per robot each) of the kept robots' messages, or no kept robot has been heard for as many messages
+    # at all; otherwise the newcomer is refused, so one robot too many cannot thrash every window, and
+    # a flood of new names cannot push out robots still heard.
     evict_after_steps: float = 4.0
 
     @property
@@ -65,7 +67,7 @@ class _Robot:
     stream: TwinStream | None  # the compiled twin's copy of the window; None with the torch twin
     proprio: dict[int, Proprioception] = field(default_factory=dict)
     heights: dict[int, HeightSamples] = field(default_factory=dict)
-    heard_at: int = 0  # the decoder's message count when this robot was last heard
+    heard_at: int = 0  # the count of kept robots' messages when this robot was last heard
     # The newest height samples not newer than the window: a relaunched source's first ones, if its
     # first proprioception (a segment start, behind the window) follows at their stamp.
     behind: HeightSamples | None = None
@@ -88,7 +90,12 @@ class DecoderCore(ServiceCore):
         self._pattern_seen = None if self.height_pattern is None else self.height_pattern.tobytes()
         self.headers = HeaderFactory(self.name)
         self.robots: dict[str, _Robot] = {}
-        self._messages = 0  # messages stepped: the clock of robot idleness, the same in a replay
+        # Clocks of robot idleness, the same in a replay: messages stepped, and of those the kept
+        # robots' (refused newcomers' messages do not age the kept robots), with the first clock's
+        # count at the last kept robot's message.
+        self._messages = 0
+        self._kept_messages = 0
+        self._kept_heard_at = 0
         # A flood of one kind of bad input (a fast replay, a wrong height pattern) logs a line every 5 s:
         # per robot about its input, per reason about robots refused or evicted (names are unbounded).
         self._log = RateLimitedLog(log)
@@ -107,12 +114,13 @@ class DecoderCore(ServiceCore):
 
     def _robot(self, robot: str) -> _Robot | None:
         """The robot's state; None for a newcomer refused because every kept robot is still heard."""
-        self._messages += 1
         r = self.robots.get(robot)
         if r is None:
             if len(self.robots) >= self.params.max_robots:
                 idle, least_recent = min(self.robots.items(), key=lambda item: item[1].heard_at)
-                if self._messages - least_recent.heard_at <= self.params.evict_after_messages:
+                limit = self.params.evict_after_messages
+                outlived = self._kept_messages - least_recent.heard_at > limit
+                if not outlived and self._messages - self._kept_heard_at <= limit:
                     self.counts["robots_refused"] += 1
                     self._log.warning(
                         "robot refused",
@@ -128,8 +136,12 @@ class DecoderCore(ServiceCore):
                 StableContactFilter(p.contact_window, p.contact_min, p.label_period_steps),
                 self.estimator.stream() if isinstance(self.estimator, StreamingTwin) else None,
             )
-        r.heard_at = self._messages
         return r
+
+    def _heard(self, r: _Robot) -> None:
+        self._kept_messages += 1
+        self._kept_heard_at = self._messages
+        r.heard_at = self._kept_messages
 
     def _drop(self, robot: str) -> None:
         """Forget a robot's state and its sequence counts: if it comes back, it starts afresh."""
@@ -154,6 +166,7 @@ class DecoderCore(ServiceCore):
 
     def step(self, envelope: Envelope) -> list[Envelope]:
         msg = envelope.message
+        self._messages += 1
         r = self._robot(envelope.robot)
         if r is None:
             return []
@@ -165,10 +178,10 @@ class DecoderCore(ServiceCore):
             # run's window once their stamps passed its newest. Its first heights may have come first.
             held = r.behind
             self._restart(envelope.robot)
-            self._messages -= 1  # the same message, heard again by the robot's new state
             r, newest = self._robot(envelope.robot), None
             if held is not None and held.header.stamp_ns == stamp:
                 r.heights[stamp] = held
+        self._heard(r)
         if newest is not None and stamp <= newest:
             if isinstance(msg, HeightSamples):
                 r.behind = msg
