@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -66,15 +67,23 @@ def cmd_echo(args) -> None:
                 print(json.dumps({"key": key, **_summary(decode_envelope(key, frame).message)}), flush=True)
             except DecodeError as exc:
                 print(json.dumps({"key": key, "error": str(exc)}), file=sys.stderr, flush=True)
+            except BrokenPipeError:
+                # The reader went away (`ptp echo ... | head`): stop, as the end of --count does.
+                # Python's exit would flush stdout into the closed pipe again; point it elsewhere.
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+                done.set()
+                return
             count[0] += 1
             if args.count and count[0] >= args.count:
                 done.set()
 
-    bus.subscribe(args.key, on_sample)
-    print(f"listening on {args.key}; Ctrl-C to stop", file=sys.stderr, flush=True)
-    with contextlib.suppress(KeyboardInterrupt):
-        done.wait(args.timeout or None)
-    bus.close()
+    try:
+        bus.subscribe(args.key, on_sample)
+        print(f"listening on {args.key}; Ctrl-C to stop", file=sys.stderr, flush=True)
+        with contextlib.suppress(KeyboardInterrupt):
+            done.wait(args.timeout or None)
+    finally:
+        bus.close()
 
 
 def cmd_record(args) -> None:

@@ -132,6 +132,42 @@ def test_ptp_command_and_release_reach_the_simulators_keys_over_zenoh(monkeypatc
     assert "ptp release" in capsys.readouterr().err
 
 
+def test_ptp_echo_ends_quietly_when_its_reader_goes_away():
+    from shared.loopback_peers import peer_env
+
+    listen = free_port()
+    publisher = peer(listen, [])
+    env = {**os.environ, "PYTHONPATH": str(ROOT), **peer_env(free_port(), [listen])}
+    key = keys.key(t.FOOTHOLD, "r1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "shared.ptp_command", "echo", key],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        frame = encode(sample(m.FootholdLabel, 1))
+        # `ptp echo ... | head -n 1`: the reader takes one line and leaves.
+        line = []
+        reader = threading.Thread(target=lambda: line.append(proc.stdout.readline()))
+        reader.start()
+        assert wait_for(lambda: line or publisher.put(key, frame, QoS.RELIABLE), 20.0)
+        reader.join()
+        proc.stdout.close()
+        end = time.monotonic() + 10.0
+        while proc.poll() is None and time.monotonic() < end:
+            publisher.put(key, frame, QoS.RELIABLE)
+            time.sleep(0.05)
+        assert proc.poll() == 0, "ptp echo went on after its reader left"
+        assert "Traceback" not in proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        publisher.close()
+
+
 def test_runner_over_zenoh_answers_queries_and_reports_liveliness(two_peers):
     a, b = two_peers
     core = ProbeCore()
