@@ -61,6 +61,32 @@ def test_interval_weights_balance_rare_ranges():
     assert w(labels).mean() == pytest.approx(1.0)
 
 
+def test_the_loss_weights_each_label_group_by_its_own_intervals_capped():
+    # Baseline labels: friction in columns 0-3, stiffness in 4-7. Friction: 1 in 1000 windows in
+    # 0.0-0.1 (weight capped at 10x the common interval's); stiffness: half and half.
+    friction = np.full((1000, 4), 0.85, np.float32)
+    friction[0] = 0.05
+    stiffness = np.where(np.arange(1000)[:, None] % 2 == 0, 2.5, 7.5).astype(np.float32) * np.ones((1, 4))
+    labels = np.concatenate([friction, stiffness], axis=1)
+    weights = train.WeightedLoss("baseline", labels, beta=0.1).weights(torch.from_numpy(labels[:2])).numpy()
+    rare, common = weights[0, 0], weights[1, 0]
+    assert rare == pytest.approx(10 * common)
+    assert 0.999 * common + 0.001 * rare == pytest.approx(1.0)
+    np.testing.assert_allclose(weights[:, 4:], 1.0)
+
+
+def test_published_valid_windows_are_the_ones_scored(dataset):
+    windows = WindowSet(load_split(dataset, "test"), 50, "baseline")
+    ends = windows.ends()
+    truth = evaluate.window_truth(windows, ends)
+    valid = windows.published_valid(ends, 50)
+    # Predictions right where the decoder publishes, off by 1 where it does not yet.
+    pred = {name: np.where(valid[:, None], t, t + 1.0) for name, t in truth.items()}
+    full = evaluate.full_history_mae(windows, ends, pred, truth)
+    assert 0.5 < full["share"] < 1.0 and full["friction"]["ours"] == 0.0 and full["stiffness"]["ours"] == 0.0
+    assert evaluate.scenario_mae("friction", truth["friction"], pred, valid) == {"ours": 0.0, "baseline": None}
+
+
 def _train(dataset, tmp_path, model, epochs, extra=()):
     args = train.parse_args(
         [
@@ -111,6 +137,41 @@ def test_training_lowers_the_loss_and_resumes(dataset, tmp_path):
         trained_on = f["pattern_xy"][()]
     exported = Checkpoint.load(tmp_path / "models" / "friction.pt")
     np.testing.assert_array_equal(exported.height_pattern, trained_on)
+
+
+def test_statistics_ingest_the_episodes_a_grown_dataset_adds_once(dataset, tmp_path):
+    one_episode = load_split(dataset, "train")[0].steps * DT / 3600
+    first = _train(dataset, tmp_path, "baseline", 1, ("--max-train-hours", f"{one_episode}", "--no-export"))
+    assert first["statistics_hours"] == pytest.approx(one_episode)
+    grown = _train(dataset, tmp_path, "baseline", 3, ("--no-export",))
+    episodes = load_split(dataset, "train")
+    assert grown["statistics_hours"] == pytest.approx(sum(e.steps for e in episodes) * DT / 3600)
+    saved = torch.load(tmp_path / "baseline" / "last.pt", weights_only=False)
+    # Every window visited once, in the first epoch of the run that first saw its episode (stride 1;
+    # each epoch leaves out its last partial batch).
+    windows = WindowSet(episodes, 50, "baseline")
+    count = float(saved["model"]["label_norm.count"])
+    assert len(windows) - 2 * 64 < count <= len(windows)
+    np.testing.assert_allclose(saved["model"]["label_norm.mean"].numpy(), windows.labels.mean(0), rtol=0.05)
+    assert sorted(saved["state"]["ingested"]) == sorted(e.name for e in episodes)
+
+
+def test_a_resumed_run_has_its_own_patience_and_scores_its_best_under_its_own_loss(dataset, tmp_path):
+    never_better = ("--min-delta", "1.0", "--patience", "2", "--no-export")  # every epoch counts as flat
+    one_episode = load_split(dataset, "train")[0].steps * DT / 3600
+    first = _train(dataset, tmp_path, "friction", 10, (*never_better, "--max-train-hours", f"{one_episode}"))
+    assert len(first["state"]["history"]) == 2
+    resumed = _train(dataset, tmp_path, "friction", 10, never_better)  # the whole training set
+    assert len(resumed["state"]["history"]) == 4  # two more epochs, not one
+    # Its best so far was scored anew, under the loss weights of the grown training set.
+    train_set = WindowSet(load_split(dataset, "train"), 50, "friction")
+    val_set = WindowSet(load_split(dataset, "val"), 50, "friction")
+    model = Checkpoint("friction", "twin", first["config"], first["state"]["best_state"]).build()
+    loss = train.WeightedLoss("friction", train_set.labels, 0.1)
+    rescored = train.validate(model, loss, val_set, val_set.ends(4), "friction")
+    assert rescored["val_loss"] != pytest.approx(first["state"]["best_val"])  # the weights did change
+    later = [h["val_loss"] for h in resumed["state"]["history"][2:]]
+    assert resumed["state"]["best_val"] == pytest.approx(min(rescored["val_loss"], *later))
 
 
 def test_training_on_episodes_of_two_height_patterns_is_refused_before_it_starts(tmp_path):

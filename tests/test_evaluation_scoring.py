@@ -91,6 +91,10 @@ def test_scorer_matches_by_stamp_and_seq_and_scores_against_visited_materials():
     for topic, msg in ((t.DECODER_ESTIMATE, est), (t.PROPRIOCEPTION, proprio), (t.GT_FEET, gt)):
         s.observe(_env(topic, msg))
     assert s.other_robots == {"robot1"}
+    # An estimate the decoder marks invalid (its window still filling) is not scored.
+    invalid = est.model_copy(update={"header": _h(15), "friction": [0.0] * 4, "valid": False})
+    for topic, msg in ((t.DECODER_ESTIMATE, invalid), (t.GT_FEET, gt.model_copy(update={"header": _h(15)}))):
+        s.observe(_env(topic, msg))
     mae = s.decoder_mae()
     assert abs(mae["friction"]["FR"] - 0.1) < 1e-6 and mae["friction"]["FL"] < 1e-6
     assert abs(mae["stiffness"]["overall"] - 0.5) < 1e-6

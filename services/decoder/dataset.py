@@ -136,6 +136,7 @@ class WindowSet:
         self.history = history
         self.episodes = episodes
         offsets = np.cumsum([0] + [e.steps for e in episodes])
+        self._first_steps = offsets[:-1]
         self.proprio = np.concatenate([e.proprio for e in episodes])
         self.extero = np.concatenate([e.extero for e in episodes])
         self.labels = np.concatenate([e.labels(target) for e in episodes])
@@ -151,6 +152,10 @@ class WindowSet:
     @property
     def hours(self) -> float:
         return sum(e.steps * e.dt for e in self.episodes) / 3600.0
+
+    def episode_of(self, ends: np.ndarray) -> np.ndarray:
+        """Index into ``episodes`` of each window's episode."""
+        return np.searchsorted(self._first_steps, ends, side="right") - 1
 
     def published_valid(self, ends: np.ndarray, valid_from: int) -> np.ndarray:
         """Which windows the live decoder publishes as valid: those of at least `valid_from` steps

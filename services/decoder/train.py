@@ -1,15 +1,19 @@
 """Train one decoder network: ``python -m services.decoder.train --model friction|stiffness|baseline``.
 
 Batch 64, Adam (lr 1e-3, weight decay 1e-5), up to 100 epochs with early stopping on a flat
-validation loss. Labels are normalised by running statistics updated while the first epoch
-ingests the data, and the loss is weighted by label-interval frequency. A checkpoint is
-written every epoch (``<out>/last.pt``) and a rerun of the same command resumes from it.
+validation loss. Inputs and labels are normalised by running statistics updated while the data
+is ingested: the first epoch of a run ingests the episodes not ingested before (all of them at
+first; those a grown dataset added, on resuming). The loss is weighted by label-interval
+frequency. A checkpoint is written every epoch (``<out>/last.pt``) and a rerun of the same
+command resumes from it, with a fresh patience and its best validation loss scored anew under
+this run's loss weights.
 The best epoch is exported to ``models/decoder/<model>.pt`` with a model card.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import shlex
 import sys
@@ -119,8 +123,17 @@ def train(args: argparse.Namespace) -> dict:
     model = MODEL_CLASSES[KIND[args.model]](cfg)
     optimizer = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     loss_fn = WeightedLoss(args.model, train_set.labels, args.huber_beta)
+    val_ends = val_set.ends(args.val_stride)
     rng = np.random.default_rng(args.seed)
-    state = {"epoch": 0, "history": [], "best_val": float("inf"), "best_epoch": -1, "best_state": None, "runs": []}
+    state = {
+        "epoch": 0,
+        "history": [],
+        "best_val": float("inf"),
+        "best_epoch": -1,
+        "best_state": None,
+        "runs": [],
+        "ingested": [],  # names of the episodes the normalisation statistics were updated with
+    }
     last = args.out / "last.pt"
     if last.exists() and not args.fresh:
         saved = torch.load(last, map_location="cpu", weights_only=False)
@@ -133,10 +146,14 @@ def train(args: argparse.Namespace) -> dict:
         torch.set_rng_state(saved["torch_rng"])
         state = saved["state"]
         print(f"[{args.model}] resumed after epoch {state['epoch']}", file=sys.stderr)
+        _resume(state, model, loss_fn, val_set, val_ends, args)
     state["runs"].append(
         {"command": _command(), "train_hours": round(train_set.hours, 3), "from_epoch": state["epoch"], "lr": args.lr}
     )
-    val_ends = val_set.ends(args.val_stride)
+    ingested = set(state["ingested"])
+    to_ingest = np.array([e.name not in ingested for e in train_set.episodes])
+    if to_ingest.any() and state["epoch"] > 0:
+        print(f"[{args.model}] statistics ingest {int(to_ingest.sum())} new episodes", file=sys.stderr)
     started = time.monotonic()
     while state["epoch"] < args.epochs:
         epoch = state["epoch"]
@@ -146,9 +163,11 @@ def train(args: argparse.Namespace) -> dict:
         running = 0.0
         model.train()
         for b in range(n_batches):
-            p, g, v, y = batch_tensors(train_set, ends[b * args.batch : (b + 1) * args.batch])
-            if epoch == 0:  # the first pass ingests the data: running statistics follow it
-                model.update_statistics(p, g, v, y)
+            rows = ends[b * args.batch : (b + 1) * args.batch]
+            p, g, v, y = batch_tensors(train_set, rows)
+            if to_ingest.any():  # the run's first pass ingests new data: running statistics follow it
+                new = torch.from_numpy(to_ingest[train_set.episode_of(rows)])
+                model.update_statistics(p[new], g[new], v[new], y[new])
             loss = loss_fn(model, model(p, g, v)["normalized"], y)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -163,6 +182,8 @@ def train(args: argparse.Namespace) -> dict:
                     file=sys.stderr,
                 )
         print(file=sys.stderr)
+        state["ingested"] = sorted(ingested | {e.name for e in train_set.episodes})
+        to_ingest[:] = False
         metrics = validate(model, loss_fn, val_set, val_ends, args.model)
         metrics.update(
             epoch=epoch + 1,
@@ -206,6 +227,7 @@ def train(args: argparse.Namespace) -> dict:
         "config": cfg,
         "state": state,
         "train_hours": train_set.hours,
+        "statistics_hours": sum(e.steps * e.dt for e in train_set.episodes if e.name in state["ingested"]) / 3600.0,
         "val_hours": val_set.hours,
         "train_seeds": sorted({e.seed for e in train_set.episodes}),
         "val_seeds": sorted({e.seed for e in val_set.episodes}),
@@ -214,6 +236,23 @@ def train(args: argparse.Namespace) -> dict:
     if not args.no_export:
         export(args, result)
     return result
+
+
+def _resume(state: dict, model, loss_fn: WeightedLoss, val_set: WindowSet, val_ends: np.ndarray, args) -> None:
+    """Make a resumed run's stopping rule its own: the run gets the full patience, and the best
+    epoch so far is scored under this run's loss (its interval weights follow the training set)."""
+    state["since_improved"] = 0
+    if "ingested" not in state:  # a checkpoint from before the record: which episodes is unknown
+        print(
+            f"[{args.model}] the checkpoint does not say which episodes its statistics ingested: "
+            "this run ingests all (those ingested before count twice)",
+            file=sys.stderr,
+        )
+        state["ingested"] = []
+    if state["best_state"] is not None:
+        best = copy.deepcopy(model)
+        best.load_state_dict(state["best_state"])
+        state["best_val"] = validate(best, loss_fn, val_set, val_ends, args.model)["val_loss"]
 
 
 def _command() -> str:
@@ -230,6 +269,7 @@ def export(args: argparse.Namespace, result: dict) -> None:
         "data": {
             "root": str(args.data),
             "train_hours": round(result["train_hours"], 3),
+            "statistics_hours": round(result["statistics_hours"], 3),  # what the normalisation ingested
             "val_hours": round(result["val_hours"], 3),
             "train_seeds": result["train_seeds"],
             "val_seeds": result["val_seeds"],
