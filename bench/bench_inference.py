@@ -199,7 +199,7 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
     # the means over the scored pixels themselves).
     train_m, train_f = np.concatenate(materials[:half]), np.concatenate([y[:, 0] for y in labels[:half]])
     material_mean = {m: float(np.nanmean(train_f[train_m == m])) for m in walked_ids if (train_m == m).any()}
-    iou_gmm, iou_wvn, fric_err, floor_err = [], [], [], []
+    iou_gmm, iou_wvn, fric_err, known_err, floor_err = [], [], [], [], []
     for f, lab, truth, mat in zip(feats[half:], labels[half:], walked[half:], materials[half:], strict=True):
         pixels = model.predict(torch.from_numpy(f), out)
         gmm_mask, wvn_mask = model.masks(pixels.errors, confidence)
@@ -209,6 +209,7 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
         ok = mask.ravel() & np.isfinite(lab[:, 0])
         fric_err.extend(np.abs(pixels.friction.ravel()[ok] - lab[ok, 0]))
         known = ok & np.isin(mat, list(material_mean))
+        known_err.extend(np.abs(pixels.friction.ravel()[known] - lab[known, 0]))
         floor_err.extend(np.abs(np.array([material_mean[m] for m in mat[known]]) - lab[known, 0]))
     print(f"  GMM IoU {finite_mean(iou_gmm):.3f}, WVN IoU {finite_mean(iou_wvn):.3f}", file=sys.stderr)
     return [
@@ -224,9 +225,10 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
             f"{np.mean(fric_err):.3f}",
         ),
         (
-            "vision proxy: held-out material-mean friction error (first-half means, same pixels)",
+            # Materials walked in the first half only: the means exist there, and the floor compares.
+            "vision proxy: friction error there, on walked materials: network / first-half material means",
             "(report)",
-            f"{np.mean(floor_err):.3f}",
+            f"{np.mean(known_err):.3f} / {np.mean(floor_err):.3f}",
         ),
     ]
 
