@@ -71,6 +71,8 @@ class LockstepMission:
         for module in self._modules.values():  # the settings read the environment, as the services do
             module.Settings.refuse_unknown_environment(os.environ)
         self._settings = {name: m.Settings(**settings.get(name, {})) for name, m in self._modules.items()}
+        for spec in SERVICES:
+            spec.refuse_unused_settings(self._settings[spec.name])
         self.robot = self._settings["simulator"].robot  # the robot the mission simulates
         # One process stands in for all of them: it gives torch the most threads any of them asks
         # for, until close() gives the caller theirs back.

@@ -86,7 +86,9 @@ class ManagedProcess:
             except OSError as exc:
                 log.error("cannot open %s (%s): %s's output goes to this terminal", self.log_path, exc, self.spec.name)
         out = self._log_file
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None)
+        # In the launcher's directory: relative paths (var/, PTP_*_PATH, --log-dir) mean what they
+        # mean to a service run alone there.
+        self.proc = subprocess.Popen(cmd, env=self.env, stdout=out, stderr=subprocess.STDOUT if out else None)
         self.started_at = time.monotonic()
         log.info("started %s (pid %d): %s", self.spec.name, self.proc.pid, " ".join(cmd))
 

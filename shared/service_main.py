@@ -75,6 +75,7 @@ def main(name: str, argv: Sequence[str] | None = None) -> None:
     try:
         module.Settings.refuse_unknown_environment(os.environ)
         settings = module.Settings(_cli_parse_args=args, _cli_prog_name=f"python -m {spec.module}")
+        spec.refuse_unused_settings(settings)
         service_logging.configure(name, settings.log_level)
         settings.configure_process()
         config = build_config(spec.port)

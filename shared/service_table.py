@@ -41,6 +41,18 @@ class ServiceSpec:
     def status_topic(self) -> Topic:
         return t.status_topic(self.name)
 
+    def refuse_unused_settings(self, settings) -> None:
+        """Every service takes tick_hz and wait_for_s (ServiceSettings), but only a ticking one
+        honours the first and only one that waits the second: set elsewhere, either would be
+        ignored without a word, as a misspelled variable would."""
+        unused = []
+        if not self.ticks and settings.tick_hz is not None:
+            unused.append("tick_hz (it does not tick: it follows its inputs)")
+        if not self.waits_for_downstream and "wait_for_s" in settings.model_fields_set:
+            unused.append("wait_for_s (it waits for no other service)")
+        if unused:
+            raise ValueError(f"{self.name} has no use for {' or '.join(unused)}")
+
 
 SERVICES: tuple[ServiceSpec, ...] = (
     ServiceSpec(

@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
+import sys
 from pathlib import Path
 
+import pytest
 import yaml
 
 from proto import keys
 from proto.export_schema import SCHEMA_DIR, rendered
 from proto.topics import ALL_TOPICS, status_topic
 from shared import compose_file
+from shared import launcher as launcher_module
 from shared.launcher import Launcher, service_command
 from shared.service_core import ServiceCore
 from shared.service_table import EXTERNAL_PRODUCERS, SERVICES, downstream_of
@@ -68,11 +72,36 @@ def test_every_service_module_has_settings_core_and_main():
         assert any(c.name == s.name for c in core_classes), s.name
 
 
-def test_launcher_runs_the_table_command_for_each_service():
-    launcher = Launcher()
-    assert [p.spec.name for p in launcher.processes] == [s.name for s in SERVICES]
+def test_launcher_runs_the_table_command_for_each_service(monkeypatch, tmp_path):
+    started = []
+
+    class Started:
+        pid = 1
+
+        def __init__(self, cmd, **kwargs):
+            started.append((cmd, kwargs))
+
+    monkeypatch.setattr(launcher_module.subprocess, "Popen", Started)
+    monkeypatch.chdir(tmp_path)
+    for p in Launcher().processes:
+        p.start()
+    assert [cmd for cmd, _ in started] == [[sys.executable, "-m", s.module] for s in SERVICES]
+    for _, kwargs in started:
+        # Where `ptp up` runs, with the repo importable and the launcher's pid to stop with.
+        assert kwargs.get("cwd") in (None, str(tmp_path))
+        assert kwargs["env"]["PYTHONPATH"] == str(ROOT) and kwargs["env"]["PTP_LAUNCHER_PID"] == str(os.getpid())
+
+
+def test_a_setting_the_service_does_not_honour_is_refused():
     for s in SERVICES:
-        assert service_command(s) == ["python", "-m", s.module]
+        settings = importlib.import_module(f"{s.module}.service").Settings
+        s.refuse_unused_settings(settings())
+        for field, honoured in (("tick_hz", s.ticks), ("wait_for_s", s.waits_for_downstream)):
+            if honoured:
+                s.refuse_unused_settings(settings(**{field: 5.0}))
+            else:
+                with pytest.raises(ValueError, match=field):
+                    s.refuse_unused_settings(settings(**{field: 5.0}))
 
 
 def test_compose_file_is_generated_from_the_table_and_current():
