@@ -1,14 +1,16 @@
 """Record every ptp key to MCAP (JSON messages with JSON Schema: Foxglove shows them) and replay.
 
-Each MCAP message's log_time is the receive wall time (for 1x replay pacing) and its
-publish_time the message's header stamp (simulation time).
+Each MCAP message's log_time is the receive time (for 1x replay pacing: the monotonic clock, from
+the wall time the recording started) and its publish_time the message's header stamp (simulation time).
 """
 
 from __future__ import annotations
 
+import glob
 import json
 import logging
 import os
+import secrets
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -105,22 +107,28 @@ class SequenceGaps:
         return f"{self.total} missed in sequence gaps{keys_text}; {self.restarts} streams started over"
 
 
-def part_path(path: Path) -> Path:
-    """Where a recording to `path` is written until it is finished (and what a killed one leaves)."""
-    return path.with_name(path.name + ".part")
+def part_path(path: Path, tag: str) -> Path:
+    """Where the recording `tag` to `path` is written until it is finished (and what it leaves if
+    killed): each recording its own, so none overwrites another's."""
+    return path.with_name(f"{path.name}.part.{tag}")
+
+
+def unfinished_parts(path: Path) -> list[Path]:
+    """The .part files of the recordings to `path` not finished: killed ones (or still running)."""
+    return sorted(path.parent.glob(glob.escape(part_path(path, "").name) + "*"))
 
 
 class McapRecorder:
-    """Records into ``<path>.part``, renamed to ``path`` when closed: a file already at ``path``
-    stays as it was until the new recording is finished, and one that cannot start (a bad key
-    expression) leaves nothing. A recorder killed mid-way leaves its ``.part``, whose whole
+    """Records into its own ``<path>.part.<tag>``, renamed to ``path`` when closed: a file already
+    at ``path`` and other recordings' .part files stay as they were, and one that cannot start (a
+    bad key expression) leaves nothing. A recorder killed mid-way leaves its .part, whose whole
     chunks read_recording reads."""
 
     def __init__(self, bus: Bus, path: Path, key_exprs: Sequence[str] = (keys.everything(),)):
         self.path = Path(path)
-        self.part = part_path(self.path)
+        self.part = part_path(self.path, secrets.token_hex(4))
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.part, "wb")  # noqa: SIM115 - closed in close()
+        self._file = open(self.part, "xb")  # noqa: SIM115 - closed in close(); "x": never another's file
         # Chunks of 256 KB: a recorder killed before it finishes its file loses at most its last one
         # (a status-only recording fills one in minutes, not in the hour a 1 MB chunk would take).
         self._writer = Writer(self._file, chunk_size=256 * 1024)
@@ -131,6 +139,8 @@ class McapRecorder:
         self.count = 0
         self.skipped = 0
         self.gaps = SequenceGaps()
+        # Log times on the monotonic clock: a wall-clock step (NTP) would be a pause or a burst in replay.
+        self._wall_start, self._mono_start = time.time_ns(), time.monotonic_ns()
         self._last_log_time = 0
         self._subs = []
         try:
@@ -168,7 +178,8 @@ class McapRecorder:
             if self._file.closed:
                 return
             # Strictly increasing, so log-time order is arrival order even within one clock tick.
-            self._last_log_time = max(time.time_ns(), self._last_log_time + 1)
+            now = self._wall_start + time.monotonic_ns() - self._mono_start
+            self._last_log_time = max(now, self._last_log_time + 1)
             self._writer.add_message(
                 channel_id=self._channel(key, topic.message),
                 log_time=self._last_log_time,

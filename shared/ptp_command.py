@@ -87,11 +87,14 @@ def cmd_echo(args) -> None:
 
 
 def cmd_record(args) -> None:
-    from shared.mcap_recording import McapRecorder, part_path
+    from shared.mcap_recording import McapRecorder, unfinished_parts
 
-    existing = next((p for p in (args.out, part_path(args.out)) if p.exists()), None)  # a killed one's .part too
-    if existing is not None and not args.force:
-        raise ValueError(f"{existing} exists (--force replaces it once the new recording is finished)")
+    leftovers = unfinished_parts(args.out)  # a killed one's .part holds its data too
+    existing = [args.out, *leftovers] if args.out.exists() else leftovers
+    if existing and not args.force:
+        verb, them = ("exists", "it") if len(existing) == 1 else ("exist", "them")
+        names = ", ".join(map(str, existing))
+        raise ValueError(f"{names} {verb} (--force replaces {them} once the new recording is finished)")
     # A SIGTERM (kill, timeout, docker stop) ends it as Ctrl-C does: the file is finished, readable.
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     bus = ZenohBus(build_config())
@@ -108,6 +111,8 @@ def cmd_record(args) -> None:
             signal.signal(signum, signal.SIG_IGN)
         recorder.close()
         bus.close()
+    for part in leftovers:  # only now: the new recording is finished
+        part.unlink(missing_ok=True)
     print(
         f"{recorder.count} messages written ({recorder.skipped} undecodable skipped; {recorder.gaps.summary()})",
         file=sys.stderr,
@@ -217,7 +222,11 @@ def main(argv=None) -> None:
     p.add_argument("out", type=Path)
     p.add_argument("--key", default=keys.everything())
     p.add_argument("--duration", type=_at_least_0, default=0, help="seconds; 0 = until Ctrl-C")
-    p.add_argument("--force", action="store_true", help="replace an existing file")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing file and killed recordings' .part files, once this one is finished",
+    )
     p.set_defaults(fn=cmd_record)
     p = sub.add_parser("replay", help="publish an MCAP recording back in time order")
     p.add_argument("recording", type=Path)

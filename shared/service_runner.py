@@ -192,16 +192,18 @@ class ServiceRunner:
             try:
                 return fn(*args)
             except Exception as exc:  # a core bug must not take the service down
-                self.stats.errors += 1
-                self.stats.window_errors += 1
-                self.stats.last_error = f"{type(exc).__name__}: {exc}"[:500]
-                self._log.exception(
-                    f"core:{type(exc).__name__}", f"{self.spec.name} core raised; input dropped, service carries on"
-                )
+                self._core_failed(exc, "input dropped")
                 return None
             finally:
                 self.stats.window_steps += 1
                 self.stats.window_seconds += self._clock() - t0
+
+    def _core_failed(self, exc: Exception, lost: str) -> None:
+        """Count and log (with its traceback: call it while handling `exc`) an exception of the core."""
+        self.stats.errors += 1
+        self.stats.window_errors += 1
+        self.stats.last_error = f"{type(exc).__name__}: {exc}"[:500]
+        self._log.exception(f"core:{type(exc).__name__}", f"{self.spec.name} core raised; {lost}, service carries on")
 
     def _decode(self, key: str, payload: Frame, want_request: bool) -> Envelope | None:
         try:
@@ -275,28 +277,40 @@ class ServiceRunner:
         latency = 1000.0 * s.window_seconds / s.window_steps if s.window_steps else 0.0
         # A core that fails on most of what it handles is broken, even though the service runs on.
         failing = s.window_errors > 0 and 2 * s.window_errors >= s.window_steps
+        header = self._headers.make(self.spec.status_topic, self._status_stamp())  # one seq, even on a fallback
+
+        def message(state: str, core_detail: dict) -> ServiceStatus:
+            detail = {
+                "errors": s.errors,
+                "superseded": self.inbox.superseded,
+                "queued": len(self.inbox),
+                "restarts": self._deliver.restarts,  # input sources that started over
+                **core_detail,
+            }
+            return ServiceStatus(
+                header=header,
+                service=self.spec.name,
+                state=state,
+                received=s.received,
+                published=s.published,
+                rejected=s.rejected,
+                rate_hz=rate,
+                output_hz=output_rate,
+                latency_ms=latency,
+                last_error=s.last_error,
+                detail=detail,
+            )
+
+        try:
+            with self._core_lock:  # the core answers queries in the transport's threads
+                state = self._state if self._state != "running" else ("error" if failing else self.core.state())
+                status = message(state, self.core.status_detail())
+        except Exception as exc:  # a core's state or detail raised, or ServiceStatus refused them
+            self._core_failed(exc, "status without its detail")
+            status = message("error", {})
+        # Reset once the message is built: should building raise after all, the next status has the window.
         s.window_steps, s.window_seconds, s.window_start, s.window_errors, s.window_outputs = 0, 0.0, now, 0, 0
-        state = self._state if self._state != "running" else ("error" if failing else self.core.state())
-        detail = {
-            "errors": s.errors,
-            "superseded": self.inbox.superseded,
-            "queued": len(self.inbox),
-            "restarts": self._deliver.restarts,  # input sources that started over
-        }
-        detail.update(self.core.status_detail())
-        return ServiceStatus(
-            header=self._headers.make(self.spec.status_topic, self._status_stamp()),
-            service=self.spec.name,
-            state=state,
-            received=s.received,
-            published=s.published,
-            rejected=s.rejected,
-            rate_hz=rate,
-            output_hz=output_rate,
-            latency_ms=latency,
-            last_error=s.last_error,
-            detail=detail,
-        )
+        return status
 
     def _status_stamp(self) -> int:
         with self._core_lock:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import time
 
 from mcap.reader import make_reader
@@ -199,9 +200,9 @@ def test_a_recording_is_written_beside_its_name_and_takes_it_when_finished(tmp_p
     assert not recorder.part.exists() and [type(msg) for _t, _k, msg in read_recording(path)] == [m.FootholdLabel]
 
 
-def _ptp(*args, timeout=30):
+def _ptp_command(*args):
+    """The command line of `ptp *args` and its keyword arguments for subprocess, on loopback."""
     import os
-    import subprocess
     import sys
     from pathlib import Path
 
@@ -209,14 +210,14 @@ def _ptp(*args, timeout=30):
 
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": str(root), **peer_env(free_port(), [])}
-    return subprocess.run(
-        [sys.executable, "-m", "shared.ptp_command", *args],
-        cwd=root,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+    return [sys.executable, "-m", "shared.ptp_command", *args], {"cwd": root, "env": env, "text": True}
+
+
+def _ptp(*args, timeout=30):
+    import subprocess
+
+    command, options = _ptp_command(*args)
+    return subprocess.run(command, capture_output=True, timeout=timeout, **options)
 
 
 def test_ptp_record_keeps_an_existing_file_unless_forced_and_a_bad_key_loses_nothing(tmp_path):
@@ -227,8 +228,44 @@ def test_ptp_record_keeps_an_existing_file_unless_forced_and_a_bad_key_loses_not
     bad_key = _ptp("record", str(out), "--force", "--key", "ptp//robot0")
     assert bad_key.returncode == 2 and "ptp record: error:" in bad_key.stderr
     assert out.read_bytes() == b"an earlier recording" and sorted(p.name for p in tmp_path.iterdir()) == ["rec.mcap"]
-    # A killed recorder's .part holds its data: kept as well.
-    other = tmp_path / "other.mcap"
-    (tmp_path / "other.mcap.part").write_bytes(b"a killed recording")
-    refused = _ptp("record", str(other), "--duration", "0.1")
-    assert refused.returncode == 2 and "other.mcap.part exists" in refused.stderr
+
+
+def test_ptp_record_keeps_a_killed_recorders_part_until_a_forced_recording_is_finished(tmp_path):
+    import signal
+    import subprocess
+
+    out = tmp_path / "rec.mcap"
+    command, options = _ptp_command("record", str(out))
+    killed = subprocess.Popen(command, stderr=subprocess.PIPE, **options)
+    assert "recording" in killed.stderr.readline()
+    killed.send_signal(signal.SIGKILL)
+    killed.wait(20)
+    killed.stderr.close()
+    (leftover,) = tmp_path.iterdir()  # its .part: the whole chunks of a killed one are readable
+    data = leftover.read_bytes()
+    refused = _ptp("record", str(out), "--duration", "0.1")
+    assert refused.returncode == 2 and f"{leftover} exists (--force replaces it" in refused.stderr
+    bad_key = _ptp("record", str(out), "--force", "--key", "ptp//robot0")
+    assert bad_key.returncode == 2 and "ptp record: error:" in bad_key.stderr
+    assert list(tmp_path.iterdir()) == [leftover] and leftover.read_bytes() == data
+    forced = _ptp("record", str(out), "--force", "--duration", "0.1")
+    assert forced.returncode == 0, forced.stderr
+    assert list(tmp_path.iterdir()) == [out] and list(read_recording(out)) == []
+
+
+def test_log_times_follow_the_monotonic_clock_through_wall_clock_steps(tmp_path, monkeypatch):
+    real_time_ns, step = time.time_ns, [0]
+    monkeypatch.setattr(time, "time_ns", lambda: real_time_ns() + step[0])
+    path = tmp_path / "rec.mcap"
+    bus = InMemoryBus()
+    started = time.time_ns()
+    recorder = McapRecorder(bus, path)
+    for i in range(6):
+        step[0] += {2: 3600 * 10**9, 4: -7200 * 10**9}.get(i, 0)  # NTP steps the clock an hour on, then back
+        bus.put(keys.key(t.FOOTHOLD, "robot0"), encode(sample(m.FootholdLabel, i)), t.FOOTHOLD.qos)
+        time.sleep(0.05)
+    recorder.close()
+    times = [log_time for log_time, _k, _m in read_recording(path)]
+    assert abs(times[0] - started) < 10**9, "anchored to the wall time the recording started"
+    gaps = [(b - a) / 1e9 for a, b in itertools.pairwise(times)]
+    assert all(0.04 <= gap < 0.5 for gap in gaps), gaps  # neither a pause nor a burst in 1x replay

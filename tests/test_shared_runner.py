@@ -92,6 +92,51 @@ def test_a_status_detail_not_yet_known_is_text_so_status_stays_plain_json():
     assert "NaN" not in runner.status().model_dump_json()
 
 
+class _BadStatusDetail(ProbeCore):
+    def __init__(self, detail):
+        super().__init__()
+        self.detail = detail
+
+    def status_detail(self):
+        if isinstance(self.detail, Exception):
+            raise self.detail
+        return self.detail
+
+
+@pytest.mark.parametrize(
+    "detail, error",
+    [
+        (RuntimeError("detail told to fail"), "RuntimeError: detail told to fail"),
+        ({"history": [1.0, 2.0]}, "detail.history"),
+        ({"loss": None}, "detail.loss"),
+    ],
+    ids=["raises", "a-list", "none"],
+)
+def test_a_status_detail_that_raises_or_is_refused_is_an_error_status_and_the_service_runs_on(detail, error, caplog):
+    now = [100.0]
+    bus, core, runner = _runner(_BadStatusDetail(detail), clock=lambda: now[0])
+    runner.run_ticks(4)
+    now[0] += 2.0
+    with caplog.at_level("ERROR"):
+        status = runner.publish_status()
+    assert status.state == "error" and error in status.last_error and "core raised" in caplog.text
+    assert status.detail["errors"] == runner.stats.errors == 1
+    assert status.rate_hz == pytest.approx(4 / 2.0), "the window is in the error status, not lost"
+    assert decode(bus.published[-1][1], m.ServiceStatus) == status
+    # The loop carries on: it ticks, and publishes a status in error each period.
+    bus, core, runner = _runner(_BadStatusDetail(detail), status_period_s=0.05)
+    stop = threading.Event()
+    th = threading.Thread(target=runner.run, args=(stop,))
+    th.start()
+    time.sleep(0.4)
+    running = th.is_alive()
+    stop.set()
+    th.join(2.0)
+    status_key = keys.key(PROBE_SPEC.status_topic, "r1")
+    states = [decode(p, m.ServiceStatus).state for k, p in bus.published if k == status_key]
+    assert running and core.ticks > 0 and len(states) >= 3 and set(states) == {"error"}
+
+
 def test_a_core_exception_is_contained():
     bus, core, runner = _runner(ProbeCore(fail_on_foot=2))
     key = keys.key(t.FOOTHOLD, "r1")
