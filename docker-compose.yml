@@ -8,7 +8,7 @@ services:
     - tcp/0.0.0.0:7447
     - --no-multicast-scouting
     ports:
-    - 7447:7447
+    - 127.0.0.1:7447:7447
     restart: unless-stopped
   simulator:
     build:

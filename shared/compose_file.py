@@ -27,7 +27,9 @@ def compose() -> dict:
         ROUTER: {
             "image": ZENOH_IMAGE,
             "command": ["--listen", f"tcp/0.0.0.0:{ROUTER_PORT}", "--no-multicast-scouting"],
-            "ports": [f"{ROUTER_PORT}:{ROUTER_PORT}"],
+            # The host's own tools only: the router has no authentication, and anyone who reached it
+            # could command the robot or publish weights. Another host connects its own router deliberately.
+            "ports": [f"127.0.0.1:{ROUTER_PORT}:{ROUTER_PORT}"],
             "restart": "unless-stopped",
         }
     }

@@ -112,6 +112,12 @@ def test_compose_file_is_generated_from_the_table_and_current():
     assert set(services) == {s.name for s in SERVICES} | {compose_file.ROUTER}
     router = services[compose_file.ROUTER]
     assert "--no-multicast-scouting" in router["command"]
+    assert router["ports"] == [f"127.0.0.1:{compose_file.ROUTER_PORT}:{compose_file.ROUTER_PORT}"]  # no other host
+    # The router speaks the protocol of the zenoh the services pin.
+    pinned = next(
+        line for line in (ROOT / "requirements.txt").read_text().splitlines() if line.startswith("eclipse-zenoh==")
+    )
+    assert router["image"] == f"eclipse/zenoh:{pinned.split('==')[1]}"
     for s in SERVICES:
         entry = services[s.name]
         assert entry["command"] == service_command(s)
