@@ -56,6 +56,8 @@ class AblationCurve:
     steps: list[int]  # learning step of each scored weights message
     iou_gmm: list[float]  # mean over the held-out images
     iou_baseline: list[float]
+    # Share of the held-out images whose errors were unimodal, so that WVN's threshold made the GMM mask.
+    gmm_fallback_share: list[float]
     images: int  # held-out nodes scored (of those with a ground-truth material map, as `hold_out` picks)
     training_images: int  # supervised nodes the network trained on
     nodes_without_truth: int
@@ -65,10 +67,11 @@ class AblationCurve:
     hold_out: str = DEFAULT_HOLD_OUT  # which nodes are held out (HOLD_OUTS)
 
     def at_step(self, step: int, which: str = "gmm") -> float | None:
-        """IoU of the last weights published at or before `step`; None if the run stopped before it."""
+        """IoU (or, with which="gmm_fallback", the fallback share) of the last weights published at
+        or before `step`; None if the run stopped before it."""
         if not self.steps or self.steps[-1] < step:
             return None
-        values = self.iou_gmm if which == "gmm" else self.iou_baseline
+        values = {"gmm": self.iou_gmm, "baseline": self.iou_baseline, "gmm_fallback": self.gmm_fallback_share}[which]
         before = [v for s, v in zip(self.steps, values, strict=True) if s <= step]
         return before[-1] if before else None
 
@@ -89,6 +92,8 @@ class AblationCurve:
             "materials": self.materials,
             "iou_gmm_at_step_20": self.at_step(20),
             "iou_baseline_at_step_20": self.at_step(20, "baseline"),
+            "gmm_fallback_share_at_step_20": self.at_step(20, "gmm_fallback"),
+            "gmm_fallback_share_mean": float(np.mean(self.gmm_fallback_share)) if self.steps else None,
             "gmm_iou_0.8_from_step": self.step_staying_at(0.8),
             "baseline_iou_0.8_from_step": self.step_staying_at(0.8, "baseline"),
             "iou_gmm_final": self.iou_gmm[-1] if self.iou_gmm else None,
@@ -145,7 +150,7 @@ def run_confidence_ablation(
             try:
                 nodes, dataset, materials = _dataset(graph_core.graph, material_maps, visited, hold_out)
                 training = len(graph_core.graph.supervised_nodes())
-                scored: list[tuple[int, float, float]] = []
+                scored: list[tuple[int, float, float, float]] = []
                 # A batch whose every update is skipped is no step: bound the queries too.
                 while dataset and trainer.step_count < steps and trainer.requests < 2 * steps:
                     (request,) = trainer.tick()
@@ -158,9 +163,10 @@ def run_confidence_ablation(
                 trainer.close()
                 graph_core.close()
     return AblationCurve(
-        steps=[s for s, _, _ in scored],
-        iou_gmm=[g for _, g, _ in scored],
-        iou_baseline=[b for _, _, b in scored],
+        steps=[s for s, _, _, _ in scored],
+        iou_gmm=[g for _, g, _, _ in scored],
+        iou_baseline=[b for _, _, b, _ in scored],
+        gmm_fallback_share=[f for _, _, _, f in scored],
         images=len(dataset),
         training_images=training,
         nodes_without_truth=sum(n.frame_seq not in material_maps for n in nodes),
@@ -211,16 +217,18 @@ def _dataset(graph, material_maps: Mapping[int, np.ndarray], visited: set[int], 
     return nodes, images, materials
 
 
-def _score(weights: ModelWeights, dataset: list[_Image], confidence: ConfidenceRule) -> tuple[int, float, float]:
-    """The step's mean IoU over the held-out images, GMM and WVN, for the weights as inference serves them."""
+def _score(weights: ModelWeights, dataset: list[_Image], confidence: ConfidenceRule) -> tuple[int, float, float, float]:
+    """The step's mean IoU over the held-out images, GMM and WVN, for the weights as inference
+    serves them, and the share of images whose GMM mask fell back to WVN's threshold."""
     model = ServedModel.from_weights(weights, dataset[0].features.shape[1])
-    gmm_iou, baseline_iou = [], []
+    gmm_iou, baseline_iou, fallbacks = [], [], 0
     for image in dataset:
         mask, baseline = model.masks(model.predict(image.features, image.shape).errors, confidence)
         gmm_iou.append(iou(mask.mask, image.truth))
         baseline_iou.append(iou(baseline.mask, image.truth))
+        fallbacks += not mask.bimodal
     # An image whose truth and mask are both empty has no IoU (NaN): it is left out of the mean.
-    return weights.step, finite_mean(gmm_iou), finite_mean(baseline_iou)
+    return weights.step, finite_mean(gmm_iou), finite_mean(baseline_iou), fallbacks / len(dataset)
 
 
 def plot_ablation(curve: AblationCurve, path: Path) -> None:
@@ -279,7 +287,8 @@ def main(argv=None) -> int:
 
     print(
         f"abl1 ({args.hold_out}): IoU at step 20 {iou_text('iou_gmm_at_step_20')} "
-        f"(WVN {iou_text('iou_baseline_at_step_20')}), >= 0.8 from step {summary['gmm_iou_0.8_from_step']}; "
+        f"(WVN {iou_text('iou_baseline_at_step_20')}; GMM fell back to WVN's threshold on "
+        f"{iou_text('gmm_fallback_share_at_step_20')} of images), >= 0.8 from step {summary['gmm_iou_0.8_from_step']}; "
         f"wrote {figure}",
         file=sys.stderr,
     )

@@ -166,6 +166,13 @@ def write_report(
             else ""
         )
     )
+    inference = scorer.status.get("inference")
+    if inference is not None and "gmm_fallbacks" in inference.detail:
+        # Unimodal errors: WVN's threshold made those frames' GMM masks (services.inference.confidence).
+        targets["iou_gmm"]["note"] = (
+            f"the GMM fell back to WVN's threshold on {inference.detail['gmm_fallbacks']} of the "
+            f"{inference.detail['frames']} frames inference served (its last status)"
+        )
     # The same IoU read online, where it also waits for the robot to reach each material.
     targets["iou_gmm_at_step_20_online"] = {
         "target": "(reported)",

@@ -37,6 +37,10 @@ def test_closed_loop_labels_graph_weights_and_iou(tmp_path):
     assert at_20 is not None and at_20 > 0.7, ablation
     report = write_report(tmp_path, scorer, facts, None, ablation)
     assert report["targets"]["iou_gmm_at_step_20"]["measured"] == at_20
+    # How often WVN's threshold made the GMM mask (unimodal errors), online and in abl1.
+    assert "fell back to WVN's threshold on" in report["targets"]["iou_gmm"]["note"]
+    assert len(ablation.gmm_fallback_share) == len(ablation.steps)
+    assert all(0.0 <= share <= 1.0 for share in ablation.gmm_fallback_share)
     # The run folder repeats it: `python -m evaluation.confidence_ablation <run>` gives the same curve.
     maps, visited = run_folder.load_material_maps(tmp_path)
     again = run_confidence_ablation(run_folder.graph_store(tmp_path), maps, visited)

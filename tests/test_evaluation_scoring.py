@@ -188,6 +188,7 @@ def test_ablation_curve_reads_the_iou_of_the_weights_served_at_a_step():
         steps=[2, 4, 6],
         iou_gmm=[0.5, 0.85, 0.9],
         iou_baseline=[0.4, 0.5, 0.81],
+        gmm_fallback_share=[1.0, 1 / 3, 0.0],
         images=3,
         training_images=3,
         nodes_without_truth=0,
@@ -196,13 +197,18 @@ def test_ablation_curve_reads_the_iou_of_the_weights_served_at_a_step():
         materials=[0, 7],
     )
     assert curve.at_step(1) is None  # no weights published yet
-    assert curve.at_step(5) == 0.85 and curve.at_step(5, "baseline") == 0.5
+    assert (
+        curve.at_step(5) == 0.85 and curve.at_step(5, "baseline") == 0.5 and curve.at_step(5, "gmm_fallback") == 1 / 3
+    )
     assert curve.step_staying_at(0.8) == 4 and curve.step_staying_at(0.8, "baseline") == 6
     assert curve.step_staying_at(0.95) is None
-    dips = AblationCurve(**{**curve.__dict__, "steps": [2, 4, 6, 8], "iou_gmm": [0.85, 0.7, 0.82, 0.9]})
+    dips = AblationCurve(
+        **{**curve.__dict__, "steps": [2, 4, 6, 8], "iou_gmm": [0.85, 0.7, 0.82, 0.9], "gmm_fallback_share": [0] * 4}
+    )
     assert dips.step_staying_at(0.8) == 6, "from the step after which it stays, not its first crossing"
     assert curve.at_step(20) is None  # the run stopped at step 6
     assert curve.at_step(6) == 0.9 and curve.summary()["iou_gmm_final"] == 0.9
+    assert curve.summary()["gmm_fallback_share_mean"] == pytest.approx(4 / 9)
 
 
 def test_ablation_on_a_graph_without_supervision_trains_nothing(tmp_path):
