@@ -44,6 +44,7 @@ Name = Annotated[str, Field(min_length=1, max_length=64, pattern=f"^{NAME_CHARS}
 
 
 INT64_MAX = 2**63 - 1  # stamps and counters fit a signed 64-bit integer (SQLite, MCAP, numpy)
+Count = Annotated[int, Field(ge=0, le=INT64_MAX)]  # stamps, sequence numbers, counters, versions, seeds
 
 
 DEFAULT_FRAME = "world"  # a message's frame unless its producer names one (the simulator names its world's)
@@ -53,8 +54,8 @@ class Header(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     schema_version: Literal[SCHEMA_VERSION] = SCHEMA_VERSION
-    stamp_ns: int = Field(ge=0, le=INT64_MAX, description="simulation/robot time in ns")
-    seq: int = Field(ge=0, le=INT64_MAX)
+    stamp_ns: Count = Field(description="simulation/robot time in ns")
+    seq: Count
     source: Name
     frame_id: str = Field(
         default=DEFAULT_FRAME,
@@ -168,6 +169,11 @@ class CameraModel(BaseModel):
     cy: Finite
     T_world_camera: Annotated[list[Finite], Field(min_length=16, max_length=16, description="row-major 4x4")]
 
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        """(height, width): the shape of a per-pixel map of this camera's image."""
+        return self.height, self.width
+
     @model_validator(mode="after")
     def _proper(self) -> CameraModel:
         check_aspect(self.width, self.height)
@@ -191,22 +197,30 @@ class CameraModel(BaseModel):
         return self
 
 
+def _expect_pixel_map(name: str, array: NDArray, dtype: str, camera: CameraModel) -> None:
+    """A 2-d map of `dtype` with one value per pixel of `camera`'s image."""
+    array.expect(ndim=2, dtypes=(dtype,))
+    if array.shape != camera.image_shape:
+        raise ValueError(f"{name} must be (camera.height, camera.width) = {camera.image_shape}, got {array.shape}")
+
+
+ROBOT_POSE_AT_CAPTURE = "the robot base pose at capture, kept for tools; projection uses camera.T_world_camera"
+
+
 class CameraFrame(Message):
     image: NDArray = Field(description="uint8 (H, W, 3) RGB")
     depth: NDArray | None = Field(default=None, description="float32 (H, W) metres along z")
     camera: CameraModel
-    pose: Pose
+    pose: Pose = Field(description=ROBOT_POSE_AT_CAPTURE)
 
     @model_validator(mode="after")
     def _shapes(self) -> CameraFrame:
         self.image.expect(ndim=3, dtypes=("uint8",))
         h, w, c = self.image.shape
-        if c != 3 or (h, w) != (self.camera.height, self.camera.width):
+        if c != 3 or (h, w) != self.camera.image_shape:
             raise ValueError("image must be (camera.height, camera.width, 3)")
         if self.depth is not None:
-            self.depth.expect(ndim=2, dtypes=("float32",))
-            if self.depth.shape != (h, w):
-                raise ValueError("depth must match the image size")
+            _expect_pixel_map("depth", self.depth, "float32", self.camera)
         return self
 
 
@@ -224,7 +238,7 @@ class GroundTruthFeet(Message):
 class GroundTruthImage(Message):
     """Per-pixel truth for the camera frame with the same header.seq. NaN / -1 = scenery."""
 
-    frame_seq: int = Field(ge=0)
+    frame_seq: Count
     friction: NDArray = Field(description="float32 (H, W), NaN where not terrain")
     stiffness: NDArray = Field(description="float32 (H, W), NaN where not terrain")
     material_id: NDArray = Field(description="int32 (H, W), -1 where not terrain")
@@ -264,15 +278,15 @@ class FootholdLabel(Message):
 class DenseFeatures(Message):
     """Header stamp is the camera frame's stamp; frame_seq its sequence number."""
 
-    frame_seq: int = Field(ge=0)
+    frame_seq: Count
     features: NDArray = Field(description="float16/float32 (C, H, W) at the prediction resolution")
     camera: CameraModel = Field(description="camera model at the feature resolution")
-    pose: Pose
+    pose: Pose = Field(description=ROBOT_POSE_AT_CAPTURE)
 
     @model_validator(mode="after")
     def _shapes(self) -> DenseFeatures:
         self.features.expect(ndim=3, dtypes=("float16", "float32"), finite=True)
-        if self.features.shape[1:] != (self.camera.height, self.camera.width) or self.features.shape[0] < 1:
+        if self.features.shape[1:] != self.camera.image_shape or self.features.shape[0] < 1:
             raise ValueError("features must be (C >= 1, camera.height, camera.width)")
         return self
 
@@ -280,43 +294,38 @@ class DenseFeatures(Message):
 class DensePrediction(Message):
     """Header stamp is the camera frame's stamp; frame_seq its sequence number."""
 
-    frame_seq: int = Field(ge=0)
+    frame_seq: Count
     friction: NDArray = Field(description="float32 (H, W)")
     stiffness: NDArray = Field(description="float32 (H, W)")
     confidence: NDArray = Field(description="uint8 (H, W): 1 = in distribution (GMM), 0 = not")
     confidence_baseline: NDArray = Field(description="uint8 (H, W): WVN running-Gaussian threshold")
     reconstruction_error: NDArray = Field(description="float32 (H, W)")
     camera: CameraModel
-    model_version: int = Field(ge=0)
+    model_version: Count
     threshold: Finite = Field(description="GMM reconstruction-error threshold used")
 
     @model_validator(mode="after")
     def _shapes(self) -> DensePrediction:
-        maps = (self.friction, self.stiffness, self.confidence, self.confidence_baseline, self.reconstruction_error)
-        for m in maps:
-            m.expect(ndim=2)
-        if len({m.shape for m in maps}) != 1:
-            raise ValueError("all maps must have one shape")
+        for name in ("friction", "stiffness", "reconstruction_error"):
+            _expect_pixel_map(name, getattr(self, name), "float32", self.camera)
+        for name in ("confidence", "confidence_baseline"):
+            _expect_pixel_map(name, getattr(self, name), "uint8", self.camera)
         return self
 
 
 class ModelWeights(Message):
-    run_id: int = Field(
+    run_id: Count = Field(
         default=0,
-        ge=0,
-        le=INT64_MAX,
         description="the training run (the data stamp it started at, or one past the previous run's id at the same "
         "checkpoint if that is later): versions count up within a run",
     )
-    run_nonce: int = Field(
+    run_nonce: Count = Field(
         default=0,
-        ge=0,
-        le=INT64_MAX,
         description="drawn at random when the run starts and kept when it resumes: two trainers that start "
         "at one data stamp, so under one run_id, are two runs all the same; inference serves the higher nonce",
     )
-    version: int = Field(ge=0)
-    step: int = Field(ge=0, description="training step that produced these weights")
+    version: Count
+    step: Count = Field(description="training step that produced these weights")
     supervised_error_mean: Finite = Field(
         description="running mean of reconstruction error on supervised pixels (WVN baseline)"
     )
@@ -327,19 +336,19 @@ class ModelWeights(Message):
 
 
 class TrainingStats(Message):
-    step: int = Field(ge=0)
+    step: Count
     loss_total: Finite
     loss_reconstruction: Finite
     loss_prediction: Finite
     rate_hz: Finite
-    model_version: int = Field(ge=0)
-    batch_pixels: int = Field(ge=0)
+    model_version: Count
+    batch_pixels: Count
 
 
 class TrainingBatchRequest(Message):
     max_pixels: Annotated[int, Field(gt=0, le=1_000_000)]
     max_nodes: Annotated[int, Field(gt=0, le=1000)]
-    seed: int = Field(ge=0)
+    seed: Count
 
 
 class TrainingBatch(Message):
@@ -350,9 +359,9 @@ class TrainingBatch(Message):
     features: NDArray = Field(description="float32 (N, C) features of supervised pixels")
     labels: NDArray = Field(description="float32 (N, 2) friction, stiffness; NaN = unlabelled channel")
     context_features: NDArray = Field(description="float32 (M, C) features of random pixels of the same nodes")
-    node_count: int = Field(ge=0)
-    supervised_node_count: int = Field(
-        ge=0, description="supervised nodes the batch could draw from: those of the newest node's feature width"
+    node_count: Count
+    supervised_node_count: Count = Field(
+        description="supervised nodes the batch could draw from: those of the newest node's feature width"
     )
 
     @model_validator(mode="after")
@@ -367,10 +376,10 @@ class TrainingBatch(Message):
 
 
 class GraphStats(Message):
-    node_count: int = Field(ge=0)
-    supervised_node_count: int = Field(ge=0)
-    foothold_count: int = Field(ge=0)
-    labelled_pixels: int = Field(ge=0)
+    node_count: Count
+    supervised_node_count: Count
+    foothold_count: Count
+    labelled_pixels: Count
 
 
 # --- operations ------------------------------------------------------------------------------
@@ -379,9 +388,9 @@ class GraphStats(Message):
 class ServiceStatus(Message):
     service: Name
     state: Literal["starting", "running", "waiting", "error", "stopping"]
-    received: int = Field(ge=0)
-    published: int = Field(ge=0)
-    rejected: int = Field(ge=0)
+    received: Count
+    published: Count
+    rejected: Count
     rate_hz: Finite = Field(description="core steps per wall-clock second over the last window")
     output_hz: Finite = Field(
         default=0.0,

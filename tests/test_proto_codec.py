@@ -122,10 +122,10 @@ def test_fuzz_decoding_rejects_with_one_error_type(message_type):
         except DecodeError:
             count += 1
             continue
-        # A mutation may happen to be valid (e.g. a float field given -5); it must then be a
-        # fully valid message of the right type.
+        # A mutation may happen to be valid (e.g. a float field given -5): it must then be a
+        # message of the right type that travels on unchanged.
         assert isinstance(decoded, message_type)
-        message_type.model_validate(decoded.model_dump())
+        assert _equal(decode(encode(decoded), message_type, "ptp/fuzz"), decoded)
     assert count > 10
 
 
@@ -246,3 +246,43 @@ def test_non_finite_features_and_error_statistics_are_rejected():
     proprio = sample(m.Proprioception)
     with pytest.raises(ValueError, match="less than or equal to 34028234663852886"):
         m.Proprioception(**{**dict(proprio), "joint_velocity": [1e39] * m.NUM_JOINTS})
+
+
+def test_prediction_maps_are_of_their_dtype_and_the_camera_size():
+    good = sample(m.DensePrediction, size=6)
+    for field in ("friction", "stiffness", "reconstruction_error", "confidence", "confidence_baseline"):
+        a = getattr(good, field).to_numpy()
+        other = np.float32 if a.dtype == np.uint8 else np.uint8
+        with pytest.raises(ValueError, match="expected dtype"):
+            m.DensePrediction(**{**dict(good), field: NDArray.from_numpy(a.astype(other))})
+    camera = good.camera.model_copy(update={"width": 3, "height": 3})  # the maps are 6 x 6
+    with pytest.raises(ValueError, match=r"must be \(camera.height, camera.width\)"):
+        m.DensePrediction(**{**dict(good), "camera": camera})
+
+
+COUNTERS = {
+    m.Header: ("stamp_ns", "seq"),
+    m.GroundTruthImage: ("frame_seq",),
+    m.DenseFeatures: ("frame_seq",),
+    m.DensePrediction: ("frame_seq", "model_version"),
+    m.ModelWeights: ("run_id", "run_nonce", "version", "step"),
+    m.TrainingStats: ("step", "model_version", "batch_pixels"),
+    m.TrainingBatchRequest: ("seed",),
+    m.TrainingBatch: ("node_count", "supervised_node_count"),
+    m.GraphStats: ("node_count", "supervised_node_count", "foothold_count", "labelled_pixels"),
+    m.ServiceStatus: ("received", "published", "rejected"),
+}
+
+
+@pytest.mark.parametrize("message_type", COUNTERS, ids=lambda t: t.__name__)
+def test_counters_fit_int64(message_type):
+    good = m.Header(stamp_ns=0, seq=0, source="t") if message_type is m.Header else sample(message_type)
+    for field in COUNTERS[message_type]:
+        assert message_type(**{**dict(good), field: m.INT64_MAX}) is not None
+        with pytest.raises(ValueError, match="less than or equal to 9223372036854775807"):
+            message_type(**{**dict(good), field: 2**63})
+
+
+def test_the_pose_of_a_frame_is_documented_as_the_robots():
+    for message_type in (m.CameraFrame, m.DenseFeatures):
+        assert "robot base pose at capture" in message_type.model_fields["pose"].description

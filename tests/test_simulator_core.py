@@ -1,11 +1,16 @@
 """The simulator core through the service runner: topics, rates, stamps, commands."""
 
+from typing import get_args
+
 import numpy as np
 import pytest
 
 from proto import keys, topics
 from proto.messages import CommandRelease, Header, VelocityCommand
 from services.simulator import service
+from services.simulator.scenarios import SCENARIOS
+from services.simulator.simulation import Simulation
+from services.simulator.simulator_core import CameraSettings, SimulatorCore
 from shared.bus import InMemoryBus
 from shared.codec import Frame, decode, encode
 from shared.service_runner import ServiceRunner
@@ -50,6 +55,7 @@ def test_every_control_step_publishes_state_and_truth_stamped_with_sim_time(outd
     assert heights.heights.shape == (4, 52) and heights.pattern_xy.shape == (52, 2)
     assert runner.stats.errors == 0 and runner.stats.rejected == 0
     assert runner.core.status_detail()["world_frame"] == "outdoor-seed1"
+    assert runner.core.status_detail()["camera_hz"] == 5.0
 
 
 def test_camera_frames_at_5_hz_with_matching_ground_truth(outdoor_run):
@@ -74,6 +80,7 @@ def test_no_camera_topics_when_the_camera_is_off():
     runner.run_ticks(12)
     assert outputs(bus, topics.CAMERA) == [] and outputs(bus, topics.GT_IMAGE) == []
     assert len(outputs(bus, topics.PROPRIOCEPTION)) == 12
+    assert runner.core.status_detail()["camera_hz"] == 0.0
     runner.close()
     runner.core.close()
 
@@ -137,6 +144,32 @@ def test_a_release_hands_the_robot_back_to_its_schedule():
     np.testing.assert_allclose(tracked, runner.core.sim.desired_command(), atol=1e-6)
     runner.close()
     runner.core.close()
+
+
+def test_camera_rates_off_the_control_steps_are_refused_at_start_and_the_rate_is_in_the_status():
+    for hz, nearest in ((20, "25 Hz, 16.66666667 Hz"), (30, "50 Hz, 25 Hz"), (40, "50 Hz, 25 Hz")):
+        with pytest.raises(ValueError, match=f"nearest valid rates: {nearest}"):
+            service.Settings(camera_hz=hz)
+    for hz in (50, 25, 16.66666667, 50 / 3, 5, 0.5):
+        assert service.Settings(camera_hz=hz).camera_hz == hz
+    bus, runner = make_runner(scenario="whiteboard", camera_hz=25, camera_width=32, camera_height=32)
+    runner.run_ticks(4)
+    assert [f.header.stamp_ns for f in outputs(bus, topics.CAMERA)] == [20_000_000, 60_000_000]
+    assert runner.core.status_detail()["camera_hz"] == 25.0
+    runner.close()
+    runner.core.close()
+
+
+def test_a_camera_over_a_simulation_without_visuals_is_refused():
+    sim = Simulation("whiteboard", 0, visual=False)
+    with pytest.raises(ValueError, match="visual=True"):
+        SimulatorCore(sim, "robot0", CameraSettings(width=32, height=32))
+    assert SimulatorCore(sim, "robot0", CameraSettings(enabled=False)).status_detail()["camera_hz"] == 0.0
+    sim.close()
+
+
+def test_the_scenario_setting_is_the_scenarios():
+    assert get_args(service.Settings.model_fields["scenario"].annotation) == tuple(SCENARIOS)
 
 
 def test_camera_sizes_a_camera_model_refuses_are_refused_at_start():

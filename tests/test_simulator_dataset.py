@@ -82,6 +82,16 @@ def test_recorder_refuses_episodes_shorter_than_one_control_step(flag, capsys):
     assert "one control step" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    "flag", ["--train-hours", "--val-hours", "--test-hours", "--episode-seconds", "--scenario-seconds"]
+)
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_recorder_refuses_hours_and_seconds_that_are_not_finite(flag, value, capsys):
+    with pytest.raises(SystemExit):
+        dataset_recorder.parse_args([f"{flag}={value}"])  # "-inf" alone reads as an option
+    assert f"argument {flag}: must be a finite number, got '{value}'" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 def test_outdoor_loop_walks_several_materials_never_the_unvisited_one():
     sim = Simulation("outdoor", 0)

@@ -1,4 +1,4 @@
-"""Terrain physics: friction cones per patch, soft patches sink, seeded reproducibility."""
+"""Terrain physics: friction cones per patch, truth per foot, soft patches sink, seeded reproducibility."""
 
 import numpy as np
 
@@ -48,9 +48,11 @@ def test_patches_tile_the_area_within_size_limits():
     assert abs(area - 400.0) < 1e-6
 
 
-def test_tangential_force_never_exceeds_the_patch_friction():
+def test_contact_friction_is_the_patch_friction():
+    # Bounded by it (the cone) and reached by it on each patch (sliding contacts): a contact mu
+    # below the published one would pass the bound alone.
     sim = Simulation("random", 2)
-    excess, contacts, patches = [], 0, set()
+    ratios: dict[int, list[float]] = {}
     for _ in range(500):
         sim.step()
         for toe in sim.robot.foot_contacts():
@@ -58,12 +60,41 @@ def test_tangential_force_never_exceeds_the_patch_friction():
                 normal, tangential = c[9], np.hypot(c[10], c[12])
                 patch = sim.terrain.patch_of_body[c[2]]
                 if normal > 1.0 and patch >= 0:
-                    excess.append(tangential / normal - sim.terrain.friction[patch])
-                    contacts += 1
-                    patches.add(int(patch))
+                    ratios.setdefault(int(patch), []).append(tangential / normal / sim.terrain.friction[patch])
     sim.close()
-    assert contacts > 500 and len(patches) >= 3
-    assert max(excess) <= 1e-4
+    walked = {p: max(r) for p, r in ratios.items() if len(r) >= 20}
+    assert sum(map(len, ratios.values())) > 500 and len(walked) >= 3
+    assert max(max(r) for r in ratios.values()) <= 1.0 + 1e-4
+    assert min(walked.values()) >= 0.99, f"peak tangential/normal over patch friction: {walked}"
+
+
+def _stance_patch(sim, foot: int, toe: list[tuple], margin: float = 0.03) -> int | None:
+    """The one patch a loaded toe touches, where its sole is clear of that patch's border."""
+    touched = {int(sim.terrain.patch_of_body[c[2]]) for c in toe if c[9] > 1.0}
+    if len(touched) != 1 or -1 in touched:
+        return None
+    patch = touched.pop()
+    p, (x, y) = sim.terrain.layout.patches[patch], sim.state.foot_sole_world[foot, :2]
+    inside = p.x0 + margin < x < p.x1 - margin and p.y0 + margin < y < p.y1 - margin
+    return patch if inside else None
+
+
+def test_each_foots_truth_is_the_patch_that_foot_stands_on():
+    sim = Simulation("random", 2)
+    checked, apart = 0, 0
+    for _ in range(500):
+        r = sim.step()
+        stance = {
+            f: p for f, toe in enumerate(sim.robot.foot_contacts()) if (p := _stance_patch(sim, f, toe)) is not None
+        }
+        for foot, patch in stance.items():
+            t = sim.terrain
+            truth = (r.gt_friction[foot], r.gt_stiffness[foot], r.gt_material[foot])
+            assert truth == (t.friction[patch], t.stiffness[patch], t.material[patch]), f"foot {foot}"
+        checked += len(stance)
+        apart += len(set(stance.values())) > 1
+    sim.close()
+    assert checked > 500 and apart > 30, "stance feet on different patches at once"
 
 
 def test_soft_patch_sinks_the_foot_more_and_height_samples_show_it():

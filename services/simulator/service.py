@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from proto.messages import INT64_MAX, check_aspect
+from services.simulator.scenarios import SCENARIOS
 from services.simulator.simulation import Simulation
-from services.simulator.simulator_core import CameraSettings, SimulatorCore
+from services.simulator.simulator_core import CONTROL_HZ, CameraSettings, SimulatorCore, camera_steps
 from shared.service_core import ServiceCore
 from shared.settings import ServiceSettings, service_config
 
@@ -16,15 +17,26 @@ from shared.settings import ServiceSettings, service_config
 class Settings(ServiceSettings):
     model_config = service_config("simulator")
 
-    scenario: Literal["random", "whiteboard", "foam", "outdoor"] = Field(
+    scenario: Literal[tuple(SCENARIOS)] = Field(
         default="outdoor", description="terrain and command schedule (see services.simulator.scenarios)"
     )
     seed: int = Field(default=0, ge=0, le=INT64_MAX, description="terrain layout, materials and random commands")
     camera: bool = Field(default=True, description="render the onboard camera")
-    camera_hz: float = Field(default=5.0, gt=0, le=50.0, description="frames per simulated second")
+    camera_hz: float = Field(
+        default=5.0,
+        gt=0,
+        le=CONTROL_HZ,
+        description=f"frames per simulated second: the {CONTROL_HZ:g} Hz control rate over a whole number of steps",
+    )
     camera_width: int = Field(default=224, ge=16, le=1024, description="px")
     camera_height: int = Field(default=224, ge=16, le=1024, description="px")
     camera_depth: bool = Field(default=True, description="publish the depth image with each frame")
+
+    @field_validator("camera_hz")
+    @classmethod
+    def _whole_steps_between_frames(cls, rate_hz: float) -> float:
+        camera_steps(rate_hz)
+        return rate_hz
 
     @model_validator(mode="after")
     def _publishable_camera(self) -> Settings:

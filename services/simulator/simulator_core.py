@@ -10,6 +10,7 @@ release hands the robot back to it.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +39,24 @@ log = logging.getLogger(__name__)
 COMMAND_LIMITS = (1.3, 0.6, 1.0)
 
 
+CONTROL_HZ = 1.0 / CONTROL_DT
+
+
+def camera_steps(rate_hz: float) -> int:
+    """Control steps between frames at `rate_hz`, which must be the control rate over a whole
+    number of steps: any other rate would be rounded to one, without a word."""
+    steps = CONTROL_HZ / rate_hz
+    whole = max(1, round(steps))
+    if abs(steps - whole) > 1e-9 * steps:
+        lower, upper = max(1, math.floor(steps)), math.ceil(steps)
+        nearest = ", ".join(f"{CONTROL_HZ / n:.10g} Hz" for n in dict.fromkeys((lower, upper)))
+        raise ValueError(
+            f"camera rate {rate_hz:g} Hz is not the {CONTROL_HZ:g} Hz control rate over a whole number of "
+            f"steps; nearest valid rates: {nearest}"
+        )
+    return whole
+
+
 @dataclass(frozen=True)
 class CameraSettings:
     enabled: bool = True
@@ -51,6 +70,8 @@ class SimulatorCore(ServiceCore):
     name = "simulator"
 
     def __init__(self, simulation: Simulation, robot: str, camera: CameraSettings = CameraSettings()):
+        if camera.enabled and not simulation.terrain.visual:
+            raise ValueError("the camera needs a Simulation built with visual=True: its terrain has no textures")
         self.sim = simulation
         self.robot = robot
         self.camera = camera
@@ -60,7 +81,7 @@ class SimulatorCore(ServiceCore):
         self.commands_rejected = 0
         self.frames = 0
         self.frames_skipped = 0
-        self._camera_every = max(1, round(1.0 / (camera.rate_hz * CONTROL_DT))) if camera.enabled else 0
+        self._camera_every = camera_steps(camera.rate_hz) if camera.enabled else 0
 
     def step(self, envelope: Envelope) -> list[Envelope]:
         msg = envelope.message
@@ -166,6 +187,7 @@ class SimulatorCore(ServiceCore):
             "steps": s.steps,
             "falls": s.falls,
             "relocations": s.relocations,
+            "camera_hz": CONTROL_HZ / self._camera_every if self._camera_every else 0.0,
             "frames": self.frames,
             "frames_skipped_on_restart": self.frames_skipped,
             "commands": self.commands_received,

@@ -132,6 +132,7 @@ class BuiltTerrain:
     def __init__(self, client: int, layout: TerrainLayout, visual: bool):
         self.layout = layout
         self.client = client
+        self.visual = visual  # textured meshes: without them a camera sees blank untextured boxes
         self._texture_dir = tempfile.TemporaryDirectory(prefix="ptp_textures_") if visual else None
         self.patch_bodies = [self._add_patch(p, visual) for p in layout.patches]
         self.scenery_bodies = [self._add_scenery(s, visual) for s in layout.scenery]
