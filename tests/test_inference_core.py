@@ -3,6 +3,7 @@ weights while the old model keeps serving, stale frames, and the service wiring.
 
 import hashlib
 import io
+import logging
 import weakref
 
 import numpy as np
@@ -177,6 +178,23 @@ def test_bad_weights_are_rejected_and_the_old_model_keeps_serving():
     again = _step(core, _frame(1, 10 + len(bad) + 1, image=_frame(1, 0).image.to_numpy()))[1].message
     assert again.friction == reference.friction  # same image, same old model
     assert "stale version 2" in core.status_detail()["last_rejection"]
+
+
+def test_a_burst_of_rejected_weights_logs_a_line_per_kind_of_rejection(core, caplog):
+    good, _ = _weights(core, version=2, seed=5)
+    _step(core, good.model_copy(update={"run_id": 100}))
+    kinds = {
+        "stale version": good.model_copy(update={"run_id": 100}),
+        "an older training run": good.model_copy(update={"run_id": 50, "version": 3}),
+        "sha256 mismatch": good.model_copy(update={"run_id": 100, "version": 4, "state": good.state[:-1]}),
+    }
+    with caplog.at_level(logging.WARNING, logger="services.inference.inference_core"):
+        for msg in kinds.values():
+            for _ in range(10):  # as an old trainer publishing twice a second, well within one period
+                _step(core, msg)
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == len(kinds) and all(kind in line for kind, line in zip(kinds, lines, strict=True)), lines
+    assert core.weights_rejected == 10 * len(kinds) and "sha256 mismatch" in core.last_rejection, "each counted"
 
 
 def test_out_of_order_frames_are_dropped(core):

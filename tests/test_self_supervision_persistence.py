@@ -230,6 +230,14 @@ def test_a_store_this_code_cannot_read_is_named_and_left_untouched(tmp_path):
             StoreError, match=f"{bad}: a stored row this ptp cannot read \\(node .* has a label pixel outside"
         ):
             MissionGraph(GraphStore(bad), **GRAPH)
+    # Features of whole pixels, but not the node's grid's count (a cut blob, a foreign one).
+    for cut in ("substr(features, 1, length(features) / 2)", "CAST(features || features AS BLOB)"):
+        bad = tmp_path / "bad_features.sqlite"
+        bad.write_bytes(good.read_bytes())
+        with _sqlite(bad) as db:
+            db.execute(f"UPDATE nodes SET features = {cut}")
+        with pytest.raises(StoreError, match=f"{bad}: a stored row this ptp cannot read \\(node .* feature rows for"):
+            MissionGraph(GraphStore(bad), **GRAPH)
 
 
 # A store written by version 1's code (ptp at 5027cf1) from SyntheticMission(**MISSION).messages(3.0)

@@ -1,6 +1,8 @@
 """The trainer core: waits without data, learns on a synthetic graph, publishes versioned weights,
 checkpoints and resumes."""
 
+import logging
+
 import numpy as np
 import pytest
 import torch
@@ -8,7 +10,7 @@ import torch
 from proto import topics as t
 from proto.arrays import NDArray
 from proto.messages import DenseFeatures, Header, ModelWeights, TrainingBatch, TrainingStats
-from services.inference.visual_network import load_weights, visual_loss
+from services.inference.visual_network import MAX_WIDTH, load_weights, visual_loss
 from services.self_supervision.service import Settings as GraphSettings
 from services.self_supervision.service import build_core as build_graph_core
 from services.self_supervision.synthetic_mission import FRICTION, SyntheticMission
@@ -218,6 +220,33 @@ def test_an_unusable_checkpoint_is_kept_aside_and_training_starts_anew(tmp_path,
     later.close()
 
 
+@pytest.mark.parametrize("hidden", [(0, 32, 128), (128, -1, 128), (128, 32, MAX_WIDTH + 1)])
+def test_hidden_layers_the_network_cannot_have_are_refused_at_start(tmp_path, hidden):
+    # A ValueError from the settings: the service exits 2 at start instead of failing every batch.
+    with pytest.raises(ValueError, match="hidden"):
+        trainer(tmp_path, hidden=hidden)
+    with pytest.raises(ValueError, match="hidden"):
+        Settings(_cli_parse_args=["--hidden", ",".join(map(str, hidden))])
+    assert trainer(tmp_path, hidden=(MAX_WIDTH, 1, MAX_WIDTH)).config.hidden == (MAX_WIDTH, 1, MAX_WIDTH)
+
+
+def test_features_too_wide_for_a_network_start_no_run(tmp_path, graph_core):
+    core = trainer(tmp_path)
+    (query,) = core.tick()
+    batch = serve(graph_core, query).message
+    wide = {
+        name: NDArray.from_numpy(np.zeros((getattr(batch, name).shape[0], MAX_WIDTH + 1), np.float32))
+        for name in ("features", "context_features")
+    }
+    for _ in range(3):
+        with pytest.raises(ValueError, match="bad architecture"):
+            core.step(Envelope(t.TRAINING_BATCH, "r1", batch.model_copy(update=wide)))
+    assert core.run_id == 0 and not (tmp_path / "ckpt.pt.run_id").exists(), "no run recorded"
+    core.step(Envelope(t.TRAINING_BATCH, "r1", batch))
+    assert core.run_id == batch.header.stamp_ns, "the first network built starts the run, at its stamp"
+    core.close()
+
+
 def test_a_resumed_run_records_its_id_for_the_runs_after_it(tmp_path, graph_core):
     core = trainer(tmp_path, checkpoint_every=1)
     (query,) = core.tick()
@@ -305,16 +334,19 @@ def test_an_unreadable_run_record_is_ignored(tmp_path, graph_core):
     core.close()
 
 
-def test_an_update_whose_loss_is_not_finite_is_skipped_and_no_step_is_counted(tmp_path, graph_core):
+def test_an_update_whose_loss_is_not_finite_is_skipped_and_no_step_is_counted(tmp_path, graph_core, caplog):
     core = trainer(tmp_path)
     train(core, graph_core, 1)
     with torch.no_grad():
         for p in core.net.parameters():
             p.fill_(1e30)  # the forward pass overflows
     before = {k: v.clone() for k, v in core.net.state_dict().items()}
-    assert train(core, graph_core, 1) == [] and core.step_count == 1
-    assert core.skipped_updates == core.config.updates_per_step
+    with caplog.at_level(logging.WARNING, logger="services.trainer.trainer_core"):
+        assert train(core, graph_core, 2) == [] and core.step_count == 1
+    assert core.skipped_updates == 2 * core.config.updates_per_step
     assert all(torch.equal(core.net.state_dict()[k], v) for k, v in before.items()), "no update applied"
+    # Every minibatch skipped, one line for them all (RateLimitedLog's period is 5 s).
+    assert [r.getMessage() for r in caplog.records] == ["non-finite loss on a minibatch of step 2: update skipped"]
     core.close()
 
 

@@ -17,6 +17,7 @@ from services.inference.confidence import ConfidenceRule
 from services.inference.features import FeatureExtractor
 from services.inference.served_model import ServedModel
 from services.inference.visual_network import WeightsRejected
+from shared.rate_limited_log import RateLimitedLog
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
 log = logging.getLogger(__name__)
@@ -50,6 +51,8 @@ class InferenceCore(ServiceCore):
         self.weights_accepted = 0
         self.weights_rejected = 0
         self.last_rejection = ""
+        # An old trainer still publishing is rejected twice a second: a line every 5 s per kind.
+        self._log = RateLimitedLog(log)
         self.last_stamp_ns = -1
         self.timing_ms = {"features": 0.0, "network": 0.0, "confidence": 0.0}
 
@@ -71,24 +74,22 @@ class InferenceCore(ServiceCore):
 
     def _swap(self, msg: ModelWeights) -> None:
         run, served = (msg.run_id, msg.run_nonce), self.model.run
+        # Versions count within a training run; a trainer that started anew counts from 1 again.
+        if run == served and msg.version <= self.model.version:
+            self._reject(msg, "stale version", f"stale version {msg.version} (serving {self.model.version})")
+            return
+        # The trainer's run ids only grow (one past its recorded last, or a later data stamp), so
+        # a lower one is an older run's: an old trainer still publishing, or a replay of one,
+        # would otherwise swap weights back and forth. Whichever order they arrive in. Two runs
+        # of one id (two trainers started at one stamp) are ordered by their random nonces.
+        if served is not None and run < served:
+            what = "an older training run" if run[0] < served[0] else "another training run of the same id"
+            self._reject(msg, "older run", f"{what} ({_run_name(run)}; serving run {_run_name(served)})")
+            return
         try:
-            # Versions count within a training run; a trainer that started anew counts from 1 again.
-            if run == served and msg.version <= self.model.version:
-                raise WeightsRejected(f"stale version {msg.version} (serving {self.model.version})")
-            # The trainer's run ids only grow (one past its recorded last, or a later data stamp), so
-            # a lower one is an older run's: an old trainer still publishing, or a replay of one,
-            # would otherwise swap weights back and forth. Whichever order they arrive in. Two runs
-            # of one id (two trainers started at one stamp) are ordered by their random nonces.
-            if served is not None and run < served:
-                what = "an older training run" if run[0] < served[0] else "another training run of the same id"
-                raise WeightsRejected(f"{what} ({_run_name(run)}; serving run {_run_name(served)})")
             model = ServedModel.from_weights(msg, self.extractor.feature_dim)
         except WeightsRejected as e:
-            self.weights_rejected += 1
-            self.last_rejection = f"v{msg.version}: {e.reason}"[:200]
-            log.warning(
-                "rejected weights version %d, keeping version %d: %s", msg.version, self.model.version, e.reason
-            )
+            self._reject(msg, "unusable weights", e.reason)
             return
         if served is not None and run != served:
             log.info("weights of a new training run (%s, was %s)", _run_name(run), _run_name(served))
@@ -96,6 +97,13 @@ class InferenceCore(ServiceCore):
         self.weights_accepted += 1
         # Weights come twice a second: the version served is in the status (model_version), not the log.
         log.debug("serving weights version %d (training step %d)", msg.version, msg.step)
+
+    def _reject(self, msg: ModelWeights, kind: str, reason: str) -> None:
+        self.weights_rejected += 1
+        self.last_rejection = f"v{msg.version}: {reason}"[:200]
+        self._log.warning(
+            kind, f"rejected weights version {msg.version}, keeping version {self.model.version}: {reason}"
+        )
 
     def _infer(self, frame: CameraFrame) -> list[Envelope]:
         stamp = frame.header.stamp_ns

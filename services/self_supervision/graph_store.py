@@ -298,6 +298,9 @@ class GraphStore:
                 camera_model, pose_model = CameraModel.model_validate_json(camera), Pose.model_validate_json(pose)
             except (TypeError, ValueError) as exc:  # an unknown dtype, zero channels, bad JSON
                 raise self._unreadable(f"node {node_id}: {type(exc).__name__}: {exc}") from None
+            grid = camera_model.width * camera_model.height
+            if features.shape[0] != grid:  # one row per grid pixel: sampling indexes rows by pixel
+                raise self._unreadable(f"node {node_id} has {features.shape[0]} feature rows for its {grid}-pixel grid")
             nodes.append(StoredNode(node_id, stamp_ns, frame_seq, camera_model, pose_model, features, frame_id))
         return nodes
 

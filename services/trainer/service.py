@@ -4,13 +4,17 @@ from __future__ import annotations
 
 from dataclasses import fields
 from pathlib import Path
+from typing import Annotated
 
 from pydantic import Field
 
-from services.inference.visual_network import HIDDEN
+from services.inference.visual_network import HIDDEN, MAX_WIDTH
 from services.trainer.trainer_core import TrainerConfig, TrainerCore
 from shared.service_core import ServiceCore
 from shared.settings import TorchServiceSettings, service_config
+
+# What VisualNetwork builds: a width it refuses would fail every batch instead of the start.
+Width = Annotated[int, Field(gt=0, le=MAX_WIDTH)]
 
 
 class Settings(TorchServiceSettings):
@@ -27,7 +31,7 @@ class Settings(TorchServiceSettings):
     )
     batch_nodes: int = Field(default=100, gt=0, le=1000, description="supervised nodes sampled per step (paper: 100)")
     batch_pixels: int = Field(default=2048, gt=0, le=1_000_000, description="supervised pixels per step, at most")
-    hidden: tuple[int, int, int] = Field(
+    hidden: tuple[Width, Width, Width] = Field(
         default=HIDDEN, description="visual network hidden layers (paper: 128, 32, 128 for 384-d DINOv2)"
     )
     # Measured in the lockstep outdoor mission: the mask IoU at learning steps 16-25 was 0.21 with
@@ -36,7 +40,8 @@ class Settings(TorchServiceSettings):
     publish_every: int = Field(default=2, ge=1, description="publish weights every N steps")
     checkpoint_every: int = Field(default=10, ge=1, description="checkpoint every N steps (and on close)")
     error_momentum: float = Field(default=0.1, gt=0, le=1, description="running supervised-error statistics")
-    seed: int = Field(default=0, ge=0)
+    # Batch requests carry seed + requests made, a message counter (int64): room for 2**62 requests.
+    seed: int = Field(default=0, ge=0, le=2**62)
     checkpoint_path: Path = Path("var/trainer/checkpoint.pt")
 
 

@@ -33,6 +33,7 @@ from services.inference.visual_network import (
     weights_message,
 )
 from services.trainer.checkpoint import last_run_id, load_checkpoint, record_run_id, save_checkpoint, set_aside
+from shared.rate_limited_log import RateLimitedLog
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
 log = logging.getLogger(__name__)
@@ -96,6 +97,8 @@ class TrainerCore(ServiceCore):
         self.config = config
         self.robot = robot
         self._headers = HeaderFactory(self.name)
+        # Skipped minibatches come up to updates_per_step a batch while the cause lasts: a line every 5 s.
+        self._log = RateLimitedLog(log)
         self.net: VisualNetwork | None = None
         self.optimizer: torch.optim.Optimizer | None = None
         self.step_count = 0
@@ -191,6 +194,10 @@ class TrainerCore(ServiceCore):
     def _ensure_network(self, feature_dim: int) -> VisualNetwork:
         if self.net is not None and self.net.feature_dim == feature_dim:
             return self.net
+        # Built first: features too wide to build for start no run (else each such batch records a new id).
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.config.seed)
+            net = VisualNetwork(feature_dim, self.config.hidden)
         if self.net is not None:
             # The backbone changed: old weights cannot read these features. Versions keep
             # counting up so inference still takes the new weights as newer.
@@ -208,9 +215,7 @@ class TrainerCore(ServiceCore):
             record_run_id(self.config.checkpoint_path, self.run_id)
             # Another trainer (another checkpoint) starting at this stamp takes this id too.
             self.run_nonce = random_run_nonce()
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(self.config.seed)
-            self._build(VisualNetwork(feature_dim, self.config.hidden))
+        self._build(net)
         self.errors = RunningError(self.config.error_momentum)
         return self.net
 
@@ -262,7 +267,9 @@ class TrainerCore(ServiceCore):
             )
             if not torch.isfinite(terms[0]):  # one such update would poison the weights for good
                 self.skipped_updates += 1
-                log.warning("non-finite loss on a minibatch of step %d: update skipped", self.step_count + 1)
+                self._log.warning(
+                    "non-finite loss", f"non-finite loss on a minibatch of step {self.step_count + 1}: update skipped"
+                )
                 continue
             self.optimizer.zero_grad(set_to_none=True)
             terms[0].backward()
