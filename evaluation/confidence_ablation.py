@@ -66,18 +66,21 @@ class AblationCurve:
     materials: list[int]  # the truth's in-distribution materials: stood on and labelled in training
     hold_out: str = DEFAULT_HOLD_OUT  # which nodes are held out (HOLD_OUTS)
 
+    def _series(self, which: str) -> list[float]:
+        return {"gmm": self.iou_gmm, "baseline": self.iou_baseline, "gmm_fallback": self.gmm_fallback_share}[which]
+
     def at_step(self, step: int, which: str = "gmm") -> float | None:
         """IoU (or, with which="gmm_fallback", the fallback share) of the last weights published at
         or before `step`; None if the run stopped before it."""
         if not self.steps or self.steps[-1] < step:
             return None
-        values = {"gmm": self.iou_gmm, "baseline": self.iou_baseline, "gmm_fallback": self.gmm_fallback_share}[which]
+        values = self._series(which)
         before = [v for s, v in zip(self.steps, values, strict=True) if s <= step]
         return before[-1] if before else None
 
     def step_staying_at(self, level: float, which: str = "gmm") -> int | None:
         """The first step from which the IoU never falls below `level` again (None if it ends below)."""
-        values = self.iou_gmm if which == "gmm" else self.iou_baseline
+        values = self._series(which)
         since = None
         for s, v in zip(self.steps, values, strict=True):
             since = (since if since is not None else s) if v >= level else None

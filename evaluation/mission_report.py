@@ -171,7 +171,7 @@ def write_report(
         # Unimodal errors: WVN's threshold made those frames' GMM masks (services.inference.confidence).
         targets["iou_gmm"]["note"] = (
             f"the GMM fell back to WVN's threshold on {inference.detail['gmm_fallbacks']} of the "
-            f"{inference.detail['frames']} frames inference served (its last status)"
+            f"{inference.detail['trained_frames']} frames inference served with trained weights (its last status)"
         )
     # The same IoU read online, where it also waits for the robot to reach each material.
     targets["iou_gmm_at_step_20_online"] = {

@@ -142,7 +142,14 @@ class Launcher:
     ):
         specs = [spec(n) for n in names] if names else list(SERVICES)
         # PTP_LAUNCHER_PID: a service stops when this process dies, however it dies (service_main).
-        base_env = {**os.environ, **(env or {}), "PYTHONPATH": str(ROOT), "PTP_LAUNCHER_PID": str(os.getpid())}
+        base_env = {
+            **os.environ,
+            **(env or {}),
+            "PYTHONPATH": str(ROOT),
+            # Run in the caller's directory, whose own `shared` or `services` must not shadow the repo's.
+            "PYTHONSAFEPATH": "1",
+            "PTP_LAUNCHER_PID": str(os.getpid()),
+        }
         self.processes = [ManagedProcess(s, base_env, log_dir) for s in specs]
         self._stop = threading.Event()
 

@@ -225,7 +225,8 @@ def main(argv=None) -> None:
     p.add_argument(
         "--force",
         action="store_true",
-        help="replace an existing file and killed recordings' .part files, once this one is finished",
+        help="replace an existing file and unfinished recordings' .part files (a running one's too: stop it "
+        "first), once this one is finished",
     )
     p.set_defaults(fn=cmd_record)
     p = sub.add_parser("replay", help="publish an MCAP recording back in time order")

@@ -198,12 +198,15 @@ class ServiceRunner:
                 self.stats.window_steps += 1
                 self.stats.window_seconds += self._clock() - t0
 
-    def _core_failed(self, exc: Exception, lost: str) -> None:
-        """Count and log (with its traceback: call it while handling `exc`) an exception of the core."""
+    def _core_failed(self, exc: Exception, lost: str, where: str = "core") -> None:
+        """Count and log (with its traceback: call it while handling `exc`) an exception of the core;
+        logs are rate-limited per `where` and exception type."""
         self.stats.errors += 1
         self.stats.window_errors += 1
         self.stats.last_error = f"{type(exc).__name__}: {exc}"[:500]
-        self._log.exception(f"core:{type(exc).__name__}", f"{self.spec.name} core raised; {lost}, service carries on")
+        self._log.exception(
+            f"{where}:{type(exc).__name__}", f"{self.spec.name} core raised; {lost}, service carries on"
+        )
 
     def _decode(self, key: str, payload: Frame, want_request: bool) -> Envelope | None:
         try:
@@ -306,8 +309,8 @@ class ServiceRunner:
                 state = self._state if self._state != "running" else ("error" if failing else self.core.state())
                 status = message(state, self.core.status_detail())
         except Exception as exc:  # a core's state or detail raised, or ServiceStatus refused them
-            self._core_failed(exc, "status without its detail")
-            status = message("error", {})
+            self._core_failed(exc, "status without its detail", where="status")
+            status = message(self._state if self._state != "running" else "error", {})
         # Reset once the message is built: should building raise after all, the next status has the window.
         s.window_steps, s.window_seconds, s.window_start, s.window_errors, s.window_outputs = 0, 0.0, now, 0, 0
         return status

@@ -238,7 +238,7 @@ def test_a_flood_of_new_robot_names_does_not_push_out_robots_still_heard(setup):
         assert len(estimates) == 20 and estimates[-1].valid
     assert runner.core.counts["robots_evicted"] == 0 and runner.core.counts["robots_refused"] == 19 * 4 * 2
     # Once every kept robot has fallen silent, newcomers take their places: the first when the
-    # kept robots have gone unheard for as many messages, the next when the first outlived the other.
+    # kept robots have gone unheard for as many messages, the next when, again, no kept robot was.
     feed(bus, runner, pairs[:3], robot="robot2")
     feed(bus, runner, pairs[:4], robot="robot3")
     assert set(runner.core.robots) == {"robot2", "robot3"} and runner.core.counts["robots_evicted"] == 2

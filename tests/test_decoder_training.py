@@ -11,7 +11,7 @@ from services.decoder import data_curve, evaluate, train
 from services.decoder.dataset import FRICTION_EDGES, IntervalWeights, WindowSet, load_split
 from services.decoder.episode_replay import episode_messages
 from services.decoder.observation import live_fields, observation, proprio_dim
-from services.decoder.physical_decoder import Checkpoint
+from services.decoder.physical_decoder import Checkpoint, RunningNorm
 from services.decoder.synthetic_dataset import DT, SAMPLES_PER_FOOT, write_dataset
 
 torch.set_num_threads(1)
@@ -161,17 +161,22 @@ def test_a_resumed_run_has_its_own_patience_and_scores_its_best_under_its_own_lo
     one_episode = load_split(dataset, "train")[0].steps * DT / 3600
     first = _train(dataset, tmp_path, "friction", 10, (*never_better, "--max-train-hours", f"{one_episode}"))
     assert len(first["state"]["history"]) == 2
-    resumed = _train(dataset, tmp_path, "friction", 10, never_better)  # the whole training set
+    # The whole training set, at a learning rate that spoils the network: the best stays the first run's.
+    resumed = _train(dataset, tmp_path, "friction", 10, (*never_better, "--lr", "3.0"))
     assert len(resumed["state"]["history"]) == 4  # two more epochs, not one
     # Its best so far was scored anew, under the loss weights of the grown training set.
     train_set = WindowSet(load_split(dataset, "train"), 50, "friction")
     val_set = WindowSet(load_split(dataset, "val"), 50, "friction")
     model = Checkpoint("friction", "twin", first["config"], first["state"]["best_state"]).build()
     loss = train.WeightedLoss("friction", train_set.labels, 0.1)
-    rescored = train.validate(model, loss, val_set, val_set.ends(4), "friction")
-    assert rescored["val_loss"] != pytest.approx(first["state"]["best_val"])  # the weights did change
-    later = [h["val_loss"] for h in resumed["state"]["history"][2:]]
-    assert resumed["state"]["best_val"] == pytest.approx(min(rescored["val_loss"], *later))
+    saved = torch.load(tmp_path / "friction" / "last.pt", weights_only=False)["model"]
+    scale = RunningNorm(4)  # the label statistics once the grown set was ingested, as epochs 3 and 4 were scored
+    scale.load_state_dict({k.removeprefix("label_norm."): v for k, v in saved.items() if k.startswith("label_norm.")})
+    assert not torch.equal(scale.mean, model.label_norm.mean)
+    rescored = train.validate(model, loss, val_set, val_set.ends(4), "friction", scale)
+    assert rescored["val_loss"] != pytest.approx(first["state"]["best_val"])  # weights and scale did change
+    assert resumed["state"]["best_epoch"] == first["state"]["best_epoch"]
+    assert resumed["state"]["best_val"] == pytest.approx(rescored["val_loss"], rel=1e-6)
 
 
 def test_training_on_episodes_of_two_height_patterns_is_refused_before_it_starts(tmp_path):

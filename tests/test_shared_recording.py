@@ -241,7 +241,7 @@ def test_ptp_record_keeps_a_killed_recorders_part_until_a_forced_recording_is_fi
     killed.send_signal(signal.SIGKILL)
     killed.wait(20)
     killed.stderr.close()
-    (leftover,) = tmp_path.iterdir()  # its .part: the whole chunks of a killed one are readable
+    (leftover,) = tmp_path.iterdir()  # its .part, with what it had written
     data = leftover.read_bytes()
     refused = _ptp("record", str(out), "--duration", "0.1")
     assert refused.returncode == 2 and f"{leftover} exists (--force replaces it" in refused.stderr

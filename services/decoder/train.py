@@ -5,8 +5,8 @@ validation loss. Inputs and labels are normalised by running statistics updated 
 is ingested: the first epoch of a run ingests the episodes not ingested before (all of them at
 first; those a grown dataset added, on resuming). The loss is weighted by label-interval
 frequency. A checkpoint is written every epoch (``<out>/last.pt``) and a rerun of the same
-command resumes from it, with a fresh patience and its best validation loss scored anew under
-this run's loss weights.
+command resumes from it, with a fresh patience and, after its first epoch, its best validation
+loss scored anew under its own loss weights and label statistics.
 The best epoch is exported to ``models/decoder/<model>.pt`` with a model card.
 """
 
@@ -79,21 +79,27 @@ class WeightedLoss:
         y = labels.numpy()
         return torch.from_numpy(np.concatenate([w(y[:, 4 * i : 4 * i + 4]) for i, w in enumerate(self.groups)], axis=1))
 
-    def __call__(self, model, prediction: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
-        target = model.label_norm.normalize(labels)
+    def __call__(self, label_norm, prediction: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        """The loss of `prediction`, labels normalised by `label_norm`, against `labels`."""
+        target = label_norm.normalize(labels)
         per = F.smooth_l1_loss(prediction, target, reduction="none", beta=self.beta)
         return (self.weights(labels) * per).mean()
 
 
 @torch.no_grad()
-def validate(model, loss_fn: WeightedLoss, windows: WindowSet, ends: np.ndarray, target: str, batch: int = 512) -> dict:
+def validate(
+    model, loss_fn: WeightedLoss, windows: WindowSet, ends: np.ndarray, target: str, scale=None, batch: int = 512
+) -> dict:
+    """Validation loss and MAE. The loss is in the label units of `scale` (a RunningNorm; the
+    model's own by default), so that models of other label statistics compare."""
     model.eval()
+    scale = model.label_norm if scale is None else scale
     total, errors = 0.0, []
     for i in range(0, len(ends), batch):
         p, g, v, y = batch_tensors(windows, ends[i : i + batch])
-        out = model(p, g, v)
-        total += float(loss_fn(model, out["normalized"], y)) * len(y)
-        errors.append((model.label_norm.denormalize(out["normalized"]) - y).abs().numpy())
+        estimate = model.label_norm.denormalize(model(p, g, v)["normalized"])
+        total += float(loss_fn(scale, scale.normalize(estimate), y)) * len(y)
+        errors.append((estimate - y).abs().numpy())
     err = np.concatenate(errors)
     metrics = {"val_loss": total / len(ends)}
     for i, name in enumerate(LABEL_FIELDS[target]):
@@ -132,7 +138,7 @@ def train(args: argparse.Namespace) -> dict:
         "best_epoch": -1,
         "best_state": None,
         "runs": [],
-        "ingested": [],  # names of the episodes the normalisation statistics were updated with
+        "ingested": {},  # the episodes the normalisation statistics were updated with: name -> hours
     }
     last = args.out / "last.pt"
     if last.exists() and not args.fresh:
@@ -146,12 +152,12 @@ def train(args: argparse.Namespace) -> dict:
         torch.set_rng_state(saved["torch_rng"])
         state = saved["state"]
         print(f"[{args.model}] resumed after epoch {state['epoch']}", file=sys.stderr)
-        _resume(state, model, loss_fn, val_set, val_ends, args)
+        _resume(state, args.model)
     state["runs"].append(
         {"command": _command(), "train_hours": round(train_set.hours, 3), "from_epoch": state["epoch"], "lr": args.lr}
     )
-    ingested = set(state["ingested"])
-    to_ingest = np.array([e.name not in ingested for e in train_set.episodes])
+    to_ingest = np.array([e.name not in state["ingested"] for e in train_set.episodes])
+    rescore = state["best_state"] is not None  # the best so far, once this run's statistics are final
     if to_ingest.any() and state["epoch"] > 0:
         print(f"[{args.model}] statistics ingest {int(to_ingest.sum())} new episodes", file=sys.stderr)
     started = time.monotonic()
@@ -168,7 +174,7 @@ def train(args: argparse.Namespace) -> dict:
             if to_ingest.any():  # the run's first pass ingests new data: running statistics follow it
                 new = torch.from_numpy(to_ingest[train_set.episode_of(rows)])
                 model.update_statistics(p[new], g[new], v[new], y[new])
-            loss = loss_fn(model, model(p, g, v)["normalized"], y)
+            loss = loss_fn(model.label_norm, model(p, g, v)["normalized"], y)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -182,8 +188,14 @@ def train(args: argparse.Namespace) -> dict:
                     file=sys.stderr,
                 )
         print(file=sys.stderr)
-        state["ingested"] = sorted(ingested | {e.name for e in train_set.episodes})
+        state["ingested"].update({e.name: e.steps * e.dt / 3600.0 for e in train_set.episodes})
         to_ingest[:] = False
+        if rescore:
+            # Under this run's loss weights and label statistics, as every epoch of it is scored.
+            best = copy.deepcopy(model)
+            best.load_state_dict(state["best_state"])
+            state["best_val"] = validate(best, loss_fn, val_set, val_ends, args.model, model.label_norm)["val_loss"]
+            rescore = False
         metrics = validate(model, loss_fn, val_set, val_ends, args.model)
         metrics.update(
             epoch=epoch + 1,
@@ -227,7 +239,7 @@ def train(args: argparse.Namespace) -> dict:
         "config": cfg,
         "state": state,
         "train_hours": train_set.hours,
-        "statistics_hours": sum(e.steps * e.dt for e in train_set.episodes if e.name in state["ingested"]) / 3600.0,
+        "statistics_hours": sum(state["ingested"].values()),
         "val_hours": val_set.hours,
         "train_seeds": sorted({e.seed for e in train_set.episodes}),
         "val_seeds": sorted({e.seed for e in val_set.episodes}),
@@ -238,21 +250,17 @@ def train(args: argparse.Namespace) -> dict:
     return result
 
 
-def _resume(state: dict, model, loss_fn: WeightedLoss, val_set: WindowSet, val_ends: np.ndarray, args) -> None:
-    """Make a resumed run's stopping rule its own: the run gets the full patience, and the best
-    epoch so far is scored under this run's loss (its interval weights follow the training set)."""
+def _resume(state: dict, model_name: str) -> None:
+    """Make a resumed run's stopping rule its own: the run gets the full patience (its best so far
+    is scored anew after its first epoch, under its own loss weights and label statistics)."""
     state["since_improved"] = 0
     if "ingested" not in state:  # a checkpoint from before the record: which episodes is unknown
         print(
-            f"[{args.model}] the checkpoint does not say which episodes its statistics ingested: "
+            f"[{model_name}] the checkpoint does not say which episodes its statistics ingested: "
             "this run ingests all (those ingested before count twice)",
             file=sys.stderr,
         )
-        state["ingested"] = []
-    if state["best_state"] is not None:
-        best = copy.deepcopy(model)
-        best.load_state_dict(state["best_state"])
-        state["best_val"] = validate(best, loss_fn, val_set, val_ends, args.model)["val_loss"]
+        state["ingested"] = {}
 
 
 def _command() -> str:

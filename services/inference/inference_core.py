@@ -46,6 +46,7 @@ class InferenceCore(ServiceCore):
         self.model = ServedModel.untrained(extractor.feature_dim, seed)
         self.headers = HeaderFactory(self.name)
         self.frames = 0
+        self.trained_frames = 0  # served by the trainer's weights: those a GMM fallback is counted on
         self.stale_frames = 0
         self.gmm_fallbacks = 0
         self.weights_accepted = 0
@@ -125,6 +126,7 @@ class InferenceCore(ServiceCore):
         gmm, baseline = model.masks(pixels.errors, self.confidence)
         # Frames of a trained network whose errors were unimodal: the mask came from the fallback.
         self.gmm_fallbacks += model.trained and not gmm.bimodal
+        self.trained_frames += model.trained
         t3 = time.perf_counter()
 
         self.frames += 1
@@ -164,6 +166,7 @@ class InferenceCore(ServiceCore):
             "frames": self.frames,
             "stale_frames": self.stale_frames,
             "gmm_fallbacks": self.gmm_fallbacks,
+            "trained_frames": self.trained_frames,
             "weights_accepted": self.weights_accepted,
             "weights_rejected": self.weights_rejected,
             "last_rejection": self.last_rejection,

@@ -194,7 +194,7 @@ class TrainerCore(ServiceCore):
     def _ensure_network(self, feature_dim: int) -> VisualNetwork:
         if self.net is not None and self.net.feature_dim == feature_dim:
             return self.net
-        # Built first: features too wide to build for start no run (else each such batch records a new id).
+        # Built first: features too wide for a network start no run (else each such batch records a new id).
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.config.seed)
             net = VisualNetwork(feature_dim, self.config.hidden)
