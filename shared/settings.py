@@ -23,12 +23,15 @@ class ServiceSettings(BaseSettings):
     log_level: str = "INFO"
     status_period_s: float = Field(default=1.0, gt=0)
     tick_hz: float | None = Field(
-        default=None, ge=0, description="override the table's tick rate; 0 = as fast as possible"
+        default=None,
+        ge=0,
+        description="override the table's tick rate; 0 = as fast as possible (a service that does not tick refuses it)",
     )
     wait_for_s: float = Field(
         default=60.0,
         ge=0,
-        description="how long the first tick waits for the services the table says it waits for; 0 = not at all",
+        description="how long the first tick waits for the services the table says it waits for; 0 = not at all "
+        "(a service that waits for none refuses it)",
     )
 
     @classmethod
