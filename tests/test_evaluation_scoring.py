@@ -170,6 +170,69 @@ def test_scorer_matches_by_stamp_and_seq_and_scores_against_visited_materials():
     assert summary["iou_gmm_per_15s"] == [round(6 / 7, 3)]  # both frames in the first 15 s
 
 
+def test_each_prediction_pixel_is_scored_against_the_full_resolution_pixel_its_ray_hits():
+    from evaluation.mission_scorer import truth_at_prediction_pixels
+    from services.inference.features import Geometry
+
+    # A non-square frame, resized (short side 240 -> 224), centre-cropped and downscaled to 56 as
+    # inference does: a plain rescale of the grid would ignore the crop and the pixel centres.
+    full = m.CameraModel(
+        width=320, height=240, fx=250, fy=240, cx=161.3, cy=118.6, T_world_camera=list(np.eye(4).ravel())
+    )
+    g = Geometry.of(240, 320, resize=224, crop=224, out=56)
+    pred = g.camera(full)
+    rows, cols = truth_at_prediction_pixels(pred, full, (240, 320))
+    # Where each output pixel's centre lies in the full image: undo the downscale, crop and resize.
+    centres = (np.arange(56) + 0.5) * g.crop / g.out - 0.5
+    u = (centres + g.x0 + 0.5) * g.in_w / g.resized_w - 0.5
+    v = (centres + g.y0 + 0.5) * g.in_h / g.resized_h - 0.5
+    assert np.abs(cols.ravel() - u).max() <= 0.5 + 1e-9 and np.abs(rows.ravel() - v).max() <= 0.5 + 1e-9
+
+
+def _frame_of_material(stamp, seq):
+    """A 4x4 frame all of material 1, predicted confident everywhere."""
+    cam = m.CameraModel(width=4, height=4, fx=4, fy=4, cx=1.5, cy=1.5, T_world_camera=list(np.eye(4).ravel()))
+    ones = NDArray.from_numpy(np.ones((4, 4), np.float32))
+    frame = sample(m.CameraFrame, size=4).model_copy(update={"header": _h(stamp, seq=seq), "camera": cam})
+    gt = m.GroundTruthImage(
+        header=_h(stamp),
+        frame_seq=seq,
+        friction=ones,
+        stiffness=ones,
+        material_id=NDArray.from_numpy(np.full((4, 4), 1, np.int32)),
+    )
+    pred = m.DensePrediction(
+        header=_h(stamp),
+        frame_seq=seq,
+        friction=ones,
+        stiffness=ones,
+        confidence=NDArray.from_numpy(np.ones((4, 4), np.uint8)),
+        confidence_baseline=NDArray.from_numpy(np.ones((4, 4), np.uint8)),
+        reconstruction_error=NDArray.from_numpy(np.zeros((4, 4), np.float32)),
+        camera=cam,
+        model_version=0,
+        threshold=0.1,
+    )
+    return [_env(t.DENSE_PREDICTION, pred), _env(t.GT_IMAGE, gt), _env(t.CAMERA, frame)]
+
+
+def test_a_material_is_in_distribution_only_in_frames_from_when_it_was_first_stood_on():
+    s = MissionScorer()
+    base = sample(m.Proprioception)
+    gt = m.GroundTruthFeet(header=_h(0), friction=[0.8] * 4, stiffness=[5] * 4, material_id=[1, 2, 2, 2])
+    for stamp in (30, 40, 50):  # FL on material 1: a stable foothold from stamp 50
+        s.observe(_env(t.GT_FEET, gt.model_copy(update={"header": _h(stamp)})))
+        contact = {"header": _h(stamp), "foot_contact": [True, False, False, False]}
+        s.observe(_env(t.PROPRIOCEPTION, base.model_copy(update=contact)))
+    assert s.visited == {1: 50}
+    # The frame of stamp 40 is scored late (after the visit): the robot had not stood there yet.
+    for envelope in (*_frame_of_material(40, seq=1), *_frame_of_material(60, seq=2)):
+        s.observe(envelope)
+    before, after = s.frames
+    assert before.in_distribution_fraction == 0.0 and before.iou_gmm == 0.0
+    assert after.in_distribution_fraction == 1.0 and after.iou_gmm == 1.0
+
+
 def test_appearance_floor_is_the_spread_of_truth_within_each_material():
     from evaluation.mission_scorer import appearance_floor
 

@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 
 from proto.messages import CameraModel
-from services.self_supervision.foothold_projector import RIM_POINTS, Pinhole, _fill_convex_polygon, footprint_pixels
+from services.self_supervision.foothold_projector import (
+    NEAR_PLANE_M,
+    RIM_POINTS,
+    Pinhole,
+    _fill_convex_polygon,
+    footprint_pixels,
+)
 from services.self_supervision.synthetic_mission import forward_camera, ground_hits
 
 
@@ -65,6 +71,22 @@ def test_behind_camera_is_skipped():
     assert footprint_pixels(cam, (0.0, 0.0, -2.0), 0.1).size == 0
     # straddling the camera plane counts as behind
     assert footprint_pixels(cam, (0.0, 0.0, 0.0), 0.1).size == 0
+
+
+def test_a_footprint_straddling_the_camera_plane_labels_nothing():
+    # The pitched camera's plane meets the ground at x = -0.6 tan(30 deg) = -0.35: this disk has
+    # rim points on both sides. Its behind half would project mirrored and label the wrong side.
+    cam = forward_camera(0.0, size=64)
+    _, z = Pinhole.of(cam).project(np.array([[-0.4, 0.0, 0.0], [-0.2, 0.0, 0.0]]))
+    assert z[0] < 0 < z[1]
+    assert footprint_pixels(cam, (-0.3, 0.0, 0.0), 0.1).size == 0
+
+
+def test_a_footprint_nearer_than_the_near_plane_is_skipped():
+    # In front of the lens but within the 5 cm near plane: skipped; just beyond it: labelled.
+    cam = fronto_parallel_camera()
+    assert footprint_pixels(cam, (0.0, 0.0, 0.04), 0.001).size == 0
+    assert footprint_pixels(cam, (0.0, 0.0, 0.06), 0.001).size > 0
 
 
 def test_a_projection_that_overflows_labels_nothing():

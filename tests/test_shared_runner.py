@@ -475,6 +475,26 @@ def test_status_table_rates_each_service_by_its_rated_output():
     monitor.close()
 
 
+def test_status_table_says_which_services_are_alive_and_skips_a_status_it_cannot_read():
+    from shared.status_monitor import StatusMonitor
+
+    bus = InMemoryBus()
+    monitor = StatusMonitor(bus)
+    token = bus.declare_liveliness(keys.liveliness("robot0", "trainer"))
+    # A junk frame on a status key is dropped, not a crash of the table.
+    bus.put(keys.key(t.status_topic("inference"), "robot0"), Frame(b"", b"junk"), QoS.LATEST)
+
+    def alive_column():
+        return {tuple(line.split()[:2]): line.split()[2] for line in monitor.table().splitlines()[1:]}
+
+    rows = alive_column()
+    assert rows[("robot0", "trainer")] == "yes" and rows[("robot0", "inference")] == "no"
+    assert monitor.latest == {}
+    token.close()  # its session ended: no longer alive
+    assert alive_column()[("robot0", "trainer")] == "no"
+    monitor.close()
+
+
 # The probe stands in for self-supervision, whose downstream is the trainer and inference.
 WAITING_SPEC = dataclasses.replace(PROBE_SPEC, waits_for_downstream=True)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import queue
 import signal
 import subprocess
 import sys
@@ -205,29 +206,38 @@ def test_publisher_carries_on_when_a_subscriber_process_is_killed():
         stdout=subprocess.PIPE,
         text=True,
     )
+    # The child's lines through a thread, so that no read can block past a timeout.
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(line.strip()) for line in proc.stdout], daemon=True).start()
     try:
-        assert proc.stdout.readline().strip() == "ready"
-        time.sleep(0.5)
+        # Only what is put after the live subscription reached the publisher is guaranteed to it.
+        assert until_connected(publisher, live)
+        assert lines.get(timeout=20.0) == "ready"
         key = keys.key(t.FOOTHOLD, "r1")
 
         def numbered(seq):
             return encode(restamped(sample(m.FootholdLabel, seq), seq, seq))
 
-        for seq in range(50):
+        # Publish until the child hears one: its subscription may take a while to reach us.
+        seq, deadline = 0, time.monotonic() + 20.0
+        while lines.empty() and time.monotonic() < deadline:
             publisher.put(key, numbered(seq), QoS.RELIABLE)
-            time.sleep(0.005)
-        assert proc.stdout.readline().strip().isdigit()  # it was receiving
+            seq += 1
+            time.sleep(0.01)
+        assert lines.get(timeout=1.0).isdigit()  # it was receiving
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(5)
         t0 = time.monotonic()
-        for seq in range(50, 250):
-            publisher.put(key, numbered(seq), QoS.RELIABLE)
+        total = seq + 200
+        for n in range(seq, total):
+            publisher.put(key, numbered(n), QoS.RELIABLE)
         assert time.monotonic() - t0 < 5.0  # no blocking on the dead peer
-        assert wait_for(lambda: len(got) == 250, 10.0), f"the live subscriber got {len(got)} of 250"
-        assert got == list(range(250))
+        assert wait_for(lambda: len(got) == total, 10.0), f"the live subscriber got {len(got)} of {total}"
+        assert got == list(range(total))  # every message, in order
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.wait(5)
         publisher.close()
         live.close()
 
