@@ -99,6 +99,15 @@ def test_wvn_baseline_threshold():
     assert not apply_threshold(errors, None).mask.any()
 
 
+def test_an_error_exactly_at_the_threshold_is_confident(monkeypatch):
+    # The threshold is the error "at and below which" a pixel is trusted, for WVN and the GMM alike.
+    errors = np.array([0.14, np.nextafter(0.14, 1.0), 0.1])
+    assert apply_threshold(errors, 0.14).mask.tolist() == [True, False, True]
+    monkeypatch.setattr(GmmThreshold, "fit", lambda self, e: 0.14)  # as if the mixture crossed there
+    t = GmmThreshold()(errors, fallback=None)
+    assert t.bimodal and t.mask.tolist() == [True, False, True]
+
+
 def test_reconstruction_error_is_the_per_pixel_channel_mean():
     f = torch.zeros((3, 4))
     r = torch.tensor([[1.0, 1, 1, 1], [2, 0, 0, 0], [0, 0, 0, 0]])

@@ -203,3 +203,64 @@ def test_image_content_lands_in_the_features_where_their_camera_model_puts_it(si
     rows, cols = np.mgrid[: lightness.shape[0], : lightness.shape[1]]
     centroid = np.array([(lightness * cols).sum(), (lightness * rows).sum()]) / lightness.sum()
     np.testing.assert_allclose(centroid, [cam.fx * u + cam.cx, cam.fy * v + cam.cy], atol=0.15)
+
+
+class _PatchMeanBackbone(torch.nn.Module):
+    """A stand-in for DINOv2 with its interface: each token is its patch's mean colour, in the
+    row-major token order of DINOv2's patch embedding; it keeps the input it was given."""
+
+    patch_size, embed_dim = 14, 3
+
+    def patch_tokens(self, x):
+        self.seen = x
+        return torch.nn.functional.avg_pool2d(x, self.patch_size).flatten(2).transpose(1, 2)
+
+
+def test_dinov2_input_is_imagenet_normalised():
+    # DINOv2 was trained on ImageNet-normalised images: a grey 128 must reach it as (0.502 - mean) / std.
+    backbone = _PatchMeanBackbone()
+    Dinov2Extractor(backbone, resize=56, crop=56, out=28)(np.full((60, 80, 3), 128, np.uint8))
+    expected = (128 / 255 - np.array([0.485, 0.456, 0.406])) / np.array([0.229, 0.224, 0.225])
+    seen = backbone.seen[0].numpy()
+    np.testing.assert_allclose(seen, np.broadcast_to(expected[:, None, None], seen.shape), rtol=1e-5)
+
+
+@pytest.mark.parametrize("size", [(480, 640), (150, 100)])
+def test_dinov2_features_land_where_their_camera_model_puts_them(size):
+    # As the filter-bank test: a bright square's centroid in the feature map against the output
+    # camera's projection of its centre, here through the token grid (patch rows stay rows).
+    h, w = size
+    extractor = Dinov2Extractor(_PatchMeanBackbone(), resize=224, crop=224, out=56)
+    unit = CameraModel(width=w, height=h, fx=1, fy=1, cx=0, cy=0, T_world_camera=list(np.eye(4).ravel()))
+    cam = extractor.geometry(h, w).camera(unit)
+    u, v, r = int(w * 0.6), int(h * 0.35), max(h, w) // 16
+    image = np.zeros((h, w, 3), np.uint8)
+    image[v - r : v + r + 1, u - r : u + r + 1] = 255
+    red = extractor(image)[0]
+    red -= red.min()
+    rows, cols = np.mgrid[: red.shape[0], : red.shape[1]]
+    centroid = np.array([(red * cols).sum(), (red * rows).sum()]) / red.sum()
+    expected = [cam.fx * u + cam.cx, cam.fy * v + cam.cy]
+    assert abs(expected[0] - expected[1]) > 5  # off the diagonal: swapped rows and columns show
+    np.testing.assert_allclose(centroid, expected, atol=0.5)
+
+
+def test_dinov2_position_embedding_is_interpolated_as_a_grid():
+    # The stored (1 + m*m, C) embedding is an m x m grid, row-major; another token grid gets its
+    # bicubic resampling (DINOv2's interpolate_pos_encoding), rows to rows and columns to columns.
+    net, m = _tiny_dinov2(pos_grid=4), 4
+    assert torch.equal(net._pos_embed(m, m), net.pos_embed)  # the checkpoint's own grid: as stored
+    grid = net.pos_embed[0, 1:].detach().reshape(m, m, -1)  # (row, column, C)
+    gh, gw = 3, 6
+    reference = torch.nn.functional.interpolate(
+        grid.permute(2, 0, 1)[None], scale_factor=((gh + 0.1) / m, (gw + 0.1) / m), mode="bicubic"
+    )[0]  # (C, gh, gw)
+    got = net._pos_embed(gh, gw).detach()
+    assert got.shape == (1, 1 + gh * gw, 64)
+    assert torch.equal(got[0, 0], net.pos_embed[0, 0].detach())  # the class token's is not resampled
+    torch.testing.assert_close(got[0, 1:].reshape(gh, gw, -1), reference.permute(1, 2, 0))
+    # Independent of the resampler: a channel that varies along rows only still does.
+    with torch.no_grad():
+        net.pos_embed[0, 1:, 0] = torch.arange(m).repeat_interleave(m).float()  # = row index
+    by_row = net._pos_embed(gh, gw)[0, 1:, 0].detach().reshape(gh, gw)
+    assert torch.allclose(by_row, by_row[:, :1].expand(gh, gw)) and bool((by_row.diff(dim=0) > 0).all())

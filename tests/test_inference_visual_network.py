@@ -56,6 +56,22 @@ def test_loss_uses_only_labelled_channels():
     assert torch.isclose(pred, expected)
 
 
+@pytest.mark.parametrize("w", [0.1, 0.5])
+def test_total_loss_weighs_prediction_by_w_and_reconstruction_by_one_minus_w(w):
+    # The paper's loss: (1 - w_pred) * MSE(reconstruction) + w_pred * MSE(prediction), both
+    # terms worked out here from the network's outputs, labels in normalised units.
+    torch.manual_seed(0)
+    x = torch.randn(5, 8)
+    recon_out, pred_out = out = VisualNetwork(8)(x)
+    labels = torch.tensor([[0.2, 3.0], [0.9, 10.0], [0.5, 1.0], [0.0, 7.0], [1.0, 5.5]])
+    normalised = torch.stack((labels[:, 0], (labels[:, 1] - 1.0) / 9.0), dim=1)
+    recon = ((recon_out - x) ** 2).mean()
+    pred = ((pred_out - normalised) ** 2).mean()
+    total, loss_recon, loss_pred = visual_loss(out, x, labels, prediction_weight=w)
+    assert torch.isclose(loss_recon, recon) and torch.isclose(loss_pred, pred) and pred > 0
+    assert torch.isclose(total, (1 - w) * recon + w * pred)
+
+
 def test_network_learns_a_synthetic_feature_to_label_mapping():
     torch.manual_seed(0)
     rng = np.random.default_rng(0)

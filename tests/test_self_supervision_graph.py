@@ -5,7 +5,7 @@ import pytest
 
 from proto.arrays import NDArray
 from proto.messages import DenseFeatures, FootholdLabel, Header, Pose
-from services.self_supervision.foothold_projector import footprint_pixels
+from services.self_supervision.foothold_projector import Pinhole, footprint_pixels
 from services.self_supervision.graph_store import GraphStore
 from services.self_supervision.mission_graph import MissionGraph
 from services.self_supervision.synthetic_mission import CAMERA_HEIGHT_M, SyntheticMission, forward_camera
@@ -63,8 +63,17 @@ def test_d_main_adds_a_node_only_farther_than_d_main(make_graph):
     added = [g.add_features(features_at(x, i)) is not None for i, x in enumerate([0.0, 0.5, 1.0, 1.2, 1.5, 2.3])]
     # 1.0 is exactly d_main from the first node: not farther, so not added
     assert added == [True, False, False, True, False, True]
-    indoor = make_graph(d_main=0.2)
-    assert indoor.d_main == 0.2
+
+
+def test_a_smaller_d_main_adds_a_node_for_a_move_the_default_skips(tmp_path):
+    # Indoors (d_main 0.2) a 0.3 m move is a new place; under the default 1.0 m it is not.
+    for name, kw, expected in (("indoor", {"d_main": 0.2}, True), ("default", {}, False)):
+        g = MissionGraph(GraphStore(tmp_path / f"{name}.sqlite"), **kw)
+        try:
+            assert g.add_features(features_at(0.0, 1)) is not None
+            assert (g.add_features(features_at(0.3, 2)) is not None) is expected, name
+        finally:
+            g.close()
 
 
 def test_d_reproj_limits_which_nodes_a_foothold_labels(make_graph):
@@ -83,6 +92,20 @@ def test_d_reproj_limits_which_nodes_a_foothold_labels(make_graph):
     assert wide == {near, far}  # both see it
     narrow, (near, far) = labelled_nodes(2.0)
     assert narrow == {near}
+
+
+def test_a_foothold_exactly_d_reproj_away_labels_the_node(make_graph):
+    # Like d_main's boundary: "within d_reproj" includes d_reproj itself. Two footholds mirrored
+    # about the camera's axis are the same distance away, bit for bit as the graph measures it.
+    left, right = (1.5, 0.3, 0.0), (1.5, -0.3, 0.0)
+    d = float(np.linalg.norm(np.array(left) - Pinhole.of(forward_camera(0.0, size=SIZE)).position))
+    g = make_graph(d_reproj=d)
+    g.add_foothold(foothold_at(left[0], left[1]))
+    node = g.add_features(features_at(0.0, 1))
+    assert node.supervised  # a node added after the foothold...
+    before = node.labelled_pixels().size
+    assert g.add_foothold(foothold_at(right[0], right[1])) > 0  # ...and a foothold added after the node
+    assert node.labelled_pixels().size > before
 
 
 def test_node_added_after_a_foothold_receives_its_label(make_graph):

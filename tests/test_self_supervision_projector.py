@@ -4,13 +4,7 @@ import numpy as np
 import pytest
 
 from proto.messages import CameraModel
-from services.self_supervision.foothold_projector import (
-    NEAR_PLANE_M,
-    RIM_POINTS,
-    Pinhole,
-    _fill_convex_polygon,
-    footprint_pixels,
-)
+from services.self_supervision.foothold_projector import RIM_POINTS, Pinhole, _fill_convex_polygon, footprint_pixels
 from services.self_supervision.synthetic_mission import forward_camera, ground_hits
 
 
