@@ -226,11 +226,11 @@ def test_a_material_is_in_distribution_only_in_frames_from_when_it_was_first_sto
         s.observe(_env(t.PROPRIOCEPTION, base.model_copy(update=contact)))
     assert s.visited == {1: 50}
     # The frame of stamp 40 is scored late (after the visit): the robot had not stood there yet.
-    for envelope in (*_frame_of_material(40, seq=1), *_frame_of_material(60, seq=2)):
-        s.observe(envelope)
-    before, after = s.frames
-    assert before.in_distribution_fraction == 0.0 and before.iou_gmm == 0.0
-    assert after.in_distribution_fraction == 1.0 and after.iou_gmm == 1.0
+    for seq, stamp in enumerate((40, 50, 60)):
+        for envelope in _frame_of_material(stamp, seq):
+            s.observe(envelope)
+    assert [f.in_distribution_fraction for f in s.frames] == [0.0, 1.0, 1.0]  # at or after the visit: in
+    assert [f.iou_gmm for f in s.frames] == [0.0, 1.0, 1.0]
 
 
 def test_appearance_floor_is_the_spread_of_truth_within_each_material():
