@@ -193,16 +193,23 @@ def test_image_content_lands_in_the_features_where_their_camera_model_puts_it(si
     # of its centre: the resize, crop and pooling must move content as camera() moves intrinsics.
     h, w = size
     extractor = FilterBankExtractor(resize=resize, crop=crop, out=out)
+    centroid, expected = _square_in_features(extractor, h, w, (0.55, 0.45), 6 if min(h, w) > 200 else 3)
+    np.testing.assert_allclose(centroid, expected, atol=0.15)
+
+
+def _square_in_features(extractor, h: int, w: int, at: tuple[float, float], r: int):
+    """A bright square centred at the fraction `at` (x, y) of an h x w image: the centroid of the
+    first feature channel above its minimum, and where the output camera projects its centre."""
     unit = CameraModel(width=w, height=h, fx=1, fy=1, cx=0, cy=0, T_world_camera=list(np.eye(4).ravel()))
     cam = extractor.geometry(h, w).camera(unit)  # pixel u of the input lies at fx * u + cx of the output
-    u, v, r = int(w * 0.55), int(h * 0.45), 6 if min(h, w) > 200 else 3
+    u, v = int(w * at[0]), int(h * at[1])
     image = np.zeros((h, w, 3), np.uint8)
     image[v - r : v + r + 1, u - r : u + r + 1] = 255
-    lightness = extractor(image)[0]
-    lightness -= lightness.min()
-    rows, cols = np.mgrid[: lightness.shape[0], : lightness.shape[1]]
-    centroid = np.array([(lightness * cols).sum(), (lightness * rows).sum()]) / lightness.sum()
-    np.testing.assert_allclose(centroid, [cam.fx * u + cam.cx, cam.fy * v + cam.cy], atol=0.15)
+    channel = extractor(image)[0]
+    channel -= channel.min()
+    rows, cols = np.mgrid[: channel.shape[0], : channel.shape[1]]
+    centroid = np.array([(channel * cols).sum(), (channel * rows).sum()]) / channel.sum()
+    return centroid, np.array([cam.fx * u + cam.cx, cam.fy * v + cam.cy])
 
 
 class _PatchMeanBackbone(torch.nn.Module):
@@ -231,16 +238,7 @@ def test_dinov2_features_land_where_their_camera_model_puts_them(size):
     # camera's projection of its centre, here through the token grid (patch rows stay rows).
     h, w = size
     extractor = Dinov2Extractor(_PatchMeanBackbone(), resize=224, crop=224, out=56)
-    unit = CameraModel(width=w, height=h, fx=1, fy=1, cx=0, cy=0, T_world_camera=list(np.eye(4).ravel()))
-    cam = extractor.geometry(h, w).camera(unit)
-    u, v, r = int(w * 0.6), int(h * 0.35), max(h, w) // 16
-    image = np.zeros((h, w, 3), np.uint8)
-    image[v - r : v + r + 1, u - r : u + r + 1] = 255
-    red = extractor(image)[0]
-    red -= red.min()
-    rows, cols = np.mgrid[: red.shape[0], : red.shape[1]]
-    centroid = np.array([(red * cols).sum(), (red * rows).sum()]) / red.sum()
-    expected = [cam.fx * u + cam.cx, cam.fy * v + cam.cy]
+    centroid, expected = _square_in_features(extractor, h, w, (0.6, 0.35), max(h, w) // 16)
     assert abs(expected[0] - expected[1]) > 5  # off the diagonal: swapped rows and columns show
     np.testing.assert_allclose(centroid, expected, atol=0.5)
 

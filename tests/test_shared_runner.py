@@ -125,13 +125,7 @@ def test_a_status_detail_that_raises_or_is_refused_is_an_error_status_and_the_se
     assert decode(bus.published[-1][1], m.ServiceStatus) == status
     # The loop carries on: it ticks, and publishes a status in error each period.
     bus, core, runner = _runner(_BadStatusDetail(detail), status_period_s=0.05)
-    stop = threading.Event()
-    th = threading.Thread(target=runner.run, args=(stop,))
-    th.start()
-    time.sleep(0.4)
-    running = th.is_alive()
-    stop.set()
-    th.join(2.0)
+    running, _ = _run_for(runner, 0.4)
     status_key = keys.key(PROBE_SPEC.status_topic, "r1")
     states = [decode(p, m.ServiceStatus).state for k, p in bus.published if k == status_key]
     assert running and core.ticks > 0 and len(states) >= 3 and set(states) == {"error"}
@@ -282,16 +276,24 @@ def test_status_output_rate_counts_the_rated_topic_only():
     runner.close()
 
 
-def test_run_loop_ticks_at_rate_and_stops_promptly():
-    bus, core, runner = _runner()
+def _run_for(runner, seconds: float) -> tuple[bool, float]:
+    """Run the runner's loop in a thread for `seconds`: whether it was still running then, and
+    how long it took to stop once told (inf if it did not within 2 s)."""
     stop = threading.Event()
     th = threading.Thread(target=runner.run, args=(stop,))
     th.start()
-    time.sleep(0.55)
+    time.sleep(seconds)
+    running = th.is_alive()
     t0 = time.monotonic()
     stop.set()
     th.join(2.0)
-    assert not th.is_alive() and time.monotonic() - t0 < 0.5
+    return running, float("inf") if th.is_alive() else time.monotonic() - t0
+
+
+def test_run_loop_ticks_at_rate_and_stops_promptly():
+    bus, core, runner = _runner()
+    _, stopping_s = _run_for(runner, 0.55)
+    assert stopping_s < 0.5
     assert 3 <= core.ticks <= 8  # 10 Hz for ~0.55 s
 
 
