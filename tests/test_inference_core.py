@@ -296,6 +296,9 @@ def test_of_two_runs_of_one_id_the_higher_nonce_is_served_whichever_comes_first(
         assert core.model.run == (100, 9) and core.status_detail()["model_version"] == 5
         assert core.weights_accepted == 5 + (order[0] == 5), "the other run's versions never swap in"
         assert "another training run of the same id" in core.last_rejection
+    # A run resumed (a higher nonce) is served from its first weights, though their version repeats one.
+    _step(core, weights.model_copy(update={"run_id": 100, "run_nonce": 10, "version": 3}))
+    assert core.model.run == (100, 10) and core.status_detail()["model_version"] == 3
 
 
 def test_after_a_restart_the_next_weights_are_taken_whatever_their_version():

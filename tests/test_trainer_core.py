@@ -127,7 +127,13 @@ def test_resumes_from_the_last_checkpoint(tmp_path, graph_core, monkeypatch):
     # Resumed with other settings: the skip is the crashed run's (2 versions per checkpoint), not 4 // 4.
     resumed = trainer(tmp_path, checkpoint_every=4, publish_every=4, learning_rate=3e-4, weight_decay=0.0)
     assert resumed.step_count == 8 and resumed.requests == seed_next
-    assert (resumed.run_id, resumed.run_nonce) == (core.run_id, core.run_nonce), "a resumed run is the same run"
+    # The same run id, a higher nonce: inference takes its weights even where their versions repeat
+    # published ones (a periodic checkpoint that failed), and two copies resumed are two runs.
+    assert resumed.run_id == core.run_id and resumed.run_nonce > core.run_nonce
+    crashed_again = trainer(tmp_path, checkpoint_every=4, publish_every=4)  # before the resumed run checkpointed
+    assert crashed_again.run_nonce > resumed.run_nonce, "the resumed nonce was kept at once"
+    copy = trainer(tmp_path, checkpoint_every=4, publish_every=4)
+    assert copy.run_nonce != crashed_again.run_nonce
     assert all(torch.equal(resumed.net.state_dict()[k], v) for k, v in state.items())
     # This run's settings, not the checkpoint's optimizer state, set the step size.
     assert [(g["lr"], g["weight_decay"]) for g in resumed.optimizer.param_groups] == [(3e-4, 0.0)]
@@ -272,7 +278,7 @@ def test_two_trainers_starting_at_one_stamp_are_two_runs_of_one_id(tmp_path, gra
         core.close()
 
 
-def test_a_checkpoint_from_before_run_nonces_resumes_its_run_with_nonce_0(tmp_path, graph_core):
+def test_a_checkpoint_from_before_run_nonces_resumes_its_run_above_nonce_0(tmp_path, graph_core):
     from services.trainer.checkpoint import load_checkpoint, save_checkpoint
 
     core = trainer(tmp_path, checkpoint_every=1)
@@ -282,7 +288,7 @@ def test_a_checkpoint_from_before_run_nonces_resumes_its_run_with_nonce_0(tmp_pa
     del state["run_nonce"]
     save_checkpoint(tmp_path / "ckpt.pt", state)
     resumed = trainer(tmp_path)
-    assert (resumed.run_id, resumed.run_nonce, resumed.step_count) == (core.run_id, 0, 2)
+    assert (resumed.run_id, resumed.step_count) == (core.run_id, 2) and resumed.run_nonce > 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt.pt", "ckpt.pt.run_id"], "nothing set aside"
     resumed.close()
 

@@ -42,9 +42,17 @@ RATE_WINDOW_STEPS = 20
 
 
 def random_run_nonce() -> int:
-    """A run's nonce (ModelWeights.run_nonce): random, so that two runs started apart never share
-    one (two trainers resumed from copies of one checkpoint are one run twice, and still do)."""
-    return secrets.randbits(63)
+    """A new run's nonce (ModelWeights.run_nonce): random, so that two runs started apart never
+    share one. Below 2**62: each resume adds to it (resumed_run_nonce) and it must stay int64."""
+    return secrets.randbits(62)
+
+
+def resumed_run_nonce(nonce: int) -> int:
+    """The nonce of a run resumed from a checkpoint of nonce `nonce`: higher, so inference takes its
+    weights though their versions may repeat some the crashed run published after that checkpoint
+    (one that could not be written: a full disk); and random, so two trainers resumed from copies of
+    one checkpoint are two runs, of which inference serves one instead of alternating."""
+    return nonce + 1 + secrets.randbelow(2**31)
 
 
 @dataclass(frozen=True)
@@ -104,7 +112,7 @@ class TrainerCore(ServiceCore):
         self.step_count = 0
         self.version = 0
         self.run_id = 0  # the first batch's stamp, or one past the last run's id at this checkpoint
-        self.run_nonce = 0  # drawn when the run starts, kept when it resumes
+        self.run_nonce = 0  # drawn when the run starts, raised when it resumes
         self.requests = 0
         self.skipped_updates = 0
         self.checkpoint_failures = 0
@@ -150,13 +158,15 @@ class TrainerCore(ServiceCore):
             return
         self.errors = errors
         self.run_id, self.step_count, self.version, self.requests = counters
-        self.run_nonce = run_nonce
+        self.run_nonce = resumed_run_nonce(run_nonce)
         # Versions published after this checkpoint, before a crash, reached inference with other
         # weights; new ones count on past the most the run that wrote it could publish.
         self.version += ahead
         last = last_run_id(path)
         if last is None or last < self.run_id:  # a checkpoint from before the record was kept
             record_run_id(path, self.run_id)
+        # Kept at once: resumed again before its next checkpoint, it must draw above this nonce.
+        self._checkpoint_or_count("on resuming")
         log.info("resumed from %s at step %d, weights version %d", path, self.step_count, self.version)
 
     def checkpoint(self) -> None:
@@ -323,12 +333,15 @@ class TrainerCore(ServiceCore):
                 )
             )
         if self.step_count % self.config.checkpoint_every == 0:
-            try:
-                self.checkpoint()
-            except OSError as exc:  # a full disk: this step's weights and stats still go out
-                self.checkpoint_failures += 1
-                log.error("checkpoint at step %d not written (%s); training goes on", self.step_count, exc)
+            self._checkpoint_or_count(f"at step {self.step_count}")
         return out
+
+    def _checkpoint_or_count(self, when: str) -> None:
+        try:
+            self.checkpoint()
+        except OSError as exc:  # a full disk: training goes on, this step's weights and stats still go out
+            self.checkpoint_failures += 1
+            log.error("checkpoint %s not written (%s); training goes on", when, exc)
 
     @torch.no_grad()
     def _measure_errors(self, features: torch.Tensor, context: torch.Tensor) -> None:
