@@ -167,7 +167,7 @@ def write_report(
         )
     )
     inference = scorer.status.get("inference")
-    if inference is not None and "gmm_fallbacks" in inference.detail:
+    if inference is not None and {"gmm_fallbacks", "trained_frames"} <= inference.detail.keys():
         # Unimodal errors: WVN's threshold made those frames' GMM masks (services.inference.confidence).
         targets["iou_gmm"]["note"] = (
             f"the GMM fell back to WVN's threshold on {inference.detail['gmm_fallbacks']} of the "

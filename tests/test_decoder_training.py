@@ -145,7 +145,10 @@ def test_statistics_ingest_the_episodes_a_grown_dataset_adds_once(dataset, tmp_p
     assert first["statistics_hours"] == pytest.approx(one_episode)
     grown = _train(dataset, tmp_path, "baseline", 3, ("--no-export",))
     episodes = load_split(dataset, "train")
-    assert grown["statistics_hours"] == pytest.approx(sum(e.steps for e in episodes) * DT / 3600)
+    all_hours = sum(e.steps for e in episodes) * DT / 3600
+    # The exported network's statistics: those of its epoch, the first run's or one that ingested all.
+    best_is_first = grown["state"]["best_epoch"] == 1
+    assert grown["statistics_hours"] == pytest.approx(one_episode if best_is_first else all_hours)
     saved = torch.load(tmp_path / "baseline" / "last.pt", weights_only=False)
     # Every window visited once, in the first epoch of the run that first saw its episode (stride 1;
     # each epoch leaves out its last partial batch).
@@ -154,6 +157,10 @@ def test_statistics_ingest_the_episodes_a_grown_dataset_adds_once(dataset, tmp_p
     assert len(windows) - 2 * 64 < count <= len(windows)
     np.testing.assert_allclose(saved["model"]["label_norm.mean"].numpy(), windows.labels.mean(0), rtol=0.05)
     assert sorted(saved["state"]["ingested"]) == sorted(e.name for e in episodes)
+    # Resumed on less data, the statistics still hold what they ingested before.
+    _train(dataset, tmp_path, "baseline", 4, ("--max-train-hours", f"{one_episode}", "--no-export"))
+    saved = torch.load(tmp_path / "baseline" / "last.pt", weights_only=False)
+    assert sum(saved["state"]["ingested"].values()) == pytest.approx(all_hours)
 
 
 def test_a_resumed_run_has_its_own_patience_and_scores_its_best_under_its_own_loss(dataset, tmp_path):
@@ -164,7 +171,7 @@ def test_a_resumed_run_has_its_own_patience_and_scores_its_best_under_its_own_lo
     # The whole training set, at a learning rate that spoils the network: the best stays the first run's.
     resumed = _train(dataset, tmp_path, "friction", 10, (*never_better, "--lr", "3.0"))
     assert len(resumed["state"]["history"]) == 4  # two more epochs, not one
-    # Its best so far was scored anew, under the loss weights of the grown training set.
+    # Its best so far was scored anew, under the loss weights and label statistics of the grown training set.
     train_set = WindowSet(load_split(dataset, "train"), 50, "friction")
     val_set = WindowSet(load_split(dataset, "val"), 50, "friction")
     model = Checkpoint("friction", "twin", first["config"], first["state"]["best_state"]).build()
@@ -176,6 +183,9 @@ def test_a_resumed_run_has_its_own_patience_and_scores_its_best_under_its_own_lo
     rescored = train.validate(model, loss, val_set, val_set.ends(4), "friction", scale)
     assert rescored["val_loss"] != pytest.approx(first["state"]["best_val"])  # weights and scale did change
     assert resumed["state"]["best_epoch"] == first["state"]["best_epoch"]
+    # What a card would say of the exported network is its own: one episode's statistics, the rescored loss.
+    assert resumed["statistics_hours"] == pytest.approx(one_episode)
+    assert resumed["state"]["best_history"]["val_loss"] == resumed["state"]["best_val"]
     assert resumed["state"]["best_val"] == pytest.approx(rescored["val_loss"], rel=1e-6)
 
 

@@ -125,6 +125,8 @@ def test_hot_swap_takes_effect_on_the_next_frame(core):
     assert after.model_version == 1
     assert np.allclose(after.friction.to_numpy().ravel(), friction.numpy(), atol=1e-6)
     assert core.status_detail()["model_version"] == 1 and core.status_detail()["weights_accepted"] == 1
+    # Of the two frames, the one the trainer's weights served: what GMM fallbacks are counted among.
+    assert (core.status_detail()["frames"], core.status_detail()["trained_frames"]) == (2, 1)
 
 
 def test_frames_the_gmm_cannot_split_are_counted_as_fallbacks():

@@ -98,7 +98,9 @@ def test_a_foothold_exactly_d_reproj_away_labels_the_node(make_graph):
     # Like d_main's boundary: "within d_reproj" includes d_reproj itself. Two footholds mirrored
     # about the camera's axis are the same distance away, bit for bit as the graph measures it.
     left, right = (1.5, 0.3, 0.0), (1.5, -0.3, 0.0)
-    d = float(np.linalg.norm(np.array(left) - Pinhole.of(forward_camera(0.0, size=SIZE)).position))
+    position = Pinhole.of(forward_camera(0.0, size=SIZE)).position
+    d = float(np.linalg.norm(np.array([left]) - position, axis=1)[0])  # as add_features measures it
+    assert d == float(np.linalg.norm(np.array(left) - position)), "add_foothold measures it alike"
     g = make_graph(d_reproj=d)
     g.add_foothold(foothold_at(left[0], left[1]))
     node = g.add_features(features_at(0.0, 1))

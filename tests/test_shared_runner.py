@@ -129,6 +129,21 @@ def test_a_status_detail_that_raises_or_is_refused_is_an_error_status_and_the_se
     status_key = keys.key(PROBE_SPEC.status_topic, "r1")
     states = [decode(p, m.ServiceStatus).state for k, p in bus.published if k == status_key]
     assert running and core.ticks > 0 and len(states) >= 3 and set(states) == {"error"}
+    # Closing, it says so even then.
+    runner.close()
+    assert decode(bus.published[-1][1], m.ServiceStatus).state == "stopping"
+
+
+def test_a_failing_status_does_not_silence_a_failing_step_of_the_same_exception(caplog):
+    # Rate-limited apart: a status detail that raises RuntimeError each period must not hide
+    # that the core's steps raise it too.
+    bus, core, runner = _runner(_BadStatusDetail(RuntimeError("detail told to fail")), clock=lambda: 100.0)
+    core.fail_on_foot = 2
+    with caplog.at_level("ERROR"):
+        runner.publish_status()
+        bus.put(keys.key(t.FOOTHOLD, "r1"), encode(_foothold(0, foot=2)), QoS.RELIABLE)
+        runner.process_pending()
+    assert "status without its detail" in caplog.text and "input dropped" in caplog.text
 
 
 def test_a_core_exception_is_contained():

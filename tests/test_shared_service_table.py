@@ -90,6 +90,7 @@ def test_launcher_runs_the_table_command_for_each_service(monkeypatch, tmp_path)
         # Where `ptp up` runs, with the repo importable and the launcher's pid to stop with.
         assert kwargs.get("cwd") in (None, str(tmp_path))
         assert kwargs["env"]["PYTHONPATH"] == str(ROOT) and kwargs["env"]["PTP_LAUNCHER_PID"] == str(os.getpid())
+        assert kwargs["env"]["PYTHONSAFEPATH"] == "1"  # that directory's own packages shadow none of the repo's
 
 
 def test_a_setting_the_service_does_not_honour_is_refused():

@@ -137,6 +137,8 @@ def train(args: argparse.Namespace) -> dict:
         "best_val": float("inf"),
         "best_epoch": -1,
         "best_state": None,
+        "best_history": None,  # the best epoch's metrics (its loss rescored when a resumed run rescores it)
+        "best_statistics_hours": None,  # the hours its normalisation statistics had ingested
         "runs": [],
         "ingested": {},  # the episodes the normalisation statistics were updated with: name -> hours
     }
@@ -195,6 +197,7 @@ def train(args: argparse.Namespace) -> dict:
             best = copy.deepcopy(model)
             best.load_state_dict(state["best_state"])
             state["best_val"] = validate(best, loss_fn, val_set, val_ends, args.model, model.label_norm)["val_loss"]
+            state["best_history"] = {**state["best_history"], "val_loss": state["best_val"]}
             rescore = False
         metrics = validate(model, loss_fn, val_set, val_ends, args.model)
         metrics.update(
@@ -208,6 +211,9 @@ def train(args: argparse.Namespace) -> dict:
         if metrics["val_loss"] < state["best_val"]:
             state["best_val"], state["best_epoch"] = metrics["val_loss"], epoch + 1
             state["best_state"] = {k: t.clone() for k, t in model.state_dict().items()}
+            # What the card says of the exported network: its own statistics and validation.
+            state["best_history"] = metrics
+            state["best_statistics_hours"] = sum(state["ingested"].values())
         if improved:
             state["since_improved"] = 0
         else:
@@ -239,7 +245,7 @@ def train(args: argparse.Namespace) -> dict:
         "config": cfg,
         "state": state,
         "train_hours": train_set.hours,
-        "statistics_hours": sum(state["ingested"].values()),
+        "statistics_hours": state["best_statistics_hours"],
         "val_hours": val_set.hours,
         "train_seeds": sorted({e.seed for e in train_set.episodes}),
         "val_seeds": sorted({e.seed for e in val_set.episodes}),
@@ -254,13 +260,16 @@ def _resume(state: dict, model_name: str) -> None:
     """Make a resumed run's stopping rule its own: the run gets the full patience (its best so far
     is scored anew after its first epoch, under its own loss weights and label statistics)."""
     state["since_improved"] = 0
-    if "ingested" not in state:  # a checkpoint from before the record: which episodes is unknown
+    if not isinstance(state.get("ingested"), dict):  # a checkpoint from before the record: which episodes is unknown
         print(
             f"[{model_name}] the checkpoint does not say which episodes its statistics ingested: "
             "this run ingests all (those ingested before count twice)",
             file=sys.stderr,
         )
         state["ingested"] = {}
+    if state["best_state"] is not None and "best_history" not in state:  # likewise: the best's metrics as scored
+        state["best_history"] = state["history"][state["best_epoch"] - 1]
+        state["best_statistics_hours"] = None
 
 
 def _command() -> str:
@@ -269,7 +278,7 @@ def _command() -> str:
 
 def export(args: argparse.Namespace, result: dict) -> None:
     state = result["state"]
-    best = state["history"][state["best_epoch"] - 1]
+    best = state["best_history"]
     card = {
         "model": args.model,
         # Every run that led here, in order; a resumed run continues the one before it.
@@ -277,7 +286,8 @@ def export(args: argparse.Namespace, result: dict) -> None:
         "data": {
             "root": str(args.data),
             "train_hours": round(result["train_hours"], 3),
-            "statistics_hours": round(result["statistics_hours"], 3),  # what the normalisation ingested
+            # What the exported network's normalisation had ingested (None: not recorded).
+            "statistics_hours": None if result["statistics_hours"] is None else round(result["statistics_hours"], 3),
             "val_hours": round(result["val_hours"], 3),
             "train_seeds": result["train_seeds"],
             "val_seeds": result["val_seeds"],
