@@ -66,6 +66,7 @@ class MissionObserver:
         # Set when the simulator starts over (a restarted process: stamps and frame seqs from 0):
         # scores keyed by stamp and seq would mix the two runs, so scoring ends there.
         self.simulator_restarted_at_s: float | None = None
+        self.last_proprioception_at: float | None = None  # wall time: rates end there on a restart
         self.rejected = 0
         self._subs = [bus.subscribe(keys.pattern(topic), self._callback(topic)) for topic in SCORED_TOPICS]
         self._subs.append(bus.subscribe(keys.status_pattern(), self._on_status))
@@ -80,6 +81,9 @@ class MissionObserver:
                 return
             msg = envelope.message
             with self.lock:
+                if envelope.robot != self.scorer.robot:  # another robot's clock, rates and restarts are its own
+                    self.scorer.other_robots.add(envelope.robot)
+                    return
                 stamp = msg.header.stamp_ns
                 if topic is t.PROPRIOCEPTION and started_over(round(self.sim_time_s * 1e9), stamp):
                     self.simulator_restarted_at_s = self.sim_time_s
@@ -89,6 +93,8 @@ class MissionObserver:
                 if topic in (t.PROPRIOCEPTION, t.CAMERA):
                     self.sent_at[(topic.name, msg.header.seq if topic is t.CAMERA else stamp)] = now
                     self.sim_time_s = max(self.sim_time_s, stamp / 1e9)
+                    if topic is t.PROPRIOCEPTION:
+                        self.last_proprioception_at = now
                 elif topic is t.DECODER_ESTIMATE:
                     self._latency("decoder", (t.PROPRIOCEPTION.name, stamp), now)
                 elif topic is t.DENSE_PREDICTION:
@@ -151,7 +157,11 @@ def run_mission(
     seed: int = 0,
     progress_every_s: float = 10.0,
 ) -> tuple[MissionScorer, dict]:
-    """Run the stack until `duration_s` of simulated time; returns the scorer and run facts."""
+    """Run the stack until `duration_s` of simulated time; returns the scorer and run facts.
+    FileExistsError if `out` holds a mission already: its store and checkpoint would be resumed."""
+    held = [p for p in (run_folder.graph_store(out), run_folder.trainer_checkpoint(out)) if p.exists()]
+    if held:
+        raise FileExistsError(f"{out} holds a mission already ({', '.join(map(str, held))}): choose another run folder")
     out.mkdir(parents=True, exist_ok=True)
     env = {
         "PTP_SIMULATOR_SCENARIO": scenario,
@@ -170,29 +180,31 @@ def run_mission(
     mission_start = None
     deadline = wall_start + 120.0 + 2.0 * duration_s  # generous: start-up, model loading
     next_progress = wall_start + progress_every_s
+    stopped_because = "duration"
     try:
         while observer.sim_time_s < duration_s:
             now = time.monotonic()
             if mission_start is None and observer.sim_time_s > 0:
                 mission_start = now
             if now > deadline:
-                print(f"mission stopped at the wall-clock limit ({deadline - wall_start:.0f} s)", file=sys.stderr)
+                stopped_because = f"the wall-clock limit ({deadline - wall_start:.0f} s)"
                 break
             if observer.simulator_restarted_at_s is not None:
-                print(
-                    f"mission stopped: the simulator started over at {observer.simulator_restarted_at_s:.1f} s "
-                    f"(see {out / 'logs'}); the report scores the mission up to there",
-                    file=sys.stderr,
+                stopped_because = (
+                    f"the simulator started over at {observer.simulator_restarted_at_s:.1f} s: "
+                    "the report scores the mission up to there"
                 )
                 break
             if any(p.given_up for p in launcher.processes):
                 names = ", ".join(p.spec.name for p in launcher.processes if p.given_up)
-                print(f"mission stopped: {names} cannot start (see {out / 'logs'})", file=sys.stderr)
+                stopped_because = f"{names} cannot start"
                 break
             if now >= next_progress:
                 print(progress_line(observer, now - wall_start), flush=True)
                 next_progress += progress_every_s
             time.sleep(0.2)
+    except KeyboardInterrupt:  # the mission so far is still reported
+        stopped_because = "interrupted (Ctrl-C)"
     finally:
         wall_end = time.monotonic()
         launcher.request_stop()
@@ -200,14 +212,21 @@ def run_mission(
         launcher.stop()
         observer.close()
         bus.close()
+    if stopped_because != "duration":
+        print(f"mission stopped: {stopped_because} (logs in {out / 'logs'})", file=sys.stderr)
     mission_start = mission_start or wall_end
+    # A simulator that started over was scored up to its last step, so its rates end there too.
+    scored_until = wall_end
+    if observer.simulator_restarted_at_s is not None and observer.last_proprioception_at is not None:
+        scored_until = observer.last_proprioception_at
     facts = {
         "scenario": scenario,
         "seed": seed,
+        "stopped_because": stopped_because,
         "sim_seconds": observer.sim_time_s,
-        "wall_seconds": wall_end - mission_start,
-        "real_time_factor": observer.sim_time_s / max(wall_end - mission_start, 1e-9),
-        "rates_hz": observer.rates_over_mission(mission_start + 5.0, wall_end),
+        "wall_seconds": scored_until - mission_start,
+        "real_time_factor": observer.sim_time_s / max(scored_until - mission_start, 1e-9),
+        "rates_hz": observer.rates_over_mission(mission_start + 5.0, scored_until),
         "rate_targets_hz": {s.name: s.rate_hz for s in SERVICES},
         "latency_ms": {
             k: {"p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95))}
@@ -259,14 +278,22 @@ def main(argv=None) -> int:
     service_logging.configure("demo")
     out = args.out or ROOT / "runs" / datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
     print(f"ptp demo: {args.scenario} mission for {args.duration:.0f} s of simulated time; report in {out}", flush=True)
-    scorer, facts = run_mission(out, duration_s=args.duration, scenario=args.scenario, seed=args.seed)
+    try:
+        scorer, facts = run_mission(out, duration_s=args.duration, scenario=args.scenario, seed=args.seed)
+    except FileExistsError as exc:
+        parser.error(str(exc))
     failed = facts["stages_failed"] = {}
-    if facts["simulator_restarted_at_s"] is None:
+    interrupted = facts["stopped_because"].startswith("interrupted")
+    if interrupted:  # the user wants it over: the report of the mission so far, without the long stages
+        ablation, failed["abl1"] = None, "interrupted"
+    elif facts["simulator_restarted_at_s"] is None:
         ablation = after_the_mission("abl1", lambda: confidence_ablation(out, scorer), failed)
     else:  # the graph may hold frames of both runs under the same seqs, which abl1 reads truth by
         ablation, failed["abl1"] = None, "the simulator started over: the Mission Graph mixes both runs"
     scenarios = None
-    if not args.no_scenarios:
+    if interrupted:
+        failed["decoder scenarios"] = "interrupted"
+    elif not args.no_scenarios:
         from evaluation.decoder_scenarios import run_decoder_scenarios
 
         print(

@@ -239,11 +239,13 @@ def _markdown(report: dict, scorer: MissionScorer) -> str:
             for line in (f"**{name} failed** and is left out: `{why}`", "")
         ],
         *(
-            [
-                f"**The simulator started over at {f['simulator_restarted_at_s']:.1f} s**: the mission is scored up to there.",
-                "",
-            ]
-            if f.get("simulator_restarted_at_s") is not None
+            [f"**The mission stopped early**: {f['stopped_because']}.", ""]
+            if f.get("stopped_because", "duration") != "duration"
+            else []
+        ),
+        *(
+            [f"**Could not start**: {', '.join(f['cannot_start'])} (their logs in `logs/`).", ""]
+            if f.get("cannot_start")
             else []
         ),
         "## Targets",

@@ -332,7 +332,37 @@ def test_scoring_ends_where_the_simulator_starts_over():
         bus.put(keys.key(t.PROPRIOCEPTION, "robot0"), encode(msg), t.PROPRIOCEPTION.qos)
     assert observer.simulator_restarted_at_s == 4.5 and observer.sim_time_s == 4.5
     assert len(observer.arrivals[t.PROPRIOCEPTION.name]) == 10  # the new run's messages are not scored
+    # Rates end at the old run's last step, not when the mission loop noticed.
+    assert observer.last_proprioception_at == observer.arrivals[t.PROPRIOCEPTION.name][-1]
     observer.close()
+
+
+def test_another_robots_clock_is_not_the_scored_robots():
+    from evaluation.mission_demo import MissionObserver
+    from proto import keys
+    from shared.bus import InMemoryBus
+    from shared.codec import encode
+
+    bus, scorer = InMemoryBus(), MissionScorer()
+    observer = MissionObserver(bus, scorer)
+    proprio = sample(m.Proprioception)
+    for robot, stamp_s in (*(("robot0", s) for s in np.arange(0.0, 10.0, 0.5)), ("robot1", 1.0), ("robot1", 60.0)):
+        msg = proprio.model_copy(update={"header": _h(int(stamp_s * 1e9))})
+        bus.put(keys.key(t.PROPRIOCEPTION, robot), encode(msg), t.PROPRIOCEPTION.qos)
+    # robot1, behind and then ahead of robot0, neither restarts the mission nor moves its clock.
+    assert observer.simulator_restarted_at_s is None and observer.sim_time_s == 9.5
+    assert len(observer.arrivals[t.PROPRIOCEPTION.name]) == 20 and scorer.other_robots == {"robot1"}
+    observer.close()
+
+
+def test_a_run_folder_that_holds_a_mission_is_refused(tmp_path):
+    from evaluation import run_folder
+    from evaluation.mission_demo import run_mission
+
+    run_folder.graph_store(tmp_path).parent.mkdir(parents=True, exist_ok=True)
+    run_folder.graph_store(tmp_path).write_bytes(b"")  # its store would be resumed, its truth maps replaced
+    with pytest.raises(FileExistsError, match="holds a mission already"):
+        run_mission(tmp_path, duration_s=1.0)
 
 
 def test_iou_per_period_counts_from_the_first_frame_and_leaves_out_a_sliver_at_the_end():
