@@ -4,6 +4,7 @@ so a crash mid-write leaves the previous file (or none), never a partial one."""
 from __future__ import annotations
 
 import os
+import secrets
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -17,8 +18,10 @@ def replaced_on_success(path: Path, *, durable: bool = False) -> Iterator[Path]:
     On an error the temporary file is removed and ``path`` is left as it was."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    # The final name's own suffix last: numpy adds ".npz" to a name without it.
-    tmp = path.with_name(f".tmp.{path.name}")
+    # Its own name per writer (pid and a random part), so two writers of one path never rename
+    # each other's half-written file into place; a dot first, so readers that skip dot-named files
+    # skip it; the final name's own suffix last: numpy adds ".npz" to a name without it.
+    tmp = path.with_name(f".tmp.{os.getpid()}.{secrets.token_hex(4)}.{path.name}")
     try:
         yield tmp
         if durable:

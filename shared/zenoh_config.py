@@ -47,11 +47,14 @@ def session_settings(own_port: int | None, env: Mapping[str, str] | None = None)
 
 
 def build_config(own_port: int | None = None, env: Mapping[str, str] | None = None) -> zenoh.Config:
+    env = os.environ if env is None else env
     s = session_settings(own_port, env)
     config = zenoh.Config.from_file(s["file"]) if s["file"] else zenoh.Config()
     config.insert_json5("mode", json.dumps(s["mode"]))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("connect/endpoints", json.dumps(s["connect"]))
-    if s["mode"] == "peer" or s["listen"]:
+    # A client has no listen endpoints of its own: the file's stay unless PTP_ZENOH_LISTEN is set,
+    # set empty included (that replaces them with none).
+    if s["mode"] == "peer" or "PTP_ZENOH_LISTEN" in env:
         config.insert_json5("listen/endpoints", json.dumps(s["listen"]))
     return config

@@ -25,3 +25,20 @@ def test_a_finished_write_replaces_the_file_whatever_writes_it(tmp_path):
     write_replacing(checkpoint, lambda f: f.write(b"new"), durable=True)
     assert checkpoint.read_bytes() == b"new"
     assert sorted(p.name for p in tmp_path.rglob("*")) == ["ckpt.pt", "material_maps.npz", "run"]
+
+
+def test_two_writers_of_one_path_each_replace_it_with_their_own_whole_content(tmp_path):
+    path = tmp_path / "ckpt.pt"
+    seen_between = []
+
+    def first(f):
+        f.write(b"first ")
+        # A second writer of the same path starts and finishes while the first is half-written.
+        write_replacing(path, lambda g: g.write(b"second, whole"))
+        seen_between.append(path.read_bytes())
+        f.write(b"and whole")
+
+    write_replacing(path, first)
+    assert seen_between == [b"second, whole"]
+    assert path.read_bytes() == b"first and whole"
+    assert list(tmp_path.iterdir()) == [path], "no temporary file left"

@@ -512,6 +512,49 @@ def test_status_table_says_which_services_are_alive_and_skips_a_status_it_cannot
     monitor.close()
 
 
+def test_status_table_shows_a_service_stale_once_its_statuses_stop_coming(monkeypatch):
+    from shared.status_monitor import StatusMonitor
+
+    monkeypatch.delenv("PTP_INFERENCE_STATUS_PERIOD_S", raising=False)  # every 1 s: stale after 2.5 s
+    monkeypatch.setenv("PTP_TRAINER_STATUS_PERIOD_S", "4")  # stale after 2.5 of its periods: 10 s
+    now = [100.0]
+    bus = InMemoryBus()
+    monitor = StatusMonitor(bus, clock=lambda: now[0])
+    token = bus.declare_liveliness(keys.liveliness("robot0", "inference"))
+
+    def report(service):
+        status = m.ServiceStatus(
+            header=m.Header(stamp_ns=0, seq=0, source=service),
+            service=service,
+            state="running",
+            received=10,
+            published=9,
+            rejected=1,
+            rate_hz=5.0,
+            output_hz=5.0,
+            latency_ms=40.0,
+        )
+        bus.put(keys.key(t.status_topic(service), "robot0"), encode(status), QoS.LATEST)
+
+    def row(service):
+        return next(line.split() for line in monitor.table().splitlines() if line.split()[:2] == ["robot0", service])
+
+    report("inference")
+    report("trainer")
+    assert row("inference")[2:7] == ["yes", "running", "5.0", "5.0", "5.0"]
+    now[0] += 3.0  # alive but silent for 3 of its periods: stuck, as the health check calls it
+    # The rates are blank (the target is the table's); the counts are the last heard.
+    assert row("inference")[2:8] == ["yes", "stale", "5.0", "10", "9", "1"]
+    assert "no status for 3 s (was running)" in " ".join(row("inference"))
+    assert row("trainer")[3] == "running", "under 1 of its 4 s periods late"
+    report("inference")  # it speaks again
+    assert row("inference")[3] == "running"
+    token.close()  # and dies
+    now[0] += 11.0
+    assert row("inference")[2:4] == ["no", "stale"] and row("trainer")[3] == "stale"
+    monitor.close()
+
+
 # The probe stands in for self-supervision, whose downstream is the trainer and inference.
 WAITING_SPEC = dataclasses.replace(PROBE_SPEC, waits_for_downstream=True)
 

@@ -51,6 +51,19 @@ def test_default_config_is_loopback_peer_without_multicast():
         session_settings(None, env={"PTP_ZENOH_MODE": "router"})
 
 
+def test_a_client_keeps_the_config_files_listen_endpoints_unless_ptp_zenoh_listen_is_set_even_empty(tmp_path):
+    path = tmp_path / "zenoh.json5"
+    path.write_text('{ mode: "client", listen: { endpoints: ["tcp/127.0.0.1:9999"] } }')
+    client = {"ZENOH_CONFIG": str(path), "PTP_ZENOH_MODE": "client"}
+
+    def listen(env):
+        return build_config(None, env=env).get_json("listen/endpoints").replace(" ", "")
+
+    assert listen(client) == '["tcp/127.0.0.1:9999"]'  # a client has no default of its own
+    assert listen({**client, "PTP_ZENOH_LISTEN": "tcp/127.0.0.1:7460"}) == '["tcp/127.0.0.1:7460"]'
+    assert listen({**client, "PTP_ZENOH_LISTEN": ""}) == "[]", "set empty replaces them with none"
+
+
 def test_every_message_type_crosses_two_real_peers(two_peers):
     a, b = two_peers
     got: dict[str, Frame] = {}
