@@ -454,25 +454,33 @@ def test_status_stamp_of_several_robots_is_the_newest_and_each_clock_is_its_own(
         assert runner.status().header.stamp_ns == 60_000_000_000
 
 
+def _put_status(bus, service: str, **fields) -> m.ServiceStatus:
+    """A running status of `service` for robot0, put on its key; `fields` override the counts."""
+    status = m.ServiceStatus(
+        **{
+            "header": m.Header(stamp_ns=0, seq=0, source=service),
+            "service": service,
+            "state": "running",
+            "received": 1,
+            "published": 1,
+            "rejected": 0,
+            "rate_hz": 1.0,
+            **fields,
+        }
+    )
+    bus.put(keys.key(t.status_topic(service), "robot0"), encode(status), QoS.LATEST)
+    return status
+
+
 def test_status_table_rates_each_service_by_its_rated_output():
     from shared.status_monitor import StatusMonitor
 
     bus = InMemoryBus()
     monitor = StatusMonitor(bus)
     for service, steps, out in (("decoder", 100.0, 50.0), ("self_supervision", 33.0, 33.0)):
-        status = m.ServiceStatus(
-            header=m.Header(stamp_ns=0, seq=0, source=service),
-            service=service,
-            state="running",
-            received=1,
-            published=1,
-            rejected=0,
-            rate_hz=steps,
-            output_hz=out,
-            latency_ms=1.0,
-            detail={"a_long_detail_field": "kept whole"},
+        status = _put_status(
+            bus, service, rate_hz=steps, output_hz=out, latency_ms=1.0, detail={"a_long_detail_field": "kept whole"}
         )
-        bus.put(keys.key(t.status_topic(service), "robot0"), encode(status), QoS.LATEST)
     # Another robot's decoder, in error: its own row, not robot0's.
     failing = status.model_copy(update={"service": "decoder", "state": "error"})
     bus.put(keys.key(t.status_topic("decoder"), "robot1"), encode(failing), QoS.LATEST)
@@ -523,18 +531,7 @@ def test_status_table_shows_a_service_stale_once_its_statuses_stop_coming(monkey
     token = bus.declare_liveliness(keys.liveliness("robot0", "inference"))
 
     def report(service):
-        status = m.ServiceStatus(
-            header=m.Header(stamp_ns=0, seq=0, source=service),
-            service=service,
-            state="running",
-            received=10,
-            published=9,
-            rejected=1,
-            rate_hz=5.0,
-            output_hz=5.0,
-            latency_ms=40.0,
-        )
-        bus.put(keys.key(t.status_topic(service), "robot0"), encode(status), QoS.LATEST)
+        _put_status(bus, service, received=10, published=9, rejected=1, rate_hz=5.0, output_hz=5.0, latency_ms=40.0)
 
     def row(service):
         return next(line.split() for line in monitor.table().splitlines() if line.split()[:2] == ["robot0", service])
