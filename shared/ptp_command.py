@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import os
 import signal
 import sys
@@ -18,6 +17,7 @@ import zenoh
 from proto import keys
 from proto import messages as m
 from proto import topics as t
+from shared.argument_types import bounded
 from shared.codec import DecodeError, Frame, decode_envelope, encode
 from shared.settings import DEFAULT_ROBOT
 from shared.zenoh_bus import ZenohBus
@@ -170,34 +170,12 @@ def cmd_release(args) -> None:
     print(f"sent a release on {key}: the robot follows its scenario's schedule again", file=sys.stderr)
 
 
-def _positive(text: str) -> float:
-    value = float(text)
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text}: must be a positive number")
-    return value
-
-
-def _at_least_0(text: str) -> float:
-    value = float(text)
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"{text}: must be a number, 0 or more")
-    return value
-
-
-def _count(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text}: must be 0 or more")
-    return value
-
-
-def _velocity(text: str) -> float:
-    """A command component, within what VelocityCommand takes (the simulator refuses, and logs,
-    what its robot cannot do)."""
-    value = float(text)
-    if not (math.isfinite(value) and abs(value) <= m.VELOCITY_LIMIT):
-        raise argparse.ArgumentTypeError(f"{text}: must be a number from {-m.VELOCITY_LIMIT:g} to {m.VELOCITY_LIMIT:g}")
-    return value
+_positive = bounded(0, above=True)
+_at_least_0 = bounded(0)
+_count = bounded(0, whole=True)
+# A command component, within what VelocityCommand takes (the simulator refuses, and logs, what its
+# robot cannot do).
+_velocity = bounded(-m.VELOCITY_LIMIT, m.VELOCITY_LIMIT)
 
 
 def main(argv=None) -> None:

@@ -89,7 +89,7 @@ def test_recorder_refuses_episodes_shorter_than_one_control_step(flag, capsys):
 def test_recorder_refuses_hours_and_seconds_that_are_not_finite(flag, value, capsys):
     with pytest.raises(SystemExit):
         dataset_recorder.parse_args([f"{flag}={value}"])  # "-inf" alone reads as an option
-    assert f"argument {flag}: must be a finite number, got '{value}'" in capsys.readouterr().err
+    assert f"argument {flag}: {value}: must be a finite number" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import multiprocessing
 import os
 import sys
@@ -28,6 +27,7 @@ import pybullet
 from proto.messages import Proprioception
 from services.simulator.scenarios import DECODER_SCENARIOS, SCENARIOS
 from services.simulator.simulation import CONTROL_DT, Simulation
+from shared.argument_types import bounded
 from shared.atomic_file import replaced_on_success
 
 PTP_VERSION = "0.1.0"  # pyproject.toml's (a test keeps them equal); the image does not install the package
@@ -184,25 +184,22 @@ def run(args: argparse.Namespace) -> dict:
     return manifest
 
 
-def finite(text: str) -> float:
-    """A finite float: NaN passes parse_args' bounds (every comparison with it is False), inf never ends."""
-    value = float(text)
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
-    return value
+finite_number = bounded()
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="data/decoder_dataset")
-    p.add_argument("--train-hours", type=finite, default=18.3)
-    p.add_argument("--val-hours", type=finite, default=1.0)
-    p.add_argument("--test-hours", type=finite, default=5.0)
-    p.add_argument("--episode-seconds", type=finite, default=600.0)
+    p.add_argument("--train-hours", type=finite_number, default=18.3)
+    p.add_argument("--val-hours", type=finite_number, default=1.0)
+    p.add_argument("--test-hours", type=finite_number, default=5.0)
+    p.add_argument("--episode-seconds", type=finite_number, default=600.0)
     p.add_argument(
         "--scenario", default="random", choices=list(SCENARIOS), help="scenario of the train/val/test episodes"
     )
-    p.add_argument("--scenario-seconds", type=finite, default=120.0, help="length of the whiteboard and foam episodes")
+    p.add_argument(
+        "--scenario-seconds", type=finite_number, default=120.0, help="length of the whiteboard and foam episodes"
+    )
     p.add_argument("--workers", type=int, default=2)
     args = p.parse_args(argv)
     shortest = min(args.episode_seconds, args.scenario_seconds)

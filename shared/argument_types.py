@@ -1,0 +1,34 @@
+"""Argument types for the command-line tools: a number, finite and within bounds, or argparse's
+error naming the argument. NaN passes any comparison test (every one is False), inf never ends a
+duration: both are refused here, not later, deep in the tool."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+
+
+def bounded(
+    low: float | None = None, high: float | None = None, *, above: bool = False, whole: bool = False
+) -> Callable[[str], float]:
+    """A finite number (int with `whole`) at least `low` (more than it with `above`) and at most `high`."""
+    kind = "a whole number" if whole else "a number"
+    if low is not None and high is not None:
+        what = f"{kind} from {low:g} to {high:g}"
+    elif low is not None:
+        what = f"{kind} above {low:g}" if above else f"{kind}, {low:g} or more"
+    else:
+        what = f"a finite {kind.removeprefix('a ')}"
+
+    def parse(text: str) -> float:
+        try:
+            value = int(text) if whole else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text}: must be {what}") from None
+        in_range = (low is None or (value > low if above else value >= low)) and (high is None or value <= high)
+        if not (math.isfinite(value) and in_range):
+            raise argparse.ArgumentTypeError(f"{text}: must be {what}")
+        return value
+
+    return parse
