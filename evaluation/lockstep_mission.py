@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import tempfile
 import time
@@ -29,7 +28,7 @@ from evaluation.mission_scorer import MissionScorer, finite_mean
 from services.simulator.scenarios import SCENARIOS
 from shared.codec import through_the_wire
 from shared.service_core import Envelope, InputDelivery, ServiceCore
-from shared.service_main import load_service
+from shared.service_main import load_service, load_settings
 from shared.service_runner import RESYNC_BEHIND_S, next_tick_due, tick_period_s
 from shared.service_table import SERVICES, ServiceSpec, unknown_services
 from shared.settings import TorchServiceSettings
@@ -68,11 +67,10 @@ class LockstepMission:
         if problem:
             raise ValueError(problem)
         self._modules = {spec.name: load_service(spec.name)[1] for spec in SERVICES}
-        for module in self._modules.values():  # the settings read the environment, as the services do
-            module.Settings.refuse_unknown_environment(os.environ)
-        self._settings = {name: m.Settings(**settings.get(name, {})) for name, m in self._modules.items()}
-        for spec in SERVICES:
-            spec.refuse_unused_settings(self._settings[spec.name])
+        # The settings read the environment and are checked as the services' own are.
+        self._settings = {
+            spec.name: load_settings(spec, self._modules[spec.name], **settings.get(spec.name, {})) for spec in SERVICES
+        }
         self.robot = self._settings["simulator"].robot  # the robot the mission simulates
         # One process stands in for all of them: it gives torch the most threads any of them asks
         # for, until close() gives the caller theirs back.

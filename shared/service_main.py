@@ -38,6 +38,16 @@ def load_service(name: str):
     return spec, importlib.import_module(f"{spec.module}.service")
 
 
+def load_settings(spec: service_table.ServiceSpec, module, **init):
+    """The service's settings as it runs on them (`init` as Settings takes them: CLI arguments or
+    values), refusing what it would ignore without a word: a PTP_<SERVICE>_* variable naming no
+    setting, and a setting the service has no use for. ValueError for those and for invalid values."""
+    module.Settings.refuse_unknown_environment(os.environ)
+    settings = module.Settings(**init)
+    spec.refuse_unused_settings(settings)
+    return settings
+
+
 def _cannot_start(name: str, exc: BaseException, code: int):
     print(f"{name}: cannot start: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
     log.debug("%s: startup failure", name, exc_info=exc)
@@ -73,9 +83,7 @@ def main(name: str, argv: Sequence[str] | None = None) -> None:
     signal.signal(signal.SIGTERM, on_signal)
     _stop_with_the_launcher()
     try:
-        module.Settings.refuse_unknown_environment(os.environ)
-        settings = module.Settings(_cli_parse_args=args, _cli_prog_name=f"python -m {spec.module}")
-        spec.refuse_unused_settings(settings)
+        settings = load_settings(spec, module, _cli_parse_args=args, _cli_prog_name=f"python -m {spec.module}")
         service_logging.configure(name, settings.log_level)
         settings.configure_process()
         config = build_config(spec.port)
