@@ -40,6 +40,7 @@ from proto.messages import ModelWeights
 from services.inference.confidence import ConfidenceRule
 from services.inference.served_model import ServedModel
 from shared.codec import through_the_wire
+from shared.report_numbers import three_decimals
 from shared.service_core import Envelope
 from shared.service_main import load_service
 
@@ -255,11 +256,6 @@ def plot_ablation(curve: AblationCurve, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-def three_decimals(value: float | None) -> str:
-    """A score as the reports print it; "-" where there is none (a step the run did not reach)."""
-    return "-" if value is None else f"{value:.3f}"
 
 
 def main(argv=None) -> int:

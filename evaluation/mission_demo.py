@@ -16,6 +16,7 @@ import traceback
 from collections import defaultdict
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -52,6 +53,9 @@ SCORED_TOPICS: tuple[Topic, ...] = (
 # What each service's rate is judged by: the topic it produces at its table rate. Self-supervision
 # has none (graph statistics follow each input, footholds included), so its rate is not judged.
 RATE_TOPIC = {s.name: s.rate_topic for s in SERVICES if s.rate_topic is not None}
+# Why a mission ended: the report's `stopped` code, which the code after the mission branches on;
+# `stopped_because` is the sentence for people, built from it.
+StopCode = Literal["duration", "wall_clock_limit", "simulator_restarted", "cannot_start", "interrupted"]
 
 
 class MissionObserver:
@@ -181,6 +185,7 @@ def run_mission(
     mission_start = None
     deadline = wall_start + 120.0 + 2.0 * duration_s  # generous: start-up, model loading
     next_progress = wall_start + progress_every_s
+    stopped: StopCode = "duration"
     stopped_because = "duration"
     try:
         while observer.sim_time_s < duration_s:
@@ -188,31 +193,34 @@ def run_mission(
             if mission_start is None and observer.sim_time_s > 0:
                 mission_start = now
             if now > deadline:
-                stopped_because = f"the wall-clock limit ({deadline - wall_start:.0f} s)"
+                stopped, stopped_because = "wall_clock_limit", f"the wall-clock limit ({deadline - wall_start:.0f} s)"
                 break
             if observer.simulator_restarted_at_s is not None:
-                stopped_because = (
-                    f"the simulator started over at {observer.simulator_restarted_at_s:.1f} s: "
-                    "the report scores the mission up to there"
+                stopped, stopped_because = (
+                    "simulator_restarted",
+                    (
+                        f"the simulator started over at {observer.simulator_restarted_at_s:.1f} s: "
+                        "the report scores the mission up to there"
+                    ),
                 )
                 break
             if any(p.given_up for p in launcher.processes):
                 names = ", ".join(p.spec.name for p in launcher.processes if p.given_up)
-                stopped_because = f"{names} cannot start"
+                stopped, stopped_because = "cannot_start", f"{names} cannot start"
                 break
             if now >= next_progress:
                 print(progress_line(observer, now - wall_start), flush=True)
                 next_progress += progress_every_s
             time.sleep(0.2)
     except KeyboardInterrupt:  # the mission so far is still reported
-        stopped_because = "interrupted (Ctrl-C)"
+        stopped, stopped_because = "interrupted", "interrupted (Ctrl-C)"
     finally:
         wall_end = time.monotonic()
         launcher.request_stop()
         launcher_thread.join()  # its run() stops the services on its way out
         observer.close()
         bus.close()
-    if stopped_because != "duration":
+    if stopped != "duration":
         print(f"mission stopped: {stopped_because} (logs in {out / 'logs'})", file=sys.stderr)
     mission_start = mission_start or wall_end
     # A simulator that started over was scored up to its last step, so its rates end there too.
@@ -222,6 +230,7 @@ def run_mission(
     facts = {
         "scenario": scenario,
         "seed": seed,
+        "stopped": stopped,
         "stopped_because": stopped_because,
         "sim_seconds": observer.sim_time_s,
         "wall_seconds": scored_until - mission_start,
@@ -267,6 +276,15 @@ def after_the_mission(name: str, stage, failed: dict[str, str]):
         return None
 
 
+def stages_ruled_out(facts: dict) -> dict[str, str]:
+    """The stages after the mission that the way it ended rules out, each with why."""
+    if facts["stopped"] == "interrupted":  # the user wants it over: the mission so far, not the long stages
+        return {"abl1": "interrupted", "decoder scenarios": "interrupted"}
+    if facts["simulator_restarted_at_s"] is not None:  # abl1 reads truth by seq, which both runs used
+        return {"abl1": "the simulator started over: the Mission Graph mixes both runs"}
+    return {}
+
+
 def argument_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="make demo", description=__doc__)
     parser.add_argument(
@@ -289,18 +307,12 @@ def main(argv=None) -> int:
         scorer, facts = run_mission(out, duration_s=args.duration, scenario=args.scenario, seed=args.seed)
     except FileExistsError as exc:
         parser.error(str(exc))
-    failed = facts["stages_failed"] = {}
-    interrupted = facts["stopped_because"].startswith("interrupted")
-    if interrupted:  # the user wants it over: the report of the mission so far, without the long stages
-        ablation, failed["abl1"] = None, "interrupted"
-    elif facts["simulator_restarted_at_s"] is None:
+    failed = facts["stages_failed"] = stages_ruled_out(facts)
+    ablation = None
+    if "abl1" not in failed:
         ablation = after_the_mission("abl1", lambda: confidence_ablation(out, scorer), failed)
-    else:  # the graph may hold frames of both runs under the same seqs, which abl1 reads truth by
-        ablation, failed["abl1"] = None, "the simulator started over: the Mission Graph mixes both runs"
     scenarios = None
-    if interrupted:
-        failed["decoder scenarios"] = "interrupted"
-    elif not args.no_scenarios:
+    if not args.no_scenarios and "decoder scenarios" not in failed:
         from evaluation.decoder_scenarios import run_decoder_scenarios
 
         print(

@@ -12,10 +12,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from evaluation.confidence_ablation import HOLD_OUTS, AblationCurve, plot_ablation, three_decimals  # noqa: E402
+from evaluation.confidence_ablation import HOLD_OUTS, AblationCurve, plot_ablation  # noqa: E402
 from evaluation.mission_scorer import MissionScorer, finite_mean  # noqa: E402
 from proto.messages import FOOT_NAMES  # noqa: E402
 from shared.atomic_file import replaced_on_success  # noqa: E402
+from shared.report_numbers import three_decimals  # noqa: E402
 from shared.service_table import SERVICES  # noqa: E402
 
 TARGETS = {
@@ -238,7 +239,7 @@ def _markdown(report: dict) -> str:
         ],
         *(
             [f"**The mission stopped early**: {f['stopped_because']}.", ""]
-            if f.get("stopped_because", "duration") != "duration"
+            if f.get("stopped", "duration") != "duration"
             else []
         ),
         *(

@@ -400,3 +400,20 @@ def test_iou_per_period_counts_from_the_first_frame_and_leaves_out_a_sliver_at_t
     assert s._iou_per_period(s.frames, 15.0) == [0.5, 0.8]  # NaN left out; 32 s is 0.01 s into a third
     s.frames.append(frame(42, 0.3))
     assert s._iou_per_period(s.frames, 15.0) == [0.5, 0.8, 0.2]  # 10 of its 15 s: a period of its own
+
+
+@pytest.mark.parametrize(
+    ("stopped", "restarted_at_s", "ruled_out"),
+    [
+        ("duration", None, set()),
+        ("wall_clock_limit", None, set()),
+        ("cannot_start", None, set()),
+        ("interrupted", None, {"abl1", "decoder scenarios"}),
+        ("simulator_restarted", 12.0, {"abl1"}),
+        ("wall_clock_limit", 12.0, {"abl1"}),  # both at once: the graph still mixes two runs
+    ],
+)
+def test_the_way_a_mission_ended_decides_the_stages_after_it(stopped, restarted_at_s, ruled_out):
+    from evaluation.mission_demo import stages_ruled_out
+
+    assert set(stages_ruled_out({"stopped": stopped, "simulator_restarted_at_s": restarted_at_s})) == ruled_out

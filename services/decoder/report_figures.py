@@ -11,6 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from proto.messages import FOOT_NAMES  # noqa: E402
+from shared.report_numbers import three_decimals  # noqa: E402
 
 
 def plot_training_curve(history: list[dict], path: Path, title: str) -> None:
@@ -58,10 +59,6 @@ def plot_histboth(intervals: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def _fmt(value: float | None) -> str:
-    return "-" if value is None else f"{value:.3f}"
-
-
 def plot_friction_observability(tables: dict, path: Path) -> None:
     """Stance-foot slip speed per friction interval, the friction MAE by time stood on the label,
     by kind of terrain against the best constant, and the spread over the feet each network predicts."""
@@ -102,7 +99,7 @@ def plot_friction_observability(tables: dict, path: Path) -> None:
     feet.set_xticks(
         x,
         [
-            f"{r['true_spread']}\n{100 * r['share']:.0f}%\nMAE {_fmt(r['mae_ours'])} / {_fmt(r['mae_baseline'])}"
+            f"{r['true_spread']}\n{100 * r['share']:.0f}%\nMAE {three_decimals(r['mae_ours'])} / {three_decimals(r['mae_baseline'])}"
             for r in rows
         ],
         fontsize=7,
