@@ -7,6 +7,18 @@ import logging
 import os
 import sys
 import time
+from collections.abc import Mapping
+
+LOG_FORMATS = ("text", "json")
+
+
+def log_format(environ: Mapping[str, str]) -> str:
+    """PTP_LOG_FORMAT, text where unset; any other value is refused (a service refuses it at start,
+    in ServiceSettings.refuse_unknown_environment)."""
+    value = environ.get("PTP_LOG_FORMAT", "text")
+    if value not in LOG_FORMATS:
+        raise ValueError(f"PTP_LOG_FORMAT must be one of {', '.join(LOG_FORMATS)}, not {value!r}")
+    return value
 
 
 class _JsonFormatter(logging.Formatter):
@@ -29,7 +41,11 @@ class _JsonFormatter(logging.Formatter):
 
 def configure(service: str, level: str = "INFO") -> None:
     handler = logging.StreamHandler(sys.stderr)
-    if os.environ.get("PTP_LOG_FORMAT") == "json":  # or text; a service refuses others (settings.LOG_FORMATS)
+    try:
+        json_lines = log_format(os.environ) == "json"
+    except ValueError:  # text, so the settings' refusal of it reaches the reader
+        json_lines = False
+    if json_lines:
         handler.setFormatter(_JsonFormatter(service))
     else:
         fmt = logging.Formatter(f"%(asctime)s level=%(levelname)s service={service} logger=%(name)s msg=%(message)s")

@@ -10,6 +10,7 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from proto.messages import Name
+from shared import service_logging
 from shared.service_table import SERVICES
 
 DEFAULT_ROBOT = "robot0"
@@ -17,7 +18,6 @@ DEFAULT_ROBOT = "robot0"
 PROCESS_VARIABLES = frozenset(
     {"PTP_ZENOH_MODE", "PTP_ZENOH_CONNECT", "PTP_ZENOH_LISTEN", "PTP_LOG_FORMAT", "PTP_LAUNCHER_PID"}
 )
-LOG_FORMATS = ("text", "json")  # what service_logging writes
 MAX_STATUS_PERIOD_S = 6.0
 
 
@@ -66,9 +66,7 @@ class ServiceSettings(BaseSettings):
                 close = difflib.get_close_matches(upper, sorted(PROCESS_VARIABLES), n=1)
                 hint = f" (did you mean {close[0]}?)" if close else ""
                 raise ValueError(f"{var} names nothing ptp reads{hint}")
-        log_format = environ.get("PTP_LOG_FORMAT", "text")
-        if log_format not in LOG_FORMATS:
-            raise ValueError(f"PTP_LOG_FORMAT must be one of {', '.join(LOG_FORMATS)}, not {log_format!r}")
+        service_logging.log_format(environ)
 
     def configure_process(self) -> None:
         """Process-wide settings. Whatever runs a core as its process applies them (the service

@@ -29,7 +29,9 @@ def _endpoints(value: str) -> list[str]:
 
 
 def session_settings(own_port: int | None, env: Mapping[str, str] | None = None) -> dict:
-    """The effective settings as plain data (so tests can check them without a session)."""
+    """The effective settings as plain data (so tests can check them without a session). `listen`
+    is None where the config file's endpoints stay: a client has no listen endpoints of its own,
+    so only PTP_ZENOH_LISTEN replaces the file's (set empty included: with none)."""
     env = os.environ if env is None else env
     mode = env.get("PTP_ZENOH_MODE", "peer")
     if mode not in ("peer", "client"):
@@ -41,7 +43,7 @@ def session_settings(own_port: int | None, env: Mapping[str, str] | None = None)
     if "PTP_ZENOH_LISTEN" in env:
         listen = _endpoints(env["PTP_ZENOH_LISTEN"])
     elif mode == "client":
-        listen = []
+        listen = None
     else:
         listen = [f"tcp/{LOOPBACK}:{own_port or 0}"]
     return {"mode": mode, "connect": connect, "listen": listen, "file": env.get("ZENOH_CONFIG")}
@@ -59,7 +61,6 @@ def zenoh_error_text(exc: BaseException) -> str:
 
 
 def build_config(own_port: int | None = None, env: Mapping[str, str] | None = None) -> zenoh.Config:
-    env = os.environ if env is None else env
     s = session_settings(own_port, env)
     if s["file"] and not os.path.isfile(s["file"]):  # Zenoh's own error does not name it
         raise FileNotFoundError(f"ZENOH_CONFIG {s['file']}: no such file (or not a file)")
@@ -67,8 +68,6 @@ def build_config(own_port: int | None = None, env: Mapping[str, str] | None = No
     config.insert_json5("mode", json.dumps(s["mode"]))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("connect/endpoints", json.dumps(s["connect"]))
-    # A client has no listen endpoints of its own: the file's stay unless PTP_ZENOH_LISTEN is set,
-    # set empty included (that replaces them with none).
-    if s["mode"] == "peer" or "PTP_ZENOH_LISTEN" in env:
+    if s["listen"] is not None:
         config.insert_json5("listen/endpoints", json.dumps(s["listen"]))
     return config

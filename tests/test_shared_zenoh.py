@@ -46,7 +46,7 @@ def test_default_config_is_loopback_peer_without_multicast():
     cfg = build_config(7452, env={})
     assert '"enabled":false' in cfg.get_json("scouting/multicast").replace(" ", "")
     client = session_settings(None, env={"PTP_ZENOH_MODE": "client", "PTP_ZENOH_CONNECT": "tcp/router:7447"})
-    assert client == {"mode": "client", "connect": ["tcp/router:7447"], "listen": [], "file": None}
+    assert client == {"mode": "client", "connect": ["tcp/router:7447"], "listen": None, "file": None}
     with pytest.raises(ValueError):
         session_settings(None, env={"PTP_ZENOH_MODE": "router"})
 
