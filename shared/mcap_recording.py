@@ -131,12 +131,28 @@ def is_being_recorded(part: Path) -> bool:
     return False
 
 
+class RecordingRunning(ValueError):
+    """Another live recorder records to the same path: whichever finished last would replace the
+    other's file."""
+
+    def __init__(self, path: Path, part: Path):
+        super().__init__(f"a recording to {path} is running (into {part}): stop it, or record to another file")
+
+
+def refuse_beside_running(path: Path, own_part: Path | None = None) -> None:
+    """Raise RecordingRunning if a live recorder other than the one writing `own_part` records to `path`."""
+    for part in unfinished_parts(path):
+        if part != own_part and is_being_recorded(part):
+            raise RecordingRunning(path, part)
+
+
 class McapRecorder:
     """Records into its own ``<path>.part.<tag>``, renamed to ``path`` when closed: a file already
     at ``path`` and other recordings' .part files stay as they were, and one that cannot start (a
     bad key expression) leaves nothing. A recorder killed mid-way leaves its .part, whose whole
     chunks read_recording reads. It holds a lock on its .part while it records, so that another
-    ``ptp record`` can tell a running recording from a killed one (is_being_recorded)."""
+    ``ptp record`` can tell a running recording from a killed one (is_being_recorded), and it
+    refuses to start beside a running one (RecordingRunning)."""
 
     def __init__(self, bus: Bus, path: Path, key_exprs: Sequence[str] = (keys.everything(),)):
         self.path = Path(path)
@@ -144,6 +160,12 @@ class McapRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.part, "xb")  # noqa: SIM115 - closed in close(); "x": never another's file
         fcntl.flock(self._file, fcntl.LOCK_EX)  # a new file of its own: nobody else holds it
+        try:  # checked with its own part locked: of two started at once, the later sees the first
+            refuse_beside_running(self.path, own_part=self.part)
+        except RecordingRunning:
+            self._file.close()
+            self.part.unlink()
+            raise
         # Chunks of 256 KB: a recorder killed before it finishes its file loses at most its last one
         # (a status-only recording fills one in minutes, not in the hour a 1 MB chunk would take).
         self._writer = Writer(self._file, chunk_size=256 * 1024)

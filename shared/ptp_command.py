@@ -92,17 +92,12 @@ def cmd_echo(args) -> None:
 
 
 def cmd_record(args) -> None:
-    from shared.mcap_recording import McapRecorder, is_being_recorded, unfinished_parts
+    from shared.mcap_recording import McapRecorder, refuse_beside_running, unfinished_parts
 
     if args.out.is_dir():  # the final rename would fail, a whole recording later; --force cannot mend it
         raise IsADirectoryError(f"{args.out} is a folder: record to a file in it")
+    refuse_beside_running(args.out)  # first: --force cannot mend it (the recorder checks again as it starts)
     leftovers = unfinished_parts(args.out)  # a killed one's .part holds its data too
-    running = [part for part in leftovers if is_being_recorded(part)]
-    if running:
-        # Whichever of two recordings to one path finished last would replace the other's file.
-        raise ValueError(
-            f"a recording to {args.out} is running (into {running[0]}): stop it, or record to another file"
-        )
     existing = [args.out, *leftovers] if args.out.exists() else leftovers
     if existing and not args.force:
         verb, them = ("exists", "it") if len(existing) == 1 else ("exist", "them")

@@ -6,6 +6,7 @@ import contextlib
 import itertools
 import time
 
+import pytest
 from mcap.reader import make_reader
 
 from proto import keys
@@ -15,7 +16,7 @@ from proto.topics import ALL_TOPICS, status_topic
 from shared.bus import InMemoryBus
 from shared.codec import decode_envelope, encode
 from shared.loopback_peers import free_port, peer
-from shared.mcap_recording import McapRecorder, read_recording, replay
+from shared.mcap_recording import McapRecorder, RecordingRunning, read_recording, replay
 from tests.message_samples import sample
 
 
@@ -269,6 +270,22 @@ def test_ptp_record_refuses_to_record_beside_a_running_recording_forced_or_not(t
     finally:
         running.close()
     assert list(tmp_path.iterdir()) == [out] and list(read_recording(out)) == []
+
+
+def test_a_recorder_refuses_to_start_beside_a_running_one_it_was_not_checked_against(tmp_path):
+    """Two `ptp record` started at once both pass the command's check; the recorder checks again
+    with its own part locked, so the later one refuses and leaves nothing."""
+    out = tmp_path / "rec.mcap"
+    bus = InMemoryBus()
+    running = McapRecorder(bus, out)
+    try:
+        with pytest.raises(RecordingRunning, match=f"a recording to {out} is running \\(into {running.part}\\)"):
+            McapRecorder(bus, out)
+        assert list(tmp_path.iterdir()) == [running.part]
+        bus.put(keys.key(t.FOOTHOLD, "robot0"), encode(sample(m.FootholdLabel, 0)), t.FOOTHOLD.qos)
+    finally:
+        running.close()
+    assert [type(message) for _, _, message in read_recording(out)] == [m.FootholdLabel]
 
 
 def test_ptp_record_refuses_a_folder_at_once_forced_or_not(tmp_path):
