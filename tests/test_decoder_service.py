@@ -121,6 +121,7 @@ def test_foothold_labels_only_for_stable_contacts(setup):
     estimates = {e.header.stamp_ns: e for e in outputs(bus, topics.DECODER_ESTIMATE)}
     contact = np.array([p.foot_contact for p, _ in pairs])
     assert labels and {lab.foot for lab in labels} == {0, 1, 2}
+    assert {e.header.frame_id for e in estimates.values()} == {"outdoor-seed3"}  # as its footholds
     last_label: dict[int, int] = {}
     for lab in labels:
         t = lab.header.stamp_ns // 20_000_000

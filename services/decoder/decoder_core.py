@@ -244,7 +244,7 @@ class DecoderCore(ServiceCore):
                 topics.DECODER_ESTIMATE,
                 robot,
                 DecoderEstimate(
-                    header=self.headers.make(topics.DECODER_ESTIMATE, stamp, robot=robot),
+                    header=self.headers.make(topics.DECODER_ESTIMATE, stamp, proprio.header.frame_id, robot=robot),
                     friction=est.friction[0].tolist(),
                     stiffness=est.stiffness[0].tolist(),
                     valid=valid,
