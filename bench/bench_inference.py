@@ -153,12 +153,13 @@ def _train_like_the_trainer(x: np.ndarray, y: np.ndarray, context: np.ndarray) -
 
 
 def _vision_proxy_rows() -> list[tuple[str, str, str]]:
-    from evaluation.mission_scorer import finite_mean, iou
+    from evaluation.mission_scorer import finite_mean, iou, truth_at_prediction_pixels
     from services.inference.served_model import ServedModel
     from services.inference.service import build_extractor, confidence_rule
     from services.simulator.materials import BY_NAME
     from services.simulator.scenarios import OUTDOOR_WALKED
     from services.simulator.simulation import Simulation
+    from services.simulator.simulator_core import camera_model
 
     print(f"inference bench: rendering {PROXY_FRAMES} outdoor frames ...", file=sys.stderr)
     sim = Simulation("outdoor", seed=0, visual=True)
@@ -171,10 +172,10 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
             for _ in range(PROXY_STEPS_BETWEEN):
                 sim.step()
             cap = sim.capture(SIZE, SIZE)
-            geometry = ext.geometry(SIZE, SIZE)
-            friction, stiffness, material = (
-                geometry.sample_nearest(a) for a in sim.terrain.labels_of_bodies(cap.body_ids)
-            )
+            # The pixels the mission scorer takes the truth from (the full-resolution one each ray hits).
+            full = camera_model(cap)
+            seen = truth_at_prediction_pixels(ext.geometry(SIZE, SIZE).camera(full), full, cap.body_ids.shape)
+            friction, stiffness, material = (a[seen] for a in sim.terrain.labels_of_bodies(cap.body_ids))
             feats.append(ext(cap.rgb).reshape(ext.feature_dim, -1).T)
             labels.append(np.stack((friction.ravel(), stiffness.ravel()), axis=1).astype(np.float32))
             walked.append(np.isin(material, walked_ids))

@@ -170,18 +170,21 @@ def test_scorer_matches_by_stamp_and_seq_and_scores_against_visited_materials():
     assert summary["iou_gmm_per_15s"] == [round(6 / 7, 3)]  # both frames in the first 15 s
 
 
-def test_each_prediction_pixel_is_scored_against_the_full_resolution_pixel_its_ray_hits():
+@pytest.mark.parametrize("size", [(240, 320), (224, 224), (100, 150)])
+def test_each_prediction_pixel_is_scored_against_the_full_resolution_pixel_its_ray_hits(size):
     from evaluation.mission_scorer import truth_at_prediction_pixels
     from services.inference.features import Geometry
 
-    # A non-square frame, resized (short side 240 -> 224), centre-cropped and downscaled to 56 as
-    # inference does: a plain rescale of the grid would ignore the crop and the pixel centres.
+    # Frames resized (short side to 224), centre-cropped and downscaled to 56 as inference does: a
+    # plain rescale of the grid would ignore the crop and the pixel centres.
+    h, w = size
     full = m.CameraModel(
-        width=320, height=240, fx=250, fy=240, cx=161.3, cy=118.6, T_world_camera=list(np.eye(4).ravel())
+        width=w, height=h, fx=250, fy=240, cx=w / 2 + 1.3, cy=h / 2 - 1.4, T_world_camera=list(np.eye(4).ravel())
     )
-    g = Geometry.of(240, 320, resize=224, crop=224, out=56)
+    g = Geometry.of(h, w, resize=224, crop=224, out=56)
     pred = g.camera(full)
-    rows, cols = truth_at_prediction_pixels(pred, full, (240, 320))
+    rows, cols = truth_at_prediction_pixels(pred, full, (h, w))
+    assert rows.shape == (56, 1) and cols.shape == (1, 56)
     # Where each output pixel's centre lies in the full image: undo the downscale, crop and resize.
     centres = (np.arange(56) + 0.5) * g.crop / g.out - 0.5
     u = (centres + g.x0 + 0.5) * g.in_w / g.resized_w - 0.5

@@ -49,24 +49,6 @@ def test_camera_follows_resize_crop_and_downscale(size):
     assert abs(centred.cx - 27.5) <= 0.5 and abs(centred.cy - 27.5) <= 0.5
 
 
-@pytest.mark.parametrize("size", [(224, 224), (240, 320), (100, 150)])
-def test_full_resolution_maps_sample_where_the_camera_model_says(size):
-    h, w = size
-    g = Geometry.of(h, w, resize=224, crop=224, out=56)
-    cam = _camera(w, h)
-    out_cam = g.camera(cam)
-    # A map that holds each input pixel's own coordinates, sampled at the output grid, gives the
-    # input pixel that the output camera's ray through each output pixel centre hits.
-    vv, uu = np.mgrid[0:h, 0:w]
-    sampled = g.sample_nearest(np.stack((uu, vv), axis=-1))
-    assert sampled.shape == (56, 56, 2)
-    j = np.arange(56)
-    u_in = ((j - out_cam.cx) / out_cam.fx) * cam.fx + cam.cx
-    v_in = ((j - out_cam.cy) / out_cam.fy) * cam.fy + cam.cy
-    assert np.abs(sampled[0, :, 0] - u_in).max() <= 0.5 + 1e-9
-    assert np.abs(sampled[:, 0, 1] - v_in).max() <= 0.5 + 1e-9
-
-
 def test_crop_keeps_the_centre_and_drops_the_sides():
     img = np.zeros((240, 320, 3), np.uint8)
     img[:, :20] = 255  # a bar inside what the centre crop drops

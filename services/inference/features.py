@@ -62,15 +62,6 @@ class Geometry:
             T_world_camera=list(cam.T_world_camera),
         )
 
-    def sample_nearest(self, full: np.ndarray) -> np.ndarray:
-        """A per-pixel map of the input image (labels, ground truth) at the output pixel centres,
-        nearest-neighbour: (in_h, in_w, ...) -> (out, out, ...)."""
-        f = self.out / self.crop
-        centres = (np.arange(self.out) + 0.5) / f - 0.5  # crop coordinates of output centres
-        rows = np.rint((centres + self.y0 + 0.5) * self.in_h / self.resized_h - 0.5).astype(np.int64)
-        cols = np.rint((centres + self.x0 + 0.5) * self.in_w / self.resized_w - 0.5).astype(np.int64)
-        return full[np.clip(rows, 0, self.in_h - 1)][:, np.clip(cols, 0, self.in_w - 1)]
-
     def crop_image(self, image: np.ndarray) -> torch.Tensor:
         """uint8 (H, W, 3) -> float32 (1, 3, crop, crop) in [0, 1]."""
         x = torch.from_numpy(image.copy()).permute(2, 0, 1)[None].float() / 255.0
