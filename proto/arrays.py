@@ -2,14 +2,25 @@
 
 from __future__ import annotations
 
+import base64
 import math
-from typing import Literal, get_args
+from typing import Annotated, Literal, get_args
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PlainSerializer, WithJsonSchema, model_validator
 
 DType = Literal["uint8", "uint16", "int16", "int32", "int64", "float16", "float32", "float64", "bool"]
 _ITEMSIZE = {name: np.dtype(name).itemsize for name in get_args(DType)}  # looked up on every array decoded
+
+# Bytes in a message's JSON form (MCAP recordings) are standard base64 (RFC 4648 section 4), as
+# Foxglove's JSON encoding reads bytes fields; pydantic's own "base64" writes the URL-safe alphabet.
+# Reading takes either (val_json_bytes="base64"), so recordings made with the URL-safe one still read.
+JsonBytes = Annotated[
+    bytes,
+    PlainSerializer(lambda b: base64.b64encode(b).decode("ascii"), return_type=str, when_used="json"),
+    WithJsonSchema({"type": "string", "contentEncoding": "base64"}),
+]
+JSON_BYTES = dict(val_json_bytes="base64")  # the models' config for reading JsonBytes from JSON
 
 # Bounds keep a malformed or hostile payload from allocating unbounded memory.
 MAX_ARRAY_BYTES = 64 * 1024 * 1024
@@ -24,11 +35,11 @@ class NDArray(BaseModel):
     costs one copy, not a msgpack round trip.
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid", ser_json_bytes="base64", val_json_bytes="base64")
+    model_config = ConfigDict(frozen=True, extra="forbid", **JSON_BYTES)
 
     dtype: DType
     shape: tuple[int, ...] = Field(max_length=MAX_NDIM)
-    data: bytes = Field(repr=False, max_length=MAX_ARRAY_BYTES)
+    data: JsonBytes = Field(repr=False, max_length=MAX_ARRAY_BYTES)
 
     @model_validator(mode="after")
     def _bytes_match_shape(self) -> NDArray:

@@ -13,7 +13,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from proto.arrays import NDArray
+from proto.arrays import JSON_BYTES, JsonBytes, NDArray
 
 SCHEMA_VERSION = 3
 
@@ -67,8 +67,7 @@ class Header(BaseModel):
 class Message(BaseModel):
     """Base of every message: unknown fields are errors, not silently dropped data."""
 
-    # JSON (MCAP recordings) carries bytes as base64url so it round-trips.
-    model_config = ConfigDict(extra="forbid", frozen=True, ser_json_bytes="base64", val_json_bytes="base64")
+    model_config = ConfigDict(extra="forbid", frozen=True, **JSON_BYTES)
 
     header: Header
 
@@ -331,7 +330,7 @@ class ModelWeights(Message):
     )
     supervised_error_std: Annotated[Finite, Field(ge=0)] = Field(description="running std of the same")
     architecture: dict[str, int] = Field(description="feature_dim and hidden sizes")
-    state: bytes = Field(description="torch state_dict serialised with torch.save", max_length=64 * 1024 * 1024)
+    state: JsonBytes = Field(description="torch state_dict serialised with torch.save", max_length=64 * 1024 * 1024)
     sha256: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
 
 

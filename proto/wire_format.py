@@ -12,7 +12,7 @@ FRAME_LAYOUT = (
 # What the <Message>.schema.json files describe: the JSON form, not the msgpack body above.
 SCHEMA_FORM = (
     "each <Message>.schema.json describes the message's JSON form (MCAP recordings: `ptp record`): arrays as "
-    "{dtype, shape, data}, data and other bytes fields as base64url (RFC 4648 section 5); the same field names "
+    "{dtype, shape, data}, data and other bytes fields as standard base64 (RFC 4648 section 4, as Foxglove reads bytes); the same field names "
     "and types as the msgpack body's fields, where arrays are the frame's {'__nd__': ...} and bytes are bin"
 )
 QUERY_LAYOUT = (

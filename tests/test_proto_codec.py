@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import msgpack
 import numpy as np
 import pytest
@@ -286,3 +288,20 @@ def test_counters_fit_int64(message_type):
 def test_the_pose_of_a_frame_is_documented_as_the_robots():
     for message_type in (m.CameraFrame, m.DenseFeatures):
         assert "robot base pose at capture" in message_type.model_fields["pose"].description
+
+
+def test_bytes_in_the_json_form_are_standard_base64_as_foxglove_reads_them_and_either_alphabet_reads_back():
+    raw = bytes([0xFB, 0xFF, 0xBF])  # "+/+/" in the standard alphabet, "-_-_" in the URL-safe one
+    array = NDArray(dtype="uint8", shape=(3,), data=raw)
+    weights = sample(m.ModelWeights).model_copy(update={"state": raw})
+    assert json.loads(array.model_dump_json())["data"] == "+/+/"
+    assert json.loads(weights.model_dump_json())["state"] == "+/+/"
+    assert array.model_dump()["data"] == raw  # the msgpack body's form stays bytes
+    for text in ("+/+/", "-_-_"):  # recordings made before this change wrote the URL-safe one
+        assert NDArray.model_validate_json(json.dumps({"dtype": "uint8", "shape": [3], "data": text})).data == raw
+    # The schemas say so, for every bytes field a tool outside Python meets.
+    for message_type in ALL:
+        text = json.dumps(message_type.model_json_schema())
+        assert "base64url" not in text
+    assert NDArray.model_json_schema()["properties"]["data"]["contentEncoding"] == "base64"
+    assert m.ModelWeights.model_json_schema()["properties"]["state"]["contentEncoding"] == "base64"
