@@ -174,8 +174,8 @@ def _vision_proxy_rows() -> list[tuple[str, str, str]]:
             cap = sim.capture(SIZE, SIZE)
             # The pixels the mission scorer takes the truth from (the full-resolution one each ray hits).
             full = camera_model(cap)
-            seen = truth_at_prediction_pixels(ext.geometry(SIZE, SIZE).camera(full), full, cap.body_ids.shape)
-            friction, stiffness, material = (a[seen] for a in sim.terrain.labels_of_bodies(cap.body_ids))
+            truth_pixels = truth_at_prediction_pixels(ext.geometry(SIZE, SIZE).camera(full), full, cap.body_ids.shape)
+            friction, stiffness, material = (a[truth_pixels] for a in sim.terrain.labels_of_bodies(cap.body_ids))
             feats.append(ext(cap.rgb).reshape(ext.feature_dim, -1).T)
             labels.append(np.stack((friction.ravel(), stiffness.ravel()), axis=1).astype(np.float32))
             walked.append(np.isin(material, walked_ids))

@@ -53,8 +53,8 @@ SCORED_TOPICS: tuple[Topic, ...] = (
 # What each service's rate is judged by: the topic it produces at its table rate. Self-supervision
 # has none (graph statistics follow each input, footholds included), so its rate is not judged.
 RATE_TOPIC = {s.name: s.rate_topic for s in SERVICES if s.rate_topic is not None}
-# Why a mission ended: the report's `stopped` code, which the code after the mission branches on;
-# `stopped_because` is the sentence for people, built from it.
+# Why a mission ended, as the report's `stopped`, for code to branch on (stages_ruled_out);
+# `stopped_because` says it for people, with its details.
 StopCode = Literal["duration", "wall_clock_limit", "simulator_restarted", "cannot_start", "interrupted"]
 
 
@@ -186,7 +186,7 @@ def run_mission(
     deadline = wall_start + 120.0 + 2.0 * duration_s  # generous: start-up, model loading
     next_progress = wall_start + progress_every_s
     stopped: StopCode = "duration"
-    stopped_because = "duration"
+    stopped_because = f"the mission's {duration_s:.0f} s"
     try:
         while observer.sim_time_s < duration_s:
             now = time.monotonic()

@@ -237,11 +237,7 @@ def _markdown(report: dict) -> str:
             for name, why in f.get("stages_failed", {}).items()
             for line in (f"**{name} failed** and is left out: `{why}`", "")
         ],
-        *(
-            [f"**The mission stopped early**: {f['stopped_because']}.", ""]
-            if f.get("stopped", "duration") != "duration"
-            else []
-        ),
+        *([f"**The mission stopped early**: {f['stopped_because']}.", ""] if f["stopped"] != "duration" else []),
         *(
             [f"**Could not start**: {', '.join(f['cannot_start'])} (their logs in `logs/`).", ""]
             if f.get("cannot_start")

@@ -123,7 +123,8 @@ def is_being_recorded(part: Path) -> bool:
     """Whether a live recorder holds `part` (its lock; the kernel drops a killed one's)."""
     try:
         with open(part, "rb") as f:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            # Shared: two checkers of one killed part do not take each other for its recorder.
+            fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)
     except BlockingIOError:
         return True
     except FileNotFoundError:  # finished meanwhile
@@ -160,11 +161,13 @@ class McapRecorder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.part, "xb")  # noqa: SIM115 - closed in close(); "x": never another's file
         fcntl.flock(self._file, fcntl.LOCK_EX)  # a new file of its own: nobody else holds it
-        try:  # checked with its own part locked: of two started at once, the later sees the first
+        # Checked with its own part locked, so two started at once cannot both go on (both may
+        # refuse: each then sees the other's lock).
+        try:
             refuse_beside_running(self.path, own_part=self.part)
         except RecordingRunning:
+            self.part.unlink()  # before unlocking it: an unlocked part is a killed recording's
             self._file.close()
-            self.part.unlink()
             raise
         # Chunks of 256 KB: a recorder killed before it finishes its file loses at most its last one
         # (a status-only recording fills one in minutes, not in the hour a 1 MB chunk would take).

@@ -106,7 +106,11 @@ def cmd_record(args) -> None:
     # A SIGTERM (kill, timeout, docker stop) ends it as Ctrl-C does: the file is finished, readable.
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     bus = ZenohBus(build_config())
-    recorder = McapRecorder(bus, args.out, [args.key])
+    try:
+        recorder = McapRecorder(bus, args.out, [args.key])
+    except BaseException:  # a bad key expression, or another recording started meanwhile
+        bus.close()
+        raise
     try:
         print(f"recording {args.key} to {args.out}; Ctrl-C to stop", file=sys.stderr, flush=True)
         _warn_if_alone(bus, "nothing is recorded")

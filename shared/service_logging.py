@@ -41,11 +41,7 @@ class _JsonFormatter(logging.Formatter):
 
 def configure(service: str, level: str = "INFO") -> None:
     handler = logging.StreamHandler(sys.stderr)
-    try:
-        json_lines = log_format(os.environ) == "json"
-    except ValueError:  # text, so the settings' refusal of it reaches the reader
-        json_lines = False
-    if json_lines:
+    if os.environ.get("PTP_LOG_FORMAT") == "json":  # else text; a service refuses other values (log_format)
         handler.setFormatter(_JsonFormatter(service))
     else:
         fmt = logging.Formatter(f"%(asctime)s level=%(levelname)s service={service} logger=%(name)s msg=%(message)s")

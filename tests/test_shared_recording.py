@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import itertools
 import time
 
@@ -16,7 +17,14 @@ from proto.topics import ALL_TOPICS, status_topic
 from shared.bus import InMemoryBus
 from shared.codec import decode_envelope, encode
 from shared.loopback_peers import free_port, peer
-from shared.mcap_recording import McapRecorder, RecordingRunning, read_recording, replay
+from shared.mcap_recording import (
+    McapRecorder,
+    RecordingRunning,
+    part_path,
+    read_recording,
+    refuse_beside_running,
+    replay,
+)
 from tests.message_samples import sample
 
 
@@ -286,6 +294,18 @@ def test_a_recorder_refuses_to_start_beside_a_running_one_it_was_not_checked_aga
     finally:
         running.close()
     assert [type(message) for _, _, message in read_recording(out)] == [m.FootholdLabel]
+
+
+def test_a_killed_recordings_part_that_another_start_is_checking_is_not_taken_for_a_running_one(tmp_path):
+    out = tmp_path / "rec.mcap"
+    killed = part_path(out, "dead")
+    killed.write_bytes(b"what a killed recorder left")
+    with open(killed, "rb") as checking:  # another `ptp record` starting, in its check of the part
+        fcntl.flock(checking, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        refuse_beside_running(out)
+        recorder = McapRecorder(InMemoryBus(), out)
+    recorder.close()
+    assert sorted(tmp_path.iterdir()) == sorted([out, killed])
 
 
 def test_ptp_record_refuses_a_folder_at_once_forced_or_not(tmp_path):

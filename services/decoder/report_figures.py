@@ -99,7 +99,8 @@ def plot_friction_observability(tables: dict, path: Path) -> None:
     feet.set_xticks(
         x,
         [
-            f"{r['true_spread']}\n{100 * r['share']:.0f}%\nMAE {three_decimals(r['mae_ours'])} / {three_decimals(r['mae_baseline'])}"
+            f"{r['true_spread']}\n{100 * r['share']:.0f}%\n"
+            f"MAE {three_decimals(r['mae_ours'])} / {three_decimals(r['mae_baseline'])}"
             for r in rows
         ],
         fontsize=7,
