@@ -22,6 +22,7 @@ from shared.bus import InMemoryBus
 from shared.codec import decode, encode
 from shared.service_core import Envelope, InputDelivery
 from shared.service_runner import ServiceRunner
+from tests.message_samples import sample
 
 ROBOT = "r1"
 POSE = Pose(position=[1.0, 2.0, 0.5], orientation_xyzw=[0.0, 0.0, 0.0, 1.0])
@@ -311,3 +312,9 @@ def test_after_a_restart_the_next_weights_are_taken_whatever_their_version():
     assert _step(core, _frame(0, 0))  # the mission is replayed from the start: so is its training run
     _step(core, weights.model_copy(update={"version": 1}))
     assert core.status_detail()["model_version"] == 1
+
+
+def test_a_message_it_does_not_read_is_an_error(core):
+    stray = sample(DensePrediction)
+    with pytest.raises(TypeError, match="inference does not read DensePrediction"):
+        core.step(Envelope(t.CAMERA, ROBOT, stray))

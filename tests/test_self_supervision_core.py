@@ -1,12 +1,14 @@
 """The self-supervision core: graph stats on change, batches served, stamps, status."""
 
 import numpy as np
+import pytest
 
 from proto import topics as t
 from proto.messages import DenseFeatures, GraphStats, Header, TrainingBatch, TrainingBatchRequest
 from services.self_supervision.service import Settings, build_core
 from services.self_supervision.synthetic_mission import SyntheticMission
 from shared.service_core import Envelope, InputDelivery
+from tests.message_samples import sample
 
 
 def request(seed: int = 0, max_pixels: int = 500) -> Envelope:
@@ -115,3 +117,14 @@ def test_a_first_input_stamped_0_after_a_reopen_is_the_data_time(tmp_path):
     reopened.step(Envelope(t.DENSE_FEATURES, "r1", first))  # a new mission's first frame
     assert reopened.answer(request()).header.stamp_ns == 0
     reopened.close()
+
+
+def test_a_message_it_does_not_read_is_an_error_and_does_not_move_the_graphs_data_time(tmp_path):
+    core = build_core(Settings(robot="r1", store_path=tmp_path / "g.sqlite", d_main=0.45))
+    first = next(m for m in SyntheticMission(feature_dim=8, size=24).messages(1.0) if isinstance(m, DenseFeatures))
+    core.step(Envelope(t.DENSE_FEATURES, "r1", first))
+    stray = sample(GraphStats).model_copy(update={"header": Header(stamp_ns=10**15, seq=0, source="x")})
+    with pytest.raises(TypeError, match="self_supervision does not read GraphStats"):
+        core.step(Envelope(t.DENSE_FEATURES, "r1", stray))
+    assert core.answer(request()).header.stamp_ns == first.header.stamp_ns
+    core.close()

@@ -348,7 +348,7 @@ def test_a_checkpoint_from_before_run_nonces_resumes_its_run_above_nonce_0(tmp_p
     resumed.close()
 
 
-def test_a_checkpoint_that_cannot_be_written_costs_no_weights_or_stats(tmp_path, graph_core, monkeypatch):
+def test_a_checkpoint_that_cannot_be_written_costs_no_weights_or_stats(tmp_path, graph_core, monkeypatch, caplog):
     from services.trainer import trainer_core
 
     core = trainer(tmp_path, checkpoint_every=2, publish_every=2)
@@ -361,8 +361,15 @@ def test_a_checkpoint_that_cannot_be_written_costs_no_weights_or_stats(tmp_path,
     out = train(core, graph_core, 1)  # step 2: publishes and checkpoints
     assert [e.topic for e in out] == [t.TRAINING_STATS, t.WEIGHTS] and out[1].message.version == 1
     assert core.status_detail()["checkpoint_failures"] == 1
+    train(core, graph_core, 1)
+    with caplog.at_level("ERROR"):
+        core.close()  # the service goes on stopping, and says what a resume loses
+    assert (
+        "checkpoint on close not written ([Errno 28] No space left on device): a resume starts from the last one"
+        in caplog.text
+    )
+    assert "not step 3" in caplog.text
     monkeypatch.undo()
-    core.close()
 
 
 def test_error_statistics_not_yet_measured_resume_as_not_measured(tmp_path, graph_core):

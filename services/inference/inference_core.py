@@ -64,7 +64,7 @@ class InferenceCore(ServiceCore):
             return []
         if isinstance(msg, CameraFrame):
             return self._infer(msg)
-        return []
+        raise TypeError(f"inference does not read {type(msg).__name__}")
 
     def source_restarted(self, envelope: Envelope) -> None:
         if envelope.topic != topics.CAMERA:  # weights are told apart by run and version, not by stamp

@@ -57,6 +57,8 @@ class SelfSupervisionCore(ServiceCore):
 
     def step(self, envelope: Envelope) -> list[Envelope]:
         msg = envelope.message
+        if not isinstance(msg, DenseFeatures | FootholdLabel):  # before its stamp moves the graph's data time
+            raise TypeError(f"self_supervision does not read {type(msg).__name__}")
         self._newest[envelope.topic] = max(self._newest.get(envelope.topic, 0), msg.header.stamp_ns)
         if isinstance(msg, DenseFeatures):
             pixels = msg.camera.width * msg.camera.height
@@ -72,10 +74,8 @@ class SelfSupervisionCore(ServiceCore):
                 return []
             if self.graph.add_features(msg) is None:
                 return []
-        elif isinstance(msg, FootholdLabel):
-            self.graph.add_foothold(msg)
         else:
-            raise TypeError(f"self_supervision does not read {type(msg).__name__}")
+            self.graph.add_foothold(msg)
         return [Envelope(t.GRAPH_STATS, self.robot, self.graph_stats(msg.header.stamp_ns))]
 
     def graph_stats(self, stamp_ns: int) -> GraphStats:

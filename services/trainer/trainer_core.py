@@ -386,4 +386,11 @@ class TrainerCore(ServiceCore):
         return detail
 
     def close(self) -> None:
-        self.checkpoint()
+        try:
+            self.checkpoint()
+        except OSError as exc:  # the service still stops (its session closes); what is lost is said
+            log.error(
+                "checkpoint on close not written (%s): a resume starts from the last one written, not step %d",
+                exc,
+                self.step_count,
+            )
