@@ -101,6 +101,8 @@ SERVICES: tuple[ServiceSpec, ...] = (
         reads=(),
         writes=(t.WEIGHTS, t.TRAINING_STATS),
         queries=(t.TRAINING_BATCH,),
+        # The paper's loop ran at about 2 Hz on its GPU; this one reaches 9-14 Hz on two CPU cores
+        # (make bench) and is held at 4 beside the other services.
         rate_hz=4.0,
         rate_topic=t.TRAINING_STATS,
         ticks=True,

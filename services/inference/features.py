@@ -1,8 +1,11 @@
 """Dense per-pixel image features at the prediction resolution (Sec. III-B), behind one interface.
 
-Preprocessing follows the paper: resize (short side to ``resize`` pixels), centre crop to
-``crop`` x ``crop``; features are then produced at ``out`` x ``out``. The camera model is
-carried through the same resize, crop and downscale so features and intrinsics agree.
+Preprocessing is the paper's, at other sizes: resize (short side to ``resize`` pixels), centre
+crop to ``crop`` x ``crop``; features are then produced at ``out`` x ``out``. The paper scales to
+a height of 1078 and crops 910 x 910 on its GPU; inference's defaults, 224 / 224 / 56, are what two
+CPU cores run at the camera's rate (DINOv2 on a 910 crop would be 4,225 tokens, not 256). The
+supervision masks are at the ``out`` grid, not the camera's, for the same reason. The camera
+model is carried through the same resize, crop and downscale so features and intrinsics agree.
 
 Two backends:
 - ``FilterBankExtractor``: weight-free multi-scale colour (CIE Lab) and texture (oriented

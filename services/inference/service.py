@@ -30,7 +30,12 @@ class Settings(TorchServiceSettings):
     resolution: int = Field(default=56, ge=4, le=512, description="prediction (feature map) size, px")
     gmm_samples: int = Field(default=1024, ge=16, description="pixels the per-image GMM is fitted to")
     baseline_k: float = Field(default=2.0, gt=0, description="WVN baseline threshold: mean + k * std")
-    features_dtype: Literal["float16", "float32"] = "float16"
+    # Half the bytes on the bus and in the Mission Graph (DINOv2 at 56 x 56: 2.4 MB a frame, not
+    # 4.8). The trainer learns on the rounded features; float16's relative rounding (5e-4) is far
+    # below the reconstruction errors the confidence mask tells apart.
+    features_dtype: Literal["float16", "float32"] = Field(
+        default="float16", description="dtype of the feature maps published to the Mission Graph"
+    )
     seed: int = Field(default=0, ge=0)
 
     @model_validator(mode="after")

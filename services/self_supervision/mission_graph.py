@@ -177,7 +177,7 @@ class MissionGraph:
         return sorted(self.nodes, key=eviction_order)[:excess]
 
     def add_foothold(self, label: FootholdLabel) -> int:
-        """Project ``label`` into every node within d_reproj; returns the pixels it labelled."""
+        """Project ``label`` into every node within d_reproj; returns how many pixels it labelled."""
         position = np.asarray(label.position_world, dtype=np.float64)
         frame = label.header.frame_id
         rim = footprint_rim(position, label.radius)

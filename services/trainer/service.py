@@ -30,6 +30,8 @@ class Settings(TorchServiceSettings):
     prediction_weight: float = Field(
         default=0.5, gt=0, lt=1, description="w_pred of the loss (paper: 0.1); the reconstruction's is 1 - w_pred"
     )
+    # The paper's 100. With self-supervision's default of 40 nodes kept, a batch holds every
+    # supervised node, and a step's randomness is the draw of batch_pixels pixels among them.
     batch_nodes: int = Field(default=100, gt=0, le=1000, description="supervised nodes sampled per step (paper: 100)")
     batch_pixels: int = Field(default=2048, gt=0, le=1_000_000, description="supervised pixels per step, at most")
     # NoDecode: PTP_TRAINER_HIDDEN reaches _widths_from_text as written, not as JSON only.
