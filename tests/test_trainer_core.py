@@ -377,18 +377,18 @@ def test_error_statistics_not_yet_measured_resume_as_not_measured(tmp_path, grap
     core.close()  # nothing trained: no checkpoint
     core = trainer(tmp_path, checkpoint_every=1)
     train(core, graph_core, 1)
-    core.errors.seen = False  # as after a first step whose every update was skipped
+    core.supervised_error_stats.seen = False  # as after a first step whose every update was skipped
     core.close()
-    assert not trainer(tmp_path).errors.seen
+    assert not trainer(tmp_path).supervised_error_stats.seen
     # A checkpoint from before `error_seen` was kept: measured if its mean is not 0.
     from services.trainer.checkpoint import load_checkpoint, save_checkpoint
 
     state = load_checkpoint(tmp_path / "ckpt.pt")
     del state["error_seen"]
     save_checkpoint(tmp_path / "ckpt.pt", {**state, "error_mean": 0.25})
-    assert trainer(tmp_path).errors.seen
+    assert trainer(tmp_path).supervised_error_stats.seen
     save_checkpoint(tmp_path / "ckpt.pt", {**state, "error_mean": 0.0})
-    assert not trainer(tmp_path).errors.seen
+    assert not trainer(tmp_path).supervised_error_stats.seen
 
 
 def test_an_unreadable_run_record_is_ignored(tmp_path, graph_core):

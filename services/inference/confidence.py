@@ -60,7 +60,7 @@ class ConfidenceRule:
     baseline_k: float
 
     def masks(
-        self, errors: np.ndarray, error_mean: float, error_std: float, *, trained: bool = True
+        self, errors: np.ndarray, error_mean: float, error_std: float, *, trained: bool
     ) -> tuple[Threshold, Threshold]:
         if not trained:
             empty = apply_threshold(errors, None)

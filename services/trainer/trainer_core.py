@@ -123,8 +123,8 @@ class TrainerCore(ServiceCore):
         self.requests = 0
         self.skipped_updates = 0
         self.checkpoint_failures = 0
-        self.errors = RunningError(config.error_momentum)
-        self._stamp_ns = 0
+        self.supervised_error_stats = RunningError(config.error_momentum)
+        self._data_time_ns = 0
         self._stamps: deque[int] = deque(maxlen=RATE_WINDOW_STEPS)
         self._waiting_for = "a first training batch"  # empty while training
         self._unanswered = False
@@ -164,7 +164,7 @@ class TrainerCore(ServiceCore):
                 "cannot resume from %s: %s: %s; kept as %s, training starts anew", path, type(exc).__name__, exc, aside
             )
             return
-        self.errors = errors
+        self.supervised_error_stats = errors
         self.run_id, self.step_count, self.version, self.requests = counters
         self.run_nonce = resumed_run_nonce(run_nonce)
         # Versions published after this checkpoint, before a crash, reached inference with other
@@ -192,9 +192,9 @@ class TrainerCore(ServiceCore):
                 "version": self.version,
                 "versions_ahead": self._versions_ahead(self.step_count),
                 "requests": self.requests,
-                "error_mean": self.errors.mean,
-                "error_second_moment": self.errors.second_moment,
-                "error_seen": self.errors.seen,
+                "error_mean": self.supervised_error_stats.mean,
+                "error_second_moment": self.supervised_error_stats.second_moment,
+                "error_seen": self.supervised_error_stats.seen,
             },
         )
 
@@ -229,12 +229,12 @@ class TrainerCore(ServiceCore):
             # stamp, unless an earlier run here (its checkpoint perhaps set aside) had that id or a
             # later one: inference tells runs apart by id, so ids never repeat at one checkpoint.
             last = last_run_id(self.config.checkpoint_path)
-            self.run_id = self._stamp_ns if last is None or self._stamp_ns > last else last + 1
+            self.run_id = self._data_time_ns if last is None or self._data_time_ns > last else last + 1
             record_run_id(self.config.checkpoint_path, self.run_id)
             # Another trainer (another checkpoint) starting at this stamp takes this id too.
             self.run_nonce = random_run_nonce()
         self._build(net)
-        self.errors = RunningError(self.config.error_momentum)
+        self.supervised_error_stats = RunningError(self.config.error_momentum)
         return self.net
 
     # --- the loop --------------------------------------------------------------------------
@@ -245,7 +245,7 @@ class TrainerCore(ServiceCore):
             self._waiting_for = "a reply from self_supervision"
         self._unanswered = True
         request = TrainingBatchRequest(
-            header=self._headers.make(t.TRAINING_BATCH, self._stamp_ns),
+            header=self._headers.make(t.TRAINING_BATCH, self._data_time_ns),
             max_pixels=self.config.batch_pixels,
             max_nodes=self.config.batch_nodes,
             seed=self.config.seed + self.requests,
@@ -256,7 +256,7 @@ class TrainerCore(ServiceCore):
     def source_restarted(self, envelope: Envelope) -> None:
         # The graph's data time started over with its mission: the rate is measured on the new
         # one, and the network goes on learning.
-        self._stamp_ns = 0
+        self._data_time_ns = 0
         self._stamps.clear()
 
     def step(self, envelope: Envelope) -> list[Envelope]:
@@ -264,7 +264,7 @@ class TrainerCore(ServiceCore):
         if not isinstance(batch, TrainingBatch):
             raise TypeError(f"trainer does not read {type(batch).__name__}")
         self._unanswered = False
-        self._stamp_ns = max(self._stamp_ns, batch.header.stamp_ns)
+        self._data_time_ns = max(self._data_time_ns, batch.header.stamp_ns)
         if batch.features.shape[0] == 0:
             self._waiting_for = "supervised pixels in the Mission Graph"
             return []
@@ -334,8 +334,8 @@ class TrainerCore(ServiceCore):
                         run_nonce=self.run_nonce,
                         version=self.version,
                         step=self.step_count,
-                        supervised_error_mean=self.errors.mean,
-                        supervised_error_std=self.errors.std,
+                        supervised_error_mean=self.supervised_error_stats.mean,
+                        supervised_error_std=self.supervised_error_stats.std,
                         header=self._headers.make(t.WEIGHTS, stamp),
                     ),
                 )
@@ -356,7 +356,7 @@ class TrainerCore(ServiceCore):
         """Per-pixel reconstruction error of the updated network: supervised pixels feed the
         running statistics, context pixels the monitoring figure."""
         self.net.eval()
-        self.errors.update(pixel_reconstruction_error(self.net(features)[0], features))
+        self.supervised_error_stats.update(pixel_reconstruction_error(self.net(features)[0], features))
         if context.shape[0]:
             self._context_error = float(pixel_reconstruction_error(self.net(context)[0], context).mean())
 
@@ -376,8 +376,8 @@ class TrainerCore(ServiceCore):
             "model_version": self.version,
             "skipped_updates": self.skipped_updates,
             "checkpoint_failures": self.checkpoint_failures,
-            "supervised_error_mean": self.errors.mean,
-            "supervised_error_std": self.errors.std,
+            "supervised_error_mean": self.supervised_error_stats.mean,
+            "supervised_error_std": self.supervised_error_stats.std,
         }
         if self._waiting_for:
             detail["waiting_for"] = self._waiting_for
