@@ -70,6 +70,8 @@ def test_waits_and_says_so_without_supervised_data(tmp_path):
     assert query.message.max_nodes == 100
     assert core.step(empty_batch()) == []
     assert core.state() == "waiting" and "supervised" in core.status_detail()["waiting_for"]
+    # What the graph holds, from the batch: a node, none supervised yet.
+    assert core.status_detail()["graph_nodes"] == 1 and core.status_detail()["graph_supervised_nodes"] == 0
     core.tick()
     core.tick()  # the previous query got no reply
     assert core.state() == "waiting" and "reply" in core.status_detail()["waiting_for"]

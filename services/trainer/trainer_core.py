@@ -130,6 +130,7 @@ class TrainerCore(ServiceCore):
         self._unanswered = False
         self._last_losses: tuple[float, float, float] = (math.nan, math.nan, math.nan)
         self._context_error = math.nan
+        self._graph_nodes: dict[str, int] = {}  # of the graph the last batch came from, for the status
         self._resume()
 
     # --- checkpoint ------------------------------------------------------------------------
@@ -265,6 +266,7 @@ class TrainerCore(ServiceCore):
             raise TypeError(f"trainer does not read {type(batch).__name__}")
         self._unanswered = False
         self._data_time_ns = max(self._data_time_ns, batch.header.stamp_ns)
+        self._graph_nodes = {"graph_nodes": batch.node_count, "graph_supervised_nodes": batch.supervised_node_count}
         if batch.features.shape[0] == 0:
             self._waiting_for = "supervised pixels in the Mission Graph"
             return []
@@ -379,6 +381,7 @@ class TrainerCore(ServiceCore):
             "supervised_error_mean": self.supervised_error_stats.mean,
             "supervised_error_std": self.supervised_error_stats.std,
         }
+        detail.update(self._graph_nodes)
         if self._waiting_for:
             detail["waiting_for"] = self._waiting_for
         if self.step_count:
