@@ -15,7 +15,7 @@ from services.inference.visual_network import MAX_WIDTH, load_weights, visual_lo
 from services.self_supervision.service import Settings as GraphSettings
 from services.self_supervision.service import build_core as build_graph_core
 from services.self_supervision.synthetic_mission import FRICTION, SyntheticMission
-from services.trainer.checkpoint import load_checkpoint
+from services.trainer.checkpoint import CheckpointFile
 from services.trainer.service import Settings, build_core
 from shared.service_core import Envelope, InputDelivery
 from tests.message_samples import restamped
@@ -135,7 +135,7 @@ def test_resumes_from_the_last_checkpoint(tmp_path, graph_core, monkeypatch):
     # published ones (a periodic checkpoint that failed), and two copies resumed are two runs.
     assert resumed.run_id == core.run_id and resumed.run_nonce > core.run_nonce
     # Kept in the checkpoint at once, before the resumed run's first periodic checkpoint.
-    assert load_checkpoint(tmp_path / "ckpt.pt")["run_nonce"] == resumed.run_nonce
+    assert CheckpointFile(tmp_path / "ckpt.pt").load()["run_nonce"] == resumed.run_nonce
     crashed_again = trainer(tmp_path, checkpoint_every=4, publish_every=4)
     assert crashed_again.run_nonce > resumed.run_nonce
     # Two copies of one checkpoint resumed: two runs, each above the copied one.
@@ -336,14 +336,12 @@ def test_two_trainers_starting_at_one_stamp_are_two_runs_of_one_id(tmp_path, gra
 
 
 def test_a_checkpoint_from_before_run_nonces_resumes_its_run_above_nonce_0(tmp_path, graph_core):
-    from services.trainer.checkpoint import load_checkpoint, save_checkpoint
-
     core = trainer(tmp_path, checkpoint_every=1)
     train(core, graph_core, 2)
     core.close()
-    state = load_checkpoint(tmp_path / "ckpt.pt")
+    state = CheckpointFile(tmp_path / "ckpt.pt").load()
     del state["run_nonce"]
-    save_checkpoint(tmp_path / "ckpt.pt", state)
+    CheckpointFile(tmp_path / "ckpt.pt").save(state)
     resumed = trainer(tmp_path)
     assert (resumed.run_id, resumed.step_count) == (core.run_id, 2) and resumed.run_nonce > 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt.pt", "ckpt.pt.run_id"], "nothing set aside"
@@ -351,15 +349,13 @@ def test_a_checkpoint_from_before_run_nonces_resumes_its_run_above_nonce_0(tmp_p
 
 
 def test_a_checkpoint_that_cannot_be_written_costs_no_weights_or_stats(tmp_path, graph_core, monkeypatch, caplog):
-    from services.trainer import trainer_core
-
     core = trainer(tmp_path, checkpoint_every=2, publish_every=2)
     train(core, graph_core, 1)
 
-    def disk_full(path, state):
+    def disk_full(state):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(trainer_core, "save_checkpoint", disk_full)
+    monkeypatch.setattr(core.checkpoints, "save", disk_full)
     out = train(core, graph_core, 1)  # step 2: publishes and checkpoints
     assert [e.topic for e in out] == [t.TRAINING_STATS, t.WEIGHTS] and out[1].message.version == 1
     assert core.status_detail()["checkpoint_failures"] == 1
@@ -383,13 +379,11 @@ def test_error_statistics_not_yet_measured_resume_as_not_measured(tmp_path, grap
     core.close()
     assert not trainer(tmp_path).supervised_error_stats.seen
     # A checkpoint from before `error_seen` was kept: measured if its mean is not 0.
-    from services.trainer.checkpoint import load_checkpoint, save_checkpoint
-
-    state = load_checkpoint(tmp_path / "ckpt.pt")
+    state = CheckpointFile(tmp_path / "ckpt.pt").load()
     del state["error_seen"]
-    save_checkpoint(tmp_path / "ckpt.pt", {**state, "error_mean": 0.25})
+    CheckpointFile(tmp_path / "ckpt.pt").save({**state, "error_mean": 0.25})
     assert trainer(tmp_path).supervised_error_stats.seen
-    save_checkpoint(tmp_path / "ckpt.pt", {**state, "error_mean": 0.0})
+    CheckpointFile(tmp_path / "ckpt.pt").save({**state, "error_mean": 0.0})
     assert not trainer(tmp_path).supervised_error_stats.seen
 
 
@@ -435,16 +429,14 @@ def test_a_step_makes_updates_per_step_updates_whatever_the_batch_size(tmp_path,
 
 
 def test_a_checkpoint_that_cannot_be_read_is_not_set_aside(tmp_path, graph_core, monkeypatch):
-    from services.trainer import trainer_core
-
     core = trainer(tmp_path)
     train(core, graph_core, 1)
     core.close()  # writes the checkpoint
 
-    def unreadable(path):
-        raise OSError(5, "Input/output error", str(path))
+    def unreadable(checkpoints):
+        raise OSError(5, "Input/output error", str(checkpoints.path))
 
-    monkeypatch.setattr(trainer_core, "load_checkpoint", unreadable)
+    monkeypatch.setattr(CheckpointFile, "load", unreadable)
     with pytest.raises(OSError, match="Input/output"):
         trainer(tmp_path)  # fails (the launcher restarts it) instead of giving up on a good checkpoint
     assert (tmp_path / "ckpt.pt").exists() and not list(tmp_path.glob("*.unusable*"))

@@ -17,51 +17,48 @@ from shared.torch_file import load_tensors
 log = logging.getLogger(__name__)
 
 
-def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    write_replacing(path, lambda f: torch.save(state, f), durable=True)
+class CheckpointFile:
+    """The trainer's checkpoint at `path` and the run record beside it: the trainer core is handed
+    one (build_core makes it from the settings), as self-supervision's core is handed its store.
 
+    NotADirectoryError at once where no checkpoint can ever be written (below a regular file):
+    refused at start, not at the first checkpoint, minutes into training."""
 
-def _run_id_path(path: Path) -> Path:
-    return path.with_name(path.name + ".run_id")
+    def __init__(self, path: Path):
+        blocking = file_in_the_way(path)
+        if blocking is not None:
+            raise NotADirectoryError(f"checkpoint_path {path}: {blocking} is a file, not a folder")
+        self.path = Path(path)
+        self._run_record = self.path.with_name(self.path.name + ".run_id")
 
+    def load(self) -> dict[str, Any] | None:
+        """The checkpoint, None if there is none; ValueError for a file that is not one."""
+        if not self.path.exists():
+            return None
+        return load_tensors(self.path, "not a ptp trainer checkpoint")
 
-def last_run_id(path: Path) -> int | None:
-    """The id of the last run started at checkpoint `path`, or None if none is recorded (or the
-    record is unreadable: ids then start from the data stamp again, as in a fresh folder)."""
-    record = _run_id_path(path)
-    try:
-        return int(record.read_text().strip())
-    except FileNotFoundError:
-        return None
-    except (OSError, ValueError) as exc:
-        log.warning("ignoring unreadable run record %s: %s", record, exc)
-        return None
+    def save(self, state: dict[str, Any]) -> None:
+        write_replacing(self.path, lambda f: torch.save(state, f), durable=True)
 
+    def set_aside(self) -> Path:
+        """Rename an unusable checkpoint out of the way (never delete it); returns its new path."""
+        for n in range(1000):
+            aside = self.path.with_name(f"{self.path.name}.unusable{n if n else ''}")
+            if not aside.exists():
+                os.replace(self.path, aside)
+                return aside
+        raise FileExistsError(f"{self.path}: 1000 unusable checkpoints are already set aside")
 
-def record_run_id(path: Path, run_id: int) -> None:
-    write_replacing(_run_id_path(path), lambda f: f.write(f"{run_id}\n".encode()), durable=True)
+    def last_run_id(self) -> int | None:
+        """The id of the last run started at this checkpoint, or None if none is recorded (or the
+        record is unreadable: ids then start from the data stamp again, as in a fresh folder)."""
+        try:
+            return int(self._run_record.read_text().strip())
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError) as exc:
+            log.warning("ignoring unreadable run record %s: %s", self._run_record, exc)
+            return None
 
-
-def set_aside(path: Path) -> Path:
-    """Rename an unusable checkpoint out of the way (never delete it); returns its new path."""
-    for n in range(1000):
-        aside = path.with_name(f"{path.name}.unusable{n if n else ''}")
-        if not aside.exists():
-            os.replace(path, aside)
-            return aside
-    raise FileExistsError(f"{path}: 1000 unusable checkpoints are already set aside")
-
-
-def check_place(path: Path) -> None:
-    """NotADirectoryError where no checkpoint can ever be written at `path`: below a regular file.
-    Refused at start, not at the first checkpoint, minutes into training."""
-    blocking = file_in_the_way(path)
-    if blocking is not None:
-        raise NotADirectoryError(f"checkpoint_path {path}: {blocking} is a file, not a folder")
-
-
-def load_checkpoint(path: Path) -> dict[str, Any] | None:
-    """The checkpoint at `path`, None if there is none; ValueError for a file that is not one."""
-    if not path.exists():
-        return None
-    return load_tensors(path, "not a ptp trainer checkpoint")
+    def record_run_id(self, run_id: int) -> None:
+        write_replacing(self._run_record, lambda f: f.write(f"{run_id}\n".encode()), durable=True)

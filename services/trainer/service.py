@@ -10,6 +10,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import NoDecode
 
 from services.inference.visual_network import HIDDEN, MAX_WIDTH
+from services.trainer.checkpoint import CheckpointFile
 from services.trainer.trainer_core import TrainerConfig, TrainerCore
 from shared.service_core import ServiceCore
 from shared.settings import TorchServiceSettings, service_config
@@ -68,4 +69,4 @@ class Settings(TorchServiceSettings):
 def build_core(settings: Settings) -> ServiceCore:
     # Every TrainerConfig field is a setting of the same name.
     config = TrainerConfig(**{f.name: getattr(settings, f.name) for f in fields(TrainerConfig)})
-    return TrainerCore(config, robot=settings.robot)
+    return TrainerCore(config, robot=settings.robot, checkpoints=CheckpointFile(settings.checkpoint_path))

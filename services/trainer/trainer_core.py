@@ -19,7 +19,6 @@ import math
 import secrets
 from collections import deque
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 
@@ -32,14 +31,7 @@ from services.inference.visual_network import (
     visual_loss,
     weights_message,
 )
-from services.trainer.checkpoint import (
-    check_place,
-    last_run_id,
-    load_checkpoint,
-    record_run_id,
-    save_checkpoint,
-    set_aside,
-)
+from services.trainer.checkpoint import CheckpointFile
 from shared.rate_limited_log import RateLimitedLog
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
@@ -66,7 +58,6 @@ def resumed_run_nonce(nonce: int) -> int:
 class TrainerConfig:
     """What the core needs of the trainer's settings (defaults and meanings: service.Settings)."""
 
-    checkpoint_path: Path
     learning_rate: float
     weight_decay: float
     prediction_weight: float
@@ -108,8 +99,9 @@ class RunningError:
 class TrainerCore(ServiceCore):
     name = "trainer"
 
-    def __init__(self, config: TrainerConfig, robot: str):
+    def __init__(self, config: TrainerConfig, robot: str, checkpoints: CheckpointFile):
         self.config = config
+        self.checkpoints = checkpoints
         self.robot = robot
         self._headers = HeaderFactory(self.name)
         # Skipped minibatches come up to updates_per_step a batch while the cause lasts: a line every 5 s.
@@ -136,10 +128,9 @@ class TrainerCore(ServiceCore):
     # --- checkpoint ------------------------------------------------------------------------
 
     def _resume(self) -> None:
-        path = self.config.checkpoint_path
-        check_place(path)
+        path = self.checkpoints.path
         try:
-            state = load_checkpoint(path)
+            state = self.checkpoints.load()
             if state is None:
                 return
             net = network_from_state(state["architecture"], state["model"])
@@ -160,7 +151,7 @@ class TrainerCore(ServiceCore):
             raise
         except Exception as exc:  # whatever the file holds, the trainer starts and the file is kept
             self.net = self.optimizer = None
-            aside = set_aside(path)
+            aside = self.checkpoints.set_aside()
             log.error(
                 "cannot resume from %s: %s: %s; kept as %s, training starts anew", path, type(exc).__name__, exc, aside
             )
@@ -171,9 +162,9 @@ class TrainerCore(ServiceCore):
         # Versions published after this checkpoint, before a crash, reached inference with other
         # weights; new ones count on past the most the run that wrote it could publish.
         self.version += ahead
-        last = last_run_id(path)
+        last = self.checkpoints.last_run_id()
         if last is None or last < self.run_id:  # a checkpoint from before the record was kept
-            record_run_id(path, self.run_id)
+            self.checkpoints.record_run_id(self.run_id)
         # Kept at once: resumed again before its next checkpoint, it must draw above this nonce.
         self._checkpoint_or_count("on resuming")
         log.info("resumed from %s at step %d, weights version %d", path, self.step_count, self.version)
@@ -181,8 +172,7 @@ class TrainerCore(ServiceCore):
     def checkpoint(self) -> None:
         if self.net is None:
             return
-        save_checkpoint(
-            self.config.checkpoint_path,
+        self.checkpoints.save(
             {
                 "architecture": self.net.architecture(),
                 "model": self.net.state_dict(),
@@ -229,9 +219,9 @@ class TrainerCore(ServiceCore):
             # A run of its own (a new backbone mid-run keeps counting in it). Its id is the data
             # stamp, unless an earlier run here (its checkpoint perhaps set aside) had that id or a
             # later one: inference tells runs apart by id, so ids never repeat at one checkpoint.
-            last = last_run_id(self.config.checkpoint_path)
+            last = self.checkpoints.last_run_id()
             self.run_id = self._data_time_ns if last is None or self._data_time_ns > last else last + 1
-            record_run_id(self.config.checkpoint_path, self.run_id)
+            self.checkpoints.record_run_id(self.run_id)
             # Another trainer (another checkpoint) starting at this stamp takes this id too.
             self.run_nonce = random_run_nonce()
         self._build(net)
