@@ -6,8 +6,9 @@ import pytest
 
 from services.simulator import leg_kinematics as kin
 from services.simulator.a1_robot import MOTOR_JOINTS, TOE_LINKS, A1Robot
+from services.simulator.command_schedules import CommandRanges
 from services.simulator.materials import MATERIALS
-from services.simulator.scenarios import Scenario
+from services.simulator.scenarios import SCENARIOS, Scenario, build_scenario
 from services.simulator.simulation import Simulation
 from services.simulator.terrain import TerrainLayout, make_patch
 
@@ -98,3 +99,16 @@ def test_no_joint_velocity_kick_at_the_start_or_after_a_restart(monkeypatch):
     assert first < 1.0 and after_restart < 1.0, (first, after_restart)  # was ~22 rad/s on every hip
     assert walking > 0  # the trot's own target velocities still go through
     sim.close()
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_every_scenarios_commands_keep_within_the_decoders_training_ranges(name):
+    """Commands beyond them would give the decoder windows unlike any it was trained on."""
+    scenario = build_scenario(name, seed=3)
+    ranges = CommandRanges()
+    rng = np.random.default_rng(0)
+    for t in np.arange(0.0, 120.0, 0.1):  # anywhere, facing anywhere: off the path, the turns are sharpest
+        position = np.array([*rng.uniform(-8, 8, 2), 0.3])
+        vx, vy, yaw_rate = scenario.commands(float(t), position, float(rng.uniform(-np.pi, np.pi)))
+        assert ranges.vx[0] <= vx <= ranges.vx[1] and ranges.vy[0] <= vy <= ranges.vy[1]
+        assert ranges.yaw_rate[0] <= yaw_rate <= ranges.yaw_rate[1]

@@ -36,7 +36,8 @@ HEIGHT_NO_HIT_M = -HEIGHT_CLIP_M
 
 
 def proprio_dim() -> int:
-    # 4x3 body + 3x12 joints + 2x4 phase (sin, cos) + 4 contacts
+    # 4x3 body + 3x12 joints + 2x4 phase (sin, cos) + 4 contacts. The paper lists command, joint,
+    # body and leg phase; the contact flags are added, as a real robot's state estimator has them.
     return 12 + 36 + 8 + 4
 
 

@@ -108,6 +108,8 @@ class RecurrentPath(nn.Module):
         # Only the current step's output is used, so attending with the last query alone is
         # the last row of full self-attention at a fraction of the cost.
         attended, _ = self.attention(last, states, states, key_padding_mask=~valid, need_weights=False)
+        # Residual: attention adds to the GRU's state instead of replacing it (the paper gives no
+        # more of the layer than "self-attention"; its heads and layers are settings).
         return (last + attended)[:, 0]
 
 

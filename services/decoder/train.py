@@ -93,7 +93,9 @@ def batch_tensors(windows: WindowSet, ends: np.ndarray):
 
 
 class WeightedLoss:
-    """Interval-frequency-weighted smooth L1 on normalised labels."""
+    """Interval-frequency-weighted smooth L1 on normalised labels. The paper names no loss; the
+    targets are judged by MAE, which L1 minimises, and the quadratic knee (beta) keeps the
+    gradient smooth near zero error."""
 
     def __init__(self, target: str, labels: np.ndarray, beta: float):
         self.groups = label_weights(target, labels)

@@ -9,7 +9,11 @@ import numpy as np
 
 @dataclass(frozen=True)
 class CommandRanges:
-    """Uniform sampling ranges (paper Sec. III-E, scaled to the A1)."""
+    """Uniform sampling ranges of the decoder's training data (paper Sec. IV-A: vx and vy within
+    +-1.3 m/s, yaw rate within +-0.3 rad/s, for ANYmal D under its learned policy). For the A1's
+    scripted trot, vx and vy keep within about 3/4 and 5/6 of what it can be asked for before it
+    falls (simulator_core.COMMAND_LIMITS: 1.3, 0.6 m/s), so that episodes are walking, not falls;
+    the yaw rate is the paper's. The missions' own commands keep within them too."""
 
     vx: tuple[float, float] = (-1.0, 1.0)
     vy: tuple[float, float] = (-0.5, 0.5)
@@ -63,7 +67,15 @@ class ShuttleCommands:
 class PathFollower:
     """Pure pursuit around a closed polyline at a forward speed, turning within the yaw-rate limit."""
 
-    def __init__(self, waypoints: np.ndarray, speed: float, lookahead: float = 1.0, max_yaw_rate: float = 0.4):
+    # Within the decoder's training range (0.4 turned the outdoor loop's corners above it, on a
+    # fifth of its steps); at 0.3 the feet still keep within 0.43 m of the loop.
+    def __init__(
+        self,
+        waypoints: np.ndarray,
+        speed: float,
+        lookahead: float = 1.0,
+        max_yaw_rate: float = CommandRanges.yaw_rate[1],
+    ):
         self.waypoints = np.asarray(waypoints, dtype=float)
         self.speed = speed
         self.lookahead = lookahead
