@@ -31,10 +31,10 @@ from shared import service_logging
 from shared.argument_types import bounded
 from shared.codec import DecodeError, decode_envelope
 from shared.healthcheck import shared_settings_of
-from shared.launcher import Launcher
+from shared.launcher import Launcher, PortTaken
 from shared.project_root import ROOT
 from shared.service_core import started_over
-from shared.service_table import SERVICES
+from shared.service_table import EXIT_CANNOT_START, SERVICES
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config
 
@@ -177,9 +177,9 @@ def run_mission(
     }
     # The robot the launched simulator runs: its settings as it reads them (the environment's robot).
     scorer = MissionScorer(robot=shared_settings_of("simulator").robot)
+    launcher = Launcher(env=env, log_dir=out / "logs")  # first: it refuses ports a running stack holds
     bus = ZenohBus(build_config())
     observer = MissionObserver(bus, scorer)
-    launcher = Launcher(env=env, log_dir=out / "logs")
     launcher_thread = launcher.start()
     wall_start = time.monotonic()
     mission_start = None
@@ -307,6 +307,9 @@ def main(argv=None) -> int:
         scorer, facts = run_mission(out, duration_s=args.duration, scenario=args.scenario, seed=args.seed)
     except FileExistsError as exc:
         parser.error(str(exc))
+    except PortTaken as exc:
+        print(f"make demo: cannot start: {exc}", file=sys.stderr)
+        return EXIT_CANNOT_START
     failed = facts["stages_failed"] = stages_ruled_out(facts)
     ablation = None
     if "abl1" not in failed:

@@ -10,11 +10,12 @@ import logging
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,6 +23,7 @@ from shared import service_logging
 from shared.atomic_file import replaced_on_success
 from shared.project_root import ROOT
 from shared.service_table import EXIT_CANNOT_START, SERVICES, ServiceSpec, spec, unknown_services
+from shared.zenoh_config import LOOPBACK
 
 log = logging.getLogger("launcher")
 STOP_GRACE_S = 5.0
@@ -151,6 +153,30 @@ class ManagedProcess:
         return False
 
 
+class PortTaken(RuntimeError):
+    """A service's port in the table already has a listener: the service would exit on "address in
+    use" and be restarted without end (each restart reloading torch on shared cores)."""
+
+
+def refuse_taken_ports(specs: Sequence[ServiceSpec], env: Mapping[str, str]) -> None:
+    """PortTaken if something listens on a port of the table that a service in `specs` would
+    listen on (not with PTP_ZENOH_LISTEN, which gives them other ports). A connect, not a bind:
+    a port a stopped stack left in TIME_WAIT is free to take."""
+    if "PTP_ZENOH_LISTEN" in env:
+        return
+    taken = []
+    for s in specs:
+        with socket.socket() as probe:
+            probe.settimeout(0.5)
+            if probe.connect_ex((LOOPBACK, s.port)) == 0:
+                taken.append(f"{s.port} ({s.name})")
+    if taken:
+        raise PortTaken(
+            f"port {', '.join(taken)} already taken: another `ptp up`, or a service run alone? (`ptp status` "
+            "shows what runs) Stop it, or give these services other ports (PTP_ZENOH_LISTEN)"
+        )
+
+
 class Launcher:
     def __init__(
         self,
@@ -161,6 +187,7 @@ class Launcher:
     ):
         specs = [spec(n) for n in names] if names else list(SERVICES)
         base_env = service_env(env, stop_with_this_process=True)
+        refuse_taken_ports(specs, base_env)
         self.processes = [ManagedProcess(s, base_env, log_dir) for s in specs]
         self._stop = threading.Event()
         # run()'s own stop and a caller's (the demo's) may overlap: the second waits, then finds none running.
@@ -173,8 +200,10 @@ class Launcher:
                 now = time.monotonic()
                 for p in self.processes:
                     p.poll(now)
-                if all(p.given_up for p in self.processes):
-                    log.error("no service can start: stopping")
+                given_up = [p.spec.name for p in self.processes if p.given_up]
+                if given_up:  # the others would run on without it (no trainer: nothing learns)
+                    if len(given_up) < len(self.processes):
+                        log.error("%s cannot start: stopping the others", ", ".join(given_up))
                     break
                 until.wait(poll_s)
         finally:
@@ -232,7 +261,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> None:
     args = parse_args(argv)
     service_logging.configure("launcher")
-    launcher = Launcher(args.services, log_dir=args.log_dir)
+    try:
+        launcher = Launcher(args.services, log_dir=args.log_dir)
+    except PortTaken as exc:
+        log.error("cannot start: %s", exc)
+        raise SystemExit(EXIT_CANNOT_START) from None
     signal.signal(signal.SIGTERM, lambda *_: launcher.request_stop())
     signal.signal(signal.SIGINT, lambda *_: launcher.request_stop())
     monitor = None
@@ -246,7 +279,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     finally:
         if monitor is not None:
             monitor.close()
-    if all(p.given_up for p in launcher.processes):
+    if any(p.given_up for p in launcher.processes):
         raise SystemExit(EXIT_CANNOT_START)
 
 

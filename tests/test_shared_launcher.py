@@ -1,0 +1,56 @@
+"""The launcher's refusals: ports a running stack holds, and a stack that would run without a service."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import socket
+
+import pytest
+
+from shared import launcher as launcher_module
+from shared.launcher import Launcher, PortTaken, refuse_taken_ports
+from shared.loopback_peers import free_port
+from shared.service_table import EXIT_CANNOT_START, spec
+
+
+def test_a_port_of_the_table_that_something_listens_on_is_refused_before_anything_starts():
+    port = free_port()
+    decoder = dataclasses.replace(spec("decoder"), port=port)
+    refuse_taken_ports([decoder], {})  # free: nothing to say
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", port))
+        holder.listen()
+        with pytest.raises(PortTaken, match=f"^port {port} \\(decoder\\) already taken: another `ptp up`"):
+            refuse_taken_ports([decoder], {})
+        refuse_taken_ports([decoder], {"PTP_ZENOH_LISTEN": "tcp/127.0.0.1:0"})  # its own ports: not the table's
+
+
+def test_ptp_up_beside_a_running_stack_exits_2_at_once_starting_nothing(monkeypatch, capfd):
+    port = free_port()
+    monkeypatch.setattr(launcher_module, "spec", lambda name: dataclasses.replace(spec(name), port=port))
+    started = []
+    monkeypatch.setattr(launcher_module.ManagedProcess, "start", lambda self: started.append(self))
+    monkeypatch.delenv("PTP_ZENOH_LISTEN", raising=False)
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", port))
+        holder.listen()
+        with pytest.raises(SystemExit) as exit_:
+            launcher_module.main(["decoder", "--no-status"])
+    assert exit_.value.code == EXIT_CANNOT_START and not started
+    assert f"msg=cannot start: port {port} (decoder) already taken" in capfd.readouterr().err
+
+
+def test_a_service_that_cannot_start_stops_the_others(tmp_path, monkeypatch, caplog):
+    # Stand-ins: the trainer exits as one that cannot start does; the decoder would run on.
+    script = {"trainer": f"raise SystemExit({EXIT_CANNOT_START})", "decoder": "import time; time.sleep(60)"}
+    monkeypatch.setattr(launcher_module, "service_command", lambda s: ["python", "-c", script[s.name]])
+    caplog.set_level(logging.INFO, logger="launcher")
+    launcher = Launcher(["decoder", "trainer"], env={"PTP_ZENOH_LISTEN": "tcp/127.0.0.1:0"}, log_dir=tmp_path)
+    th = launcher.start()
+    th.join(30)  # by itself
+    assert not th.is_alive()
+    decoder, trainer = launcher.processes
+    assert trainer.given_up and not decoder.given_up and decoder.proc.poll() is not None
+    assert "trainer cannot start: stopping the others" in caplog.text
+    assert "stopping 1 services" in caplog.text
