@@ -23,6 +23,9 @@ class RateLimitedLog:
         for reason in [r for r in self._last if isinstance(r, tuple) and r[1] == source]:
             del self._last[reason]
 
+    def info(self, reason: Reason, message: str) -> None:
+        self._log(logging.INFO, reason, message, exc_info=False)
+
     def warning(self, reason: Reason, message: str) -> None:
         self._log(logging.WARNING, reason, message, exc_info=False)
 

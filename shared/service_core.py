@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 from proto.messages import DEFAULT_FRAME, Header, Message
 from proto.topics import Topic
+from shared.rate_limited_log import RateLimitedLog
 
 log = logging.getLogger(__name__)
 
@@ -140,6 +141,9 @@ class InputDelivery:
         self.core = core
         self._clocks = StreamClocks(max_keys)
         self.restarts = 0
+        # Info, not a warning: a relaunched simulator or a restarted stack starts its stamps over as
+        # it should. Limited per key: a replay beside the live stream restarts a key on every message.
+        self._log = RateLimitedLog(log)
 
     def __call__(self, envelope: Envelope) -> list[Envelope]:
         if not envelope.topic.data_time:  # an operator's stamps say nothing of a source starting over
@@ -149,13 +153,10 @@ class InputDelivery:
         if newest is not None:
             self.core.source_restarted(envelope)
             self.restarts += 1
-            log.warning(
-                "%s: %s of %s at %d ns is %.1f s behind the newest on its key: its source started over",
-                self.core.name,
-                envelope.topic.name,
-                envelope.robot,
-                stamp,
-                (newest - stamp) / 1e9,
+            self._log.info(
+                (f"{envelope.topic.name} started over", envelope.robot),
+                f"{self.core.name}: {envelope.topic.name} of {envelope.robot} at {stamp} ns is "
+                f"{(newest - stamp) / 1e9:.1f} s behind the newest on its key: its source started over",
             )
         self._clocks.note(key, stamp)
         return self.core.step(envelope)

@@ -15,7 +15,7 @@ from proto import topics as t
 from proto.topics import QoS
 from shared.bus import InMemoryBus, key_matches
 from shared.codec import Frame, decode, encode
-from shared.service_core import Envelope
+from shared.service_core import Envelope, InputDelivery
 from shared.service_runner import Inbox, ServiceRunner, tick_period_s
 from shared.settings import ServiceSettings
 from tests.message_samples import restamped, sample
@@ -625,3 +625,30 @@ def test_rate_limited_log_says_one_line_per_reason_per_period_and_a_forgotten_so
         now[0] = 5.0
         limited.warning(("gap", "r1"), "gap:r1 later")
     assert caplog.messages == ["gap:r1", "gap:r2", "gap:r2 again", "gap:r1 later (2 more suppressed)"]
+
+
+def test_a_source_starting_over_on_every_message_is_logged_once_a_period_per_key(caplog):
+    """A replay beside the live stream restarts a key on each replayed message: each is counted
+    and told to the core, but a line per key every few seconds, at info (it is what a relaunch does)."""
+    core = ProbeCore()
+    deliver = InputDelivery(core)
+
+    def stamped(stamp_ns, robot="r1"):
+        msg = sample(m.FootholdLabel, 0)
+        return Envelope(
+            t.FOOTHOLD, robot, msg.model_copy(update={"header": msg.header.model_copy(update={"stamp_ns": stamp_ns})})
+        )
+
+    caplog.set_level(logging.INFO, logger="shared.service_core")
+    for i in range(50):  # live at 100 s on, the replay at 0 s on, in turn
+        deliver(stamped(100_000_000_000 + i))
+        deliver(stamped(i))
+    deliver(stamped(100_000_000_000, robot="r2"))
+    deliver(stamped(0, robot="r2"))
+    assert deliver.restarts == 50 + 1 and len(core.restarts) == deliver.restarts  # each replayed message
+    lines = [r for r in caplog.records if "its source started over" in r.getMessage()]
+    assert [r.levelno for r in lines] == [logging.INFO, logging.INFO]
+    assert [r.getMessage().split(" at ")[0] for r in lines] == [
+        "self_supervision: foothold of r1",
+        "self_supervision: foothold of r2",
+    ]
