@@ -17,6 +17,7 @@ from services.self_supervision.service import build_core as build_graph_core
 from services.self_supervision.synthetic_mission import FRICTION, SyntheticMission
 from services.trainer.checkpoint import CheckpointFile
 from services.trainer.service import Settings, build_core
+from services.trainer.trainer_core import OtherNetwork
 from shared.service_core import Envelope, InputDelivery
 from tests.message_samples import restamped
 
@@ -196,7 +197,7 @@ def test_after_the_graphs_data_time_starts_over_the_rate_and_stamps_follow_it(tm
     assert core.step_count == len(stamps)  # the network went on learning
 
 
-@pytest.mark.parametrize("content", ["garbage", "nan_weights", "missing_keys", "other_hidden"])
+@pytest.mark.parametrize("content", ["garbage", "nan_weights", "missing_keys"])
 def test_an_unusable_checkpoint_is_kept_aside_and_training_starts_anew(tmp_path, graph_core, content):
     path = tmp_path / "ckpt.pt"
     core = trainer(tmp_path, checkpoint_every=2)
@@ -213,10 +214,10 @@ def test_an_unusable_checkpoint_is_kept_aside_and_training_starts_anew(tmp_path,
         if content == "nan_weights":
             next(iter(state["model"].values())).fill_(float("nan"))
         elif content == "missing_keys":
-            del state["optimizer"]  # (other_hidden: the file is sound, this run asks for other layers)
+            del state["optimizer"]
         torch.save(state, path)
     before = path.read_bytes()
-    fresh = trainer(tmp_path, publish_every=1, **({"hidden": (16, 8, 16)} if content == "other_hidden" else {}))
+    fresh = trainer(tmp_path, publish_every=1)
     assert fresh.step_count == 0 and fresh.net is None
     assert (tmp_path / "ckpt.pt.unusable").read_bytes() == before
     fresh.tick()
@@ -237,6 +238,22 @@ def test_an_unusable_checkpoint_is_kept_aside_and_training_starts_anew(tmp_path,
     ]
     assert weights.run_id == batch.header.stamp_ns + 10
     later.close()
+
+
+def test_a_checkpoint_of_another_network_than_the_settings_ask_for_is_refused_and_kept(tmp_path, graph_core):
+    core = trainer(tmp_path)
+    train(core, graph_core, 2)
+    core.close()
+    before = (tmp_path / "ckpt.pt").read_bytes()
+    widths = ",".join(map(str, core.config.hidden))
+    with pytest.raises(
+        OtherNetwork,
+        match=f"holds a network of hidden layers {widths}, this run asks for 16,8,16: set hidden to {widths}",
+    ):
+        trainer(tmp_path, hidden=(16, 8, 16))  # a ValueError: the service exits 2, not restarted
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt.pt", "ckpt.pt.run_id"]
+    assert (tmp_path / "ckpt.pt").read_bytes() == before
+    assert trainer(tmp_path).step_count == 2  # with the settings it was trained with, it resumes
 
 
 @pytest.mark.parametrize(

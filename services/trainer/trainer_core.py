@@ -19,6 +19,7 @@ import math
 import secrets
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
@@ -52,6 +53,19 @@ def resumed_run_nonce(nonce: int) -> int:
     (one that could not be written: a full disk); and random, so two trainers resumed from copies of
     one checkpoint are two runs, of which inference serves one instead of alternating."""
     return nonce + 1 + secrets.randbelow(2**31)
+
+
+class OtherNetwork(ValueError):
+    """The checkpoint holds a sound network of other hidden layers than this run's settings ask for:
+    refused at start (a typo in PTP_TRAINER_HIDDEN must not set aside what was learned)."""
+
+    def __init__(self, path: Path, held: tuple[int, ...], asked: tuple[int, ...]):
+        widths = ",".join(map(str, held))
+        super().__init__(
+            f"checkpoint {path} holds a network of hidden layers {widths}, this run asks for "
+            f"{','.join(map(str, asked))}: set hidden to {widths} (PTP_TRAINER_HIDDEN) to resume it, "
+            "or give this run another checkpoint_path"
+        )
 
 
 @dataclass(frozen=True)
@@ -134,8 +148,8 @@ class TrainerCore(ServiceCore):
             if state is None:
                 return
             net = network_from_state(state["architecture"], state["model"])
-            if net.hidden != tuple(self.config.hidden):  # this run asks for another network
-                raise ValueError(f"its hidden layers {net.hidden} are not this run's {tuple(self.config.hidden)}")
+            if net.hidden != tuple(self.config.hidden):
+                raise OtherNetwork(path, net.hidden, tuple(self.config.hidden))
             # A checkpoint from before `error_seen` was kept had measured errors unless its mean is 0.
             seen = bool(state.get("error_seen", state["error_mean"] != 0.0))
             errors = RunningError(self.config.error_momentum, state["error_mean"], state["error_second_moment"], seen)
@@ -147,7 +161,7 @@ class TrainerCore(ServiceCore):
             counters = state["run_id"], state["step"], state["version"], state["requests"]
             run_nonce = int(state.get("run_nonce", 0))  # 0: a checkpoint from before runs had one
             ahead = int(state.get("versions_ahead", self._versions_ahead(state["step"])))  # older: this run's
-        except (OSError, MemoryError):  # the file could not be read, not what it holds: no verdict on it
+        except (OSError, MemoryError, OtherNetwork):  # no verdict on the file: it may be read, or resumed, later
             raise
         except Exception as exc:  # whatever the file holds, the trainer starts and the file is kept
             self.net = self.optimizer = None
