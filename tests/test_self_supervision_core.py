@@ -128,3 +128,19 @@ def test_a_message_it_does_not_read_is_an_error_and_does_not_move_the_graphs_dat
         core.step(Envelope(t.DENSE_FEATURES, "r1", stray))
     assert core.answer(request()).header.stamp_ns == first.header.stamp_ns
     core.close()
+
+
+def test_a_reopened_graph_goes_on_from_the_node_stored_last_not_the_largest_stamp(tmp_path):
+    settings = Settings(robot="r1", store_path=tmp_path / "g.sqlite", d_main=0.45)
+    core = build_core(settings)
+    deliver = InputDelivery(core)
+    long_run = list(SyntheticMission(feature_dim=8, size=24).messages(10.0))
+    short_run = [m for m in long_run if m.header.stamp_ns <= 4_000_000_000]  # the mission again, shorter
+    for msg in long_run + short_run:
+        deliver(Envelope(t.DENSE_FEATURES if isinstance(msg, DenseFeatures) else t.FOOTHOLD, "r1", msg))
+    last = max(core.graph.nodes.values(), key=lambda n: n.id)
+    assert last.stamp_ns <= 4_000_000_000 < max(n.stamp_ns for n in core.graph.nodes.values())
+    core.close()
+    reopened = build_core(settings)
+    assert reopened.answer(request()).header.stamp_ns == last.stamp_ns
+    reopened.close()

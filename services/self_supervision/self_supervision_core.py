@@ -34,13 +34,14 @@ class SelfSupervisionCore(ServiceCore):
         self.refused_frames = 0
         self._headers = HeaderFactory(self.name)
         # Data time: the newest stamp of its inputs (an input whose source started over counts
-        # from its restart); before any input, the stored graph's newest node.
+        # from its restart); before any input, the stamp of the node stored last. Not the largest
+        # stamp: each run of the mission counts from 0, and an earlier, longer one's nodes may stay.
         self._newest: dict[Topic, int] = {}
-        self._stored_ns = max((n.stamp_ns for n in graph.nodes.values()), default=0)
+        self._stored_ns = max(graph.nodes.values(), key=lambda n: n.id).stamp_ns if graph.nodes else 0
         self._served = 0
         if graph.nodes:  # what a restart goes on from, as the trainer says of its checkpoint
             log.info(
-                "resumed the Mission Graph with %d nodes (%d supervised), the newest at %d ns",
+                "resumed the Mission Graph with %d nodes (%d supervised), the last stored at %d ns",
                 len(graph.nodes),
                 len(graph.supervised_nodes()),
                 self._stored_ns,
