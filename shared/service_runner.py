@@ -365,9 +365,10 @@ class ServiceRunner:
                 else:
                     if missing:
                         log.warning(
-                            "%s not alive after %.0f s: starting without them",
+                            "%s not alive after %.0f s: starting without %s",
                             ", ".join(missing),
                             self.settings.wait_for_s,
+                            "it" if len(missing) == 1 else "them",
                         )
                     else:
                         log.info("%s alive: starting", ", ".join(awaited))
