@@ -75,7 +75,9 @@ class Message(BaseModel):
 # --- robot ---------------------------------------------------------------------------------
 
 
-VELOCITY_LIMIT = 3.0  # of any command component on the wire; a robot may take less (the simulator: COMMAND_LIMITS)
+VELOCITY_LIMIT = (
+    3.0  # of any command component on the wire; a robot may take less (the simulator: command_schedules.COMMAND_LIMITS)
+)
 _Velocity = Annotated[float, Field(ge=-VELOCITY_LIMIT, le=VELOCITY_LIMIT)]
 
 

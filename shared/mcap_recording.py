@@ -18,6 +18,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
 from mcap.records import Channel as McapChannel
 from mcap.records import Message as McapMessage
@@ -255,13 +256,31 @@ def _finished(f) -> bool:
     return finished
 
 
+def _not_mcap(path: Path, exc: Exception, records_read: int | None = None) -> RecordingError:
+    """The error for a file the MCAP reader failed on; `records_read` of it, where known, tells
+    what an error without text (the reader's EndOfFile has none) means."""
+    what = str(exc).strip()
+    if not what and isinstance(exc, EndOfFile):
+        if records_read == 0:
+            what = "it ends before its first record: a recording killed before it wrote anything, or not a recording"
+        elif records_read is not None:
+            what = "it ends before its first whole chunk of messages: a recording killed before it wrote one"
+        else:
+            what = "it ends inside a record: a truncated recording"
+    elif not what:
+        what = "the MCAP reader gives no reason"
+    return RecordingError(f"{path}: not an MCAP file, or a truncated one: {type(exc).__name__}: {what}")
+
+
 def _records_of_an_unfinished_file(path: Path, f):
     """(log_time, topic, data) of every message in the chunks written whole, in write order: a
     recorder killed before it finished its file (power cut, SIGKILL) loses only its last chunk."""
     channels: dict[int, str] = {}
     n = 0
+    records_read = 0
     try:
         for record in StreamReader(f).records:
+            records_read += 1
             if isinstance(record, McapChannel):
                 channels[record.id] = record.topic
             elif isinstance(record, McapMessage):
@@ -269,7 +288,7 @@ def _records_of_an_unfinished_file(path: Path, f):
                 yield record.log_time, channels[record.channel_id], record.data
     except Exception as exc:  # the cut-off tail: struct.error, EndOfFile, a bad CRC...
         if not n:
-            raise RecordingError(f"{path}: not an MCAP file, or a truncated one: {type(exc).__name__}: {exc}") from None
+            raise _not_mcap(path, exc, records_read) from None
     log.warning("%s was not finished (its recorder was killed?): read %d messages of its whole chunks", path, n)
 
 
@@ -295,7 +314,7 @@ def read_recording(path: Path, wanted: Callable[[Topic], bool] | None = None):
         except ValueError as exc:  # keys.BadKey and pydantic's errors among them
             raise RecordingError(f"{path}: not a ptp recording: {exc}") from None
         except Exception as exc:  # the MCAP reader raises struct.error and its own types on a foreign file
-            raise RecordingError(f"{path}: not an MCAP file, or a truncated one: {type(exc).__name__}: {exc}") from None
+            raise _not_mcap(path, exc) from None
 
 
 def replay(

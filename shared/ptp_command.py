@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import difflib
 import json
 import os
 import signal
@@ -17,12 +18,13 @@ import zenoh
 from proto import keys
 from proto import messages as m
 from proto import topics as t
+from proto.messages import SCHEMA_VERSION
 from shared.argument_types import bounded
 from shared.bus import alive_services, is_alive
 from shared.codec import DecodeError, Frame, decode_envelope, encode
 from shared.healthcheck import LIVELINESS_QUERY_S  # answered as soon as those reachable have: bounds a slow one
 from shared.service_table import SERVICES
-from shared.settings import DEFAULT_ROBOT
+from shared.settings import DEFAULT_ROBOT, refuse_unknown_process_environment
 from shared.zenoh_bus import ZenohBus
 from shared.zenoh_config import build_config, zenoh_error_text
 
@@ -44,6 +46,49 @@ def _summary(message: m.Message) -> dict:
     return walk(message.model_dump())
 
 
+def _key_exprs_of_ptp() -> list[str]:
+    """Every key a ptp topic, status or liveliness token can have, as key expressions (any robot).
+    The tokens are each service's, not keys.liveliness_pattern()'s any service: with the robot a
+    wildcard, that would take a misspelled `ptp/*/decodr/estimate/v3` for robot decodr's token."""
+    placeholder = "ROBOT"  # no service's name: the chunk that stands for the robot in a token's key
+    return [
+        *(keys.pattern(topic) for topic in t.ALL_TOPICS),
+        *(keys.pattern(s.status_topic) for s in SERVICES),
+        *(
+            "/".join(
+                "*" if chunk == placeholder else chunk for chunk in keys.liveliness(placeholder, s.name).split("/")
+            )
+            for s in SERVICES
+        ),
+    ]
+
+
+def _nearest_keys(key_expr: str) -> list[str]:
+    """The topic and status keys most like `key_expr`, of its robot where it names one."""
+    parts = key_expr.split("/")
+    robot = parts[1] if len(parts) > 1 else None
+    try:
+        candidates = [keys.pattern(topic, robot) for topic in (*t.ALL_TOPICS, *(s.status_topic for s in SERVICES))]
+    except keys.BadKey:  # a wildcard (or no name) in the robot's place: every robot's
+        candidates = [keys.pattern(topic) for topic in (*t.ALL_TOPICS, *(s.status_topic for s in SERVICES))]
+    return difflib.get_close_matches(key_expr, candidates, n=3, cutoff=0.6)
+
+
+def refuse_what_no_ptp_key_matches(key_expr: str) -> None:
+    """A ValueError for a key expression that intersects no key of this schema version's topics,
+    statuses and liveliness tokens (a misspelled service or topic, another schema version, no
+    version chunk): listened to, nothing would ever arrive. zenoh.ZError for an invalid one."""
+    asked = zenoh.KeyExpr(key_expr)
+    if any(asked.intersects(zenoh.KeyExpr(known)) for known in _key_exprs_of_ptp()):
+        return
+    nearest = _nearest_keys(key_expr)
+    hint = f"did you mean {' or '.join(nearest)}?" if nearest else f"{keys.everything()} matches every one"
+    raise ValueError(
+        f"{key_expr} matches no key of a v{SCHEMA_VERSION} ptp topic, status or liveliness token, "
+        f"so nothing would arrive ({hint})"
+    )
+
+
 def cmd_status(args) -> None:
     from shared.status_monitor import StatusMonitor
 
@@ -51,13 +96,16 @@ def cmd_status(args) -> None:
     try:
         with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C: the table of what was heard so far
             time.sleep(args.wait)
-        _warn_if_alone(monitor.bus, "no service shows as alive")
+        alone = not _warn_if_alone(monitor.bus, "no service shows as alive")
         print(monitor.table())
     finally:  # its Zenoh session would keep the process alive
         monitor.close()
+    if alone:  # for a script: nothing to report on is not a healthy stack
+        raise SystemExit(1)
 
 
 def cmd_echo(args) -> None:
+    refuse_what_no_ptp_key_matches(args.key)
     bus = ZenohBus(build_config())
     done = threading.Event()
     count = [0]
@@ -94,6 +142,7 @@ def cmd_echo(args) -> None:
 def cmd_record(args) -> None:
     from shared.mcap_recording import McapRecorder, refuse_beside_running, unfinished_parts
 
+    refuse_what_no_ptp_key_matches(args.key)
     if args.out.is_dir():  # the final rename would fail, a whole recording later; --force cannot mend it
         raise IsADirectoryError(f"{args.out} is a folder: record to a file in it")
     refuse_beside_running(args.out)  # first: --force cannot mend it (the recorder checks again as it starts)
@@ -132,14 +181,17 @@ def cmd_record(args) -> None:
     )
 
 
-def _warn_if_alone(bus: ZenohBus, consequence: str) -> None:
-    if not bus.reaches_anyone():
+def _warn_if_alone(bus: ZenohBus, consequence: str) -> bool:
+    """Whether `bus` reaches a service or router; says so, with `consequence`, when it does not."""
+    reached = bus.reaches_anyone()
+    if not reached:
         print(
             f"no ptp service or router is reachable yet ({consequence} until one is): tools reach each "
             "other only through one (`ptp up <service>`, or a router: PTP_ZENOH_CONNECT)",
             file=sys.stderr,
             flush=True,
         )
+    return reached
 
 
 def _replayed_beside_their_writers(alive: set[tuple[str, str]], only: set[str] | None) -> list[str]:
@@ -209,13 +261,28 @@ def _operator_header() -> m.Header:
     return m.Header(stamp_ns=0, seq=0, source="operator")
 
 
+def refuse_beyond_the_simulators_limits(vx: float, vy: float, yaw_rate: float) -> None:
+    """A ValueError for a command the simulator would refuse (beyond the A1 controller's limits,
+    the robot falls): refused here, it is not reported as sent."""
+    from services.simulator.command_schedules import COMMAND_LIMITS  # numpy only, not pybullet
+
+    for name, value, limit, unit in zip(
+        ("vx", "vy", "yaw_rate"), (vx, vy, yaw_rate), COMMAND_LIMITS, ("m/s", "m/s", "rad/s"), strict=True
+    ):
+        if abs(value) > limit:
+            raise ValueError(
+                f"{name} {value} is beyond what the simulator's robot can do (|{name}| <= {limit} {unit}): "
+                "the simulator would refuse it; nothing sent"
+            )
+
+
 def cmd_command(args) -> None:
+    refuse_beyond_the_simulators_limits(args.vx, args.vy, args.yaw_rate)
     msg = m.VelocityCommand(header=_operator_header(), vx=args.vx, vy=args.vy, yaw_rate=args.yaw_rate)
     key = _send(t.COMMAND, msg, args.robot)
     print(
         f"sent vx={msg.vx} vy={msg.vy} yaw_rate={msg.yaw_rate} on {key}: it holds until the next command "
-        "(`ptp command 0 0 0` stops the robot, `ptp release` hands it back to its scenario's schedule); "
-        "the simulator refuses, and logs, what its robot cannot do",
+        "(`ptp command 0 0 0` stops the robot, `ptp release` hands it back to its scenario's schedule)",
         file=sys.stderr,
     )
 
@@ -228,8 +295,8 @@ def cmd_release(args) -> None:
 _positive = bounded(0, above=True)
 _at_least_0 = bounded(0)
 _count = bounded(0, whole=True)
-# A command component, within what VelocityCommand takes (the simulator refuses, and logs, what its
-# robot cannot do).
+# A command component, within what VelocityCommand takes (cmd_command then refuses what the
+# simulator's robot cannot do, as the simulator would).
 _velocity = bounded(-m.VELOCITY_LIMIT, m.VELOCITY_LIMIT)
 
 
@@ -238,12 +305,18 @@ def main(argv=None) -> None:
     if argv[:1] == ["up"]:  # the launcher parses its own options, before or after the names
         from shared import launcher
 
+        _refuse_unknown_environment("up")
         launcher.main(argv[1:])
         return
     parser = argparse.ArgumentParser(prog="ptp", description="physical terrain parameters from vision")
     sub = parser.add_subparsers(dest="cmd", required=True)
     sub.add_parser("up", help="start services (all, or those named; ptp up --help)")  # run above
-    p = sub.add_parser("status", help="every service's liveliness, rate and rejected count")
+    p = sub.add_parser(
+        "status",
+        help="every service's liveliness, rate and rejected count",
+        description="Every service's liveliness, rate and rejected count. Exits 1 when no ptp service or router "
+        "is reachable (the table is then empty), 0 otherwise.",
+    )
     p.add_argument("--wait", type=_positive, default=1.5, help="seconds to listen for status messages")
     p.set_defaults(fn=cmd_status)
     p = sub.add_parser("echo", help="decode and print a key expression")
@@ -287,10 +360,21 @@ def main(argv=None) -> None:
     p.add_argument("--robot", default=DEFAULT_ROBOT)
     p.set_defaults(fn=cmd_release)
     args = parser.parse_args(argv)
+    _refuse_unknown_environment(args.cmd)
     try:
         args.fn(args)
     except (ValueError, OSError, zenoh.ZError) as exc:  # bad input, a missing file, a bad key or endpoint
         parser.exit(2, f"ptp {args.cmd}: error: {zenoh_error_text(exc)}\n")
+
+
+def _refuse_unknown_environment(cmd: str) -> None:
+    """What a service refuses in its environment, a tool refuses too (a misspelled PTP_ZENOH_CONNECT
+    would leave it connecting to no one): exit 2, in one line."""
+    try:
+        refuse_unknown_process_environment(os.environ)
+    except ValueError as exc:
+        print(f"ptp {cmd}: error: {exc}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
 
 
 if __name__ == "__main__":

@@ -49,11 +49,9 @@ class ServiceSettings(BaseSettings):
     def refuse_unknown_environment(cls, environ: Mapping[str, str]) -> None:
         """pydantic-settings reads only the names it knows, so a misspelled PTP_<SERVICE>_* variable
         would be ignored without a word and the service would run on the default: refuse it, and
-        a PTP_* variable of no service that names nothing ptp reads (PTP_ZENOH_MOD), and a log
-        format ptp does not write."""
+        what every ptp process refuses (refuse_unknown_process_environment)."""
         prefix = cls.model_config["env_prefix"].upper()
         known = sorted(name.upper() for name in cls.model_fields)
-        services = tuple(f"PTP_{s.name.upper()}_" for s in SERVICES)
         for var in sorted(environ):
             upper = var.upper()
             name = upper.removeprefix(prefix)
@@ -61,12 +59,7 @@ class ServiceSettings(BaseSettings):
                 close = difflib.get_close_matches(name, known, n=1)  # by the name alone: all share the prefix
                 hint = f" (did you mean {prefix}{close[0]}?)" if close else ""
                 raise ValueError(f"{var} names no setting of this service{hint}")
-            # Exact: Zenoh's and the log's variables are read as written, in capitals.
-            if upper.startswith("PTP_") and not upper.startswith(services) and var not in PROCESS_VARIABLES:
-                close = difflib.get_close_matches(upper, sorted(PROCESS_VARIABLES), n=1)
-                hint = f" (did you mean {close[0]}?)" if close else ""
-                raise ValueError(f"{var} names nothing ptp reads{hint}")
-        service_logging.log_format(environ)
+        refuse_unknown_process_environment(environ)
 
     def configure_process(self) -> None:
         """Process-wide settings. Whatever runs a core as its process applies them (the service
@@ -110,6 +103,35 @@ class TorchServiceSettings(ServiceSettings):
         import torch
 
         torch.set_num_threads(state)
+
+
+def refuse_unknown_process_environment(environ: Mapping[str, str]) -> None:
+    """What every ptp process refuses, a service as a tool (`ptp status`): a PTP_* variable of no
+    service that names nothing ptp reads (PTP_ZENOH_MOD, PTP_TRAINR_LEARNING_RATE), which would be
+    ignored without a word, and a log format ptp does not write. ValueError, with the name it
+    probably meant: a process variable, or itself under the service prefix it nearly has."""
+    services = tuple(f"PTP_{s.name.upper()}_" for s in SERVICES)
+    for var in sorted(environ):
+        upper = var.upper()
+        # Exact: Zenoh's and the log's variables are read as written, in capitals.
+        if upper.startswith("PTP_") and not upper.startswith(services) and var not in PROCESS_VARIABLES:
+            close = difflib.get_close_matches(upper, [*sorted(PROCESS_VARIABLES), *_with_a_services_prefix(upper)], n=1)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            raise ValueError(f"{var} names nothing ptp reads{hint}")
+    service_logging.log_format(environ)
+
+
+def _with_a_services_prefix(var: str) -> list[str]:
+    """`var` with the PTP_<SERVICE>_ prefix it nearly starts with put right (PTP_TRAINR_LEARNING_RATE:
+    PTP_TRAINER_LEARNING_RATE), for the hint; the service then says whether the rest names a setting."""
+    mended = []
+    for s in SERVICES:
+        prefix = f"PTP_{s.name.upper()}_"
+        # Where the misspelled prefix ends: a letter dropped, added or changed, or two.
+        ratio, cut = max((difflib.SequenceMatcher(None, var[:k], prefix).ratio(), k) for k in range(4, len(prefix) + 3))
+        if ratio >= 0.85:
+            mended.append(prefix + var[cut:])
+    return mended
 
 
 def service_config(service: str) -> SettingsConfigDict:

@@ -145,6 +145,40 @@ def test_a_file_that_is_not_a_recording_is_one_error_line(tmp_path, monkeypatch,
         assert err.startswith("ptp replay: error:") and str(path) in err and "Traceback" not in err
 
 
+def test_an_empty_or_cut_short_file_is_told_what_its_end_means_not_an_empty_reason(tmp_path, monkeypatch, capsys):
+    from shared import ptp_command
+    from shared.loopback_peers import peer_env
+    from shared.mcap_recording import RecordingError
+
+    recorder = McapRecorder(InMemoryBus(), tmp_path / "rec.mcap")
+    recorder._file.flush()
+    header_only = recorder.part.read_bytes()  # what a recorder killed before its first chunk leaves
+    recorder.close()
+    files = {"empty.mcap": b"", "short.mcap": header_only[:5], "killed.mcap": header_only}
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+    before_any = (
+        "EndOfFile: it ends before its first record: a recording killed before it wrote anything, or not a recording"
+    )
+    for name in ("empty.mcap", "short.mcap"):
+        with pytest.raises(RecordingError) as error:
+            list(read_recording(tmp_path / name))
+        assert str(error.value) == f"{tmp_path / name}: not an MCAP file, or a truncated one: {before_any}"
+    with pytest.raises(
+        RecordingError, match="EndOfFile: it ends before its first whole chunk of messages: a recording killed"
+    ):
+        list(read_recording(tmp_path / "killed.mcap"))
+    for key, value in peer_env(free_port(), []).items():
+        monkeypatch.setenv(key, value)
+    with pytest.raises(SystemExit) as exit_info:
+        ptp_command.main(["replay", str(tmp_path / "empty.mcap")])
+    assert exit_info.value.code == 2
+    assert (
+        capsys.readouterr().err
+        == f"ptp replay: error: {tmp_path / 'empty.mcap'}: not an MCAP file, or a truncated one: {before_any}\n"
+    )
+
+
 def test_an_unfinished_recording_gives_back_its_whole_chunks(tmp_path):
     path = tmp_path / "killed.mcap"
     bus = InMemoryBus()
@@ -380,9 +414,9 @@ def test_ptp_replay_warns_once_per_running_service_whose_own_topics_it_replays(t
         assert warnings("--topic", "proprioception") == []
 
 
-def test_ptp_status_says_when_no_service_or_router_is_reachable():
+def test_ptp_status_says_when_no_service_or_router_is_reachable_and_exits_1():
     alone = _ptp("status", "--wait", "0.2")  # connecting to no one (_ptp_command)
-    assert alone.returncode == 0 and alone.stdout.startswith("robot")
+    assert alone.returncode == 1 and alone.stdout.startswith("robot")
     assert alone.stderr.startswith("no ptp service or router is reachable yet (no service shows as alive until one is)")
     port = free_port()
     with contextlib.closing(peer(port, [])):

@@ -243,6 +243,11 @@ def test_a_misspelled_setting_in_the_environment_is_refused_with_the_name_it_mea
     Settings.refuse_unknown_environment({"PTP_ZENOH_MODE": "client", "PTP_LOG_FORMAT": "json", "PTP_LAUNCHER_PID": "1"})
     with pytest.raises(ValueError, match=r"PTP_ZENOH_MOD names nothing ptp reads \(did you mean PTP_ZENOH_MODE\?\)"):
         Settings.refuse_unknown_environment({"PTP_ZENOH_MOD": "client"})
+    with pytest.raises(
+        ValueError,
+        match=r"PTP_TRAINR_LEARNING_RATE names nothing ptp reads \(did you mean PTP_TRAINER_LEARNING_RATE\?\)",
+    ):
+        Settings.refuse_unknown_environment({"PTP_TRAINR_LEARNING_RATE": "0.01"})  # another service's, misspelled
     with pytest.raises(ValueError, match="PTP_LOGFORMAT names nothing ptp reads"):
         Settings.refuse_unknown_environment({"PTP_LOGFORMAT": "json"})
     with pytest.raises(ValueError, match=r"ptp_zenoh_mode names nothing ptp reads \(did you mean PTP_ZENOH_MODE\?\)"):

@@ -6,13 +6,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# What the A1 controller can be asked for (vx, vy in m/s, yaw rate in rad/s); beyond this it
+# falls, so the simulator refuses such commands, and `ptp command` before sending them.
+COMMAND_LIMITS = (1.3, 0.6, 1.0)
+
 
 @dataclass(frozen=True)
 class CommandRanges:
     """Uniform sampling ranges of the decoder's training data (paper Sec. IV-A: vx and vy within
     +-1.3 m/s, yaw rate within +-0.3 rad/s, for ANYmal D under its learned policy). For the A1's
     scripted trot, vx and vy keep within about 3/4 and 5/6 of what it can be asked for before it
-    falls (simulator_core.COMMAND_LIMITS: 1.3, 0.6 m/s), so that episodes are walking, not falls;
+    falls (COMMAND_LIMITS: 1.3, 0.6 m/s), so that episodes are walking, not falls;
     the yaw rate is the paper's. The missions' own commands keep within them too."""
 
     vx: tuple[float, float] = (-1.0, 1.0)

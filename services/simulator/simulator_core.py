@@ -30,13 +30,11 @@ from proto.messages import (
     VelocityCommand,
 )
 from services.simulator import onboard_camera
+from services.simulator.command_schedules import COMMAND_LIMITS
 from services.simulator.simulation import CONTROL_DT, Simulation, StepResult
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
 log = logging.getLogger(__name__)
-
-# What the A1 controller can be asked for; beyond this it falls, so such commands are refused.
-COMMAND_LIMITS = (1.3, 0.6, 1.0)
 
 
 CONTROL_HZ = 1.0 / CONTROL_DT
