@@ -252,7 +252,7 @@ def _restamped(pair, stamp_ns):
 def test_a_source_that_starts_over_restarts_the_robot_instead_of_going_stale(setup, caplog):
     bus, runner = make_runner(setup, min_valid_steps=10)
     pairs = list(episode_messages(setup["episode"], 0, STEPS))
-    with caplog.at_level(logging.WARNING):
+    with caplog.at_level(logging.INFO):  # a source starting over is logged at info
         stream = [_restamped(p, 10_000_000_000 + i * 20_000_000) for i, p in enumerate(pairs[:30])]
         feed(bus, runner, stream[:20])
         # A stray stamp far in the future, unpaired, many times: pending fills with strays...

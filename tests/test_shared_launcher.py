@@ -35,8 +35,14 @@ def test_ptp_up_beside_a_running_stack_exits_2_at_once_starting_nothing(monkeypa
     with socket.socket() as holder:
         holder.bind(("127.0.0.1", port))
         holder.listen()
-        with pytest.raises(SystemExit) as exit_:
-            launcher_module.main(["decoder", "--no-status"])
+        root = logging.getLogger()
+        saved = root.handlers[:], root.level
+        try:
+            with pytest.raises(SystemExit) as exit_:
+                launcher_module.main(["decoder", "--no-status"])
+        finally:  # main() logs to this test's captured stderr: later tests must not write to it
+            root.handlers[:], _ = saved
+            root.setLevel(saved[1])
     assert exit_.value.code == EXIT_CANNOT_START and not started
     assert f"msg=cannot start: port {port} (decoder) already taken" in capfd.readouterr().err
 
