@@ -55,7 +55,8 @@ lint: install
 # whose model cards (models/decoder/*.md) give the commands that made them (11 sim-hours, resumed runs,
 # lr 1e-4 at the end); paper scale is DATASET_HOURS="--train-hours 18.3 --val-hours 1 --test-hours 5"
 # (about 2 wall-hours here) and TRAIN_FLAGS="--stride 1 --val-stride 1 --patience 100" (100 epochs
-# over every window; the default stride 10 makes an epoch one window in ten, patience 8 stops early).
+# over every window; train.py's stride 10 makes an epoch one window in ten, and its patience 8, or this
+# Makefile's 6, stops early).
 DATASET_HOURS ?= --train-hours 3.5 --val-hours 0.5 --test-hours 1
 TRAIN_FLAGS ?= --stride 10 --val-stride 10 --patience 6 --max-minutes 38
 dataset: install

@@ -163,11 +163,11 @@ def run_mission(
     progress_every_s: float = 10.0,
 ) -> tuple[MissionScorer, dict]:
     """Run the stack until `duration_s` of simulated time; returns the scorer and run facts.
-    FileExistsError if `out` holds a mission already: its store and checkpoint would be resumed."""
+    FileExistsError if `out` holds a mission already: its store and checkpoint would be resumed;
+    PortTaken if a running stack holds the services' ports. Either before anything is written."""
     held = [p for p in (run_folder.graph_store(out), run_folder.trainer_checkpoint(out)) if p.exists()]
     if held:
         raise FileExistsError(f"{out} holds a mission already ({', '.join(map(str, held))}): choose another run folder")
-    out.mkdir(parents=True, exist_ok=True)
     env = {
         "PTP_SIMULATOR_SCENARIO": scenario,
         "PTP_SIMULATOR_SEED": str(seed),
@@ -177,7 +177,8 @@ def run_mission(
     }
     # The robot the launched simulator runs: its settings as it reads them (the environment's robot).
     scorer = MissionScorer(robot=shared_settings_of("simulator").robot)
-    launcher = Launcher(env=env, log_dir=out / "logs")  # first: it refuses ports a running stack holds
+    launcher = Launcher(env=env, log_dir=out / "logs")  # refuses ports a running stack holds
+    out.mkdir(parents=True, exist_ok=True)
     bus = ZenohBus(build_config())
     observer = MissionObserver(bus, scorer)
     launcher_thread = launcher.start()
@@ -280,6 +281,8 @@ def stages_ruled_out(facts: dict) -> dict[str, str]:
     """The stages after the mission that the way it ended rules out, each with why."""
     if facts["stopped"] == "interrupted":  # the user wants it over: the mission so far, not the long stages
         return {"abl1": "interrupted", "decoder scenarios": "interrupted"}
+    if facts["stopped"] == "cannot_start":  # its settings or files need mending first: report what ran, at once
+        return {"abl1": "a service cannot start", "decoder scenarios": "a service cannot start"}
     if facts["simulator_restarted_at_s"] is not None:  # abl1 reads truth by seq, which both runs used
         return {"abl1": "the simulator started over: the Mission Graph mixes both runs"}
     return {}
@@ -328,7 +331,7 @@ def main(argv=None) -> int:
     report = write_report(out, scorer, facts, scenarios, ablation)
     print(json.dumps(report["targets"], indent=1))
     print(f"report: {out / 'report.md'}")
-    return 0
+    return EXIT_CANNOT_START if facts["stopped"] == "cannot_start" else 0
 
 
 if __name__ == "__main__":

@@ -10,11 +10,10 @@ import functools
 import re
 from dataclasses import dataclass
 
-from proto.messages import NAME_CHARS, SCHEMA_VERSION
+from proto.messages import LIVELINESS_CHUNK, NAME_CHARS, SCHEMA_VERSION
 from proto.topics import ALL_TOPICS, Topic, status_topic
 
 ROOT = "ptp"
-LIVELINESS_CHUNK = "alive"
 _CHUNK = re.compile(NAME_CHARS, re.ASCII)  # fullmatch: "$" would also match before a final newline
 _VERSION = re.compile(r"v([0-9]+)", re.ASCII)
 _BY_NAME = {(t.service, t.name): t for t in ALL_TOPICS}
@@ -38,6 +37,12 @@ def _chunk(value: str, what: str) -> str:
     return value
 
 
+def _robot_chunk(robot: str) -> str:
+    if robot == LIVELINESS_CHUNK:  # its data keys would read as other robots' liveliness tokens
+        raise BadKey(f"robot {robot!r} is the liveliness keys' chunk, not a robot name")
+    return _chunk(robot, "robot")
+
+
 def _version_chunk() -> str:
     return f"v{SCHEMA_VERSION}"
 
@@ -49,14 +54,12 @@ def key(topic: Topic, robot: str) -> str:
 
 def pattern(topic: Topic, robot: str | None = None) -> str:
     """Key expression matching `topic` of one robot, or of every robot."""
-    robot_chunk = "*" if robot is None else _chunk(robot, "robot")
-    return "/".join((ROOT, robot_chunk, topic.service, topic.name, _version_chunk()))
+    return "/".join((ROOT, "*" if robot is None else _robot_chunk(robot), topic.service, topic.name, _version_chunk()))
 
 
 def status_pattern(robot: str | None = None) -> str:
     """Every service's status key."""
-    robot_chunk = "*" if robot is None else _chunk(robot, "robot")
-    return "/".join((ROOT, robot_chunk, "*", "status", _version_chunk()))
+    return "/".join((ROOT, "*" if robot is None else _robot_chunk(robot), "*", "status", _version_chunk()))
 
 
 def everything() -> str:
@@ -68,7 +71,8 @@ def parse(key_expr: str) -> ParsedKey:
     if len(parts) != 5 or parts[0] != ROOT or not parts[4].startswith("v"):
         raise BadKey(f"{key_expr!r} is not of the form {ROOT}/<robot>/<service>/<topic>/v<N>")
     robot, service, name = parts[1], parts[2], parts[3]
-    for value, what in ((robot, "robot"), (service, "service"), (name, "topic")):
+    _robot_chunk(robot)  # a liveliness token is no data key
+    for value, what in ((service, "service"), (name, "topic")):
         _chunk(value, what)
     version = _VERSION.fullmatch(parts[4])  # ASCII digits: str.isdigit() takes "²", which int() refuses
     if version is None:
@@ -93,12 +97,12 @@ def topic_of(key_expr: str) -> tuple[str, Topic]:
 def liveliness(robot: str, service: str) -> str:
     """A running service's token; with the schema version, so a health check counts only the
     services it can talk to."""
-    return "/".join((ROOT, LIVELINESS_CHUNK, _chunk(robot, "robot"), _chunk(service, "service"), _version_chunk()))
+    return "/".join((ROOT, LIVELINESS_CHUNK, _robot_chunk(robot), _chunk(service, "service"), _version_chunk()))
 
 
-def liveliness_pattern() -> str:
-    """Every robot's and service's token of this schema version."""
-    return f"{ROOT}/{LIVELINESS_CHUNK}/*/*/{_version_chunk()}"
+def liveliness_pattern(service: str | None = None) -> str:
+    """Every robot's token of `service` (of every service if None) of this schema version."""
+    return f"{ROOT}/{LIVELINESS_CHUNK}/*/{'*' if service is None else _chunk(service, 'service')}/{_version_chunk()}"
 
 
 def parse_liveliness(key_expr: str) -> tuple[str, str]:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from proto.arrays import JSON_BYTES, JsonBytes, NDArray
 
@@ -41,6 +41,18 @@ FrictionPerFoot = Annotated[list[Friction], Field(min_length=NUM_FEET, max_lengt
 StiffnessPerFoot = Annotated[list[Stiffness], Field(min_length=NUM_FEET, max_length=NUM_FEET)]
 NAME_CHARS = r"[A-Za-z0-9_\-]+"  # robot, service and source names: each is a key chunk too
 Name = Annotated[str, Field(min_length=1, max_length=64, pattern=f"^{NAME_CHARS}$")]
+# The chunk where liveliness keys hold what data keys hold their robot in (proto.keys): a robot of
+# that name would publish data that reads as other robots' tokens.
+LIVELINESS_CHUNK = "alive"
+
+
+def _not_the_liveliness_chunk(name: str) -> str:
+    if name == LIVELINESS_CHUNK:
+        raise ValueError(f"{LIVELINESS_CHUNK!r} is the liveliness keys' chunk, not a robot name")
+    return name
+
+
+RobotName = Annotated[Name, AfterValidator(_not_the_liveliness_chunk)]
 
 
 INT64_MAX = 2**63 - 1  # stamps and counters fit a signed 64-bit integer (SQLite, MCAP, numpy)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import re
 import shutil
 import signal
 import socket
@@ -23,7 +24,7 @@ from shared import service_logging
 from shared.atomic_file import replaced_on_success
 from shared.project_root import ROOT
 from shared.service_table import EXIT_CANNOT_START, SERVICES, ServiceSpec, spec, unknown_services
-from shared.zenoh_config import LOOPBACK
+from shared.zenoh_config import LOOPBACK, session_settings
 
 log = logging.getLogger("launcher")
 STOP_GRACE_S = 5.0
@@ -158,18 +159,35 @@ class PortTaken(RuntimeError):
     use" and be restarted without end (each restart reloading torch on shared cores)."""
 
 
+def _tcp_port(endpoint: str) -> tuple[str, int] | None:
+    """(host, port) of a TCP listen endpoint (tcp/0.0.0.0:7451#...), its wildcard host probed on
+    loopback; None for another protocol or host form (not probed)."""
+    found = re.fullmatch(r"tcp/([0-9.]+|localhost):([0-9]+)(#.*)?", endpoint)
+    if found is None:
+        return None
+    host = LOOPBACK if found.group(1) in ("0.0.0.0", "localhost") else found.group(1)
+    return host, int(found.group(2))
+
+
 def refuse_taken_ports(specs: Sequence[ServiceSpec], env: Mapping[str, str]) -> None:
-    """PortTaken if something listens on a port of the table that a service in `specs` would
-    listen on (not with PTP_ZENOH_LISTEN, which gives them other ports). A connect, not a bind:
-    a port a stopped stack left in TIME_WAIT is free to take."""
-    if "PTP_ZENOH_LISTEN" in env:
-        return
+    """PortTaken if something listens where a service in `specs` would listen (its endpoints as
+    its session will have them: the table's port, or PTP_ZENOH_LISTEN's; none for a client), or
+    if PTP_ZENOH_LISTEN gives several of them one fixed port. A connect, not a bind: a port a
+    stopped stack left in TIME_WAIT is free to take."""
+    listen = {s.name: [p for e in session_settings(s.port, env)["listen"] or [] if (p := _tcp_port(e))] for s in specs}
+    fixed = sorted({port for ports in listen.values() for _, port in ports if port})
+    if "PTP_ZENOH_LISTEN" in env and len(specs) > 1 and fixed:
+        raise PortTaken(
+            f"PTP_ZENOH_LISTEN gives all {len(specs)} services started here port {', '.join(map(str, fixed))}: "
+            "start one service per `ptp up` with it, or leave it unset for the table's ports"
+        )
     taken = []
-    for s in specs:
-        with socket.socket() as probe:
-            probe.settimeout(0.5)
-            if probe.connect_ex((LOOPBACK, s.port)) == 0:
-                taken.append(f"{s.port} ({s.name})")
+    for name, ports in listen.items():
+        for host, port in ports:
+            with socket.socket() as probe:
+                probe.settimeout(0.5)
+                if port and probe.connect_ex((host, port)) == 0:
+                    taken.append(f"{port} ({name})")
     if taken:
         raise PortTaken(
             f"port {', '.join(taken)} already taken: another `ptp up`, or a service run alone? (`ptp status` "

@@ -46,46 +46,42 @@ def _summary(message: m.Message) -> dict:
     return walk(message.model_dump())
 
 
-def _key_exprs_of_ptp() -> list[str]:
-    """Every key a ptp topic, status or liveliness token can have, as key expressions (any robot).
-    The tokens are each service's, not keys.liveliness_pattern()'s any service: with the robot a
-    wildcard, that would take a misspelled `ptp/*/decodr/estimate/v3` for robot decodr's token."""
-    placeholder = "ROBOT"  # no service's name: the chunk that stands for the robot in a token's key
-    return [
-        *(keys.pattern(topic) for topic in t.ALL_TOPICS),
-        *(keys.pattern(s.status_topic) for s in SERVICES),
-        *(
-            "/".join(
-                "*" if chunk == placeholder else chunk for chunk in keys.liveliness(placeholder, s.name).split("/")
-            )
-            for s in SERVICES
-        ),
-    ]
+def _data_key_exprs() -> list[str]:
+    """Every key a ptp topic or status can have, as key expressions (any robot): what a subscriber
+    can hear. Liveliness tokens are not samples: `ptp status` lists them."""
+    return [*(keys.pattern(topic) for topic in t.ALL_TOPICS), *(keys.pattern(s.status_topic) for s in SERVICES)]
 
 
 def _nearest_keys(key_expr: str) -> list[str]:
     """The topic and status keys most like `key_expr`, of its robot where it names one."""
+    topics = (*t.ALL_TOPICS, *(s.status_topic for s in SERVICES))
     parts = key_expr.split("/")
-    robot = parts[1] if len(parts) > 1 else None
     try:
-        candidates = [keys.pattern(topic, robot) for topic in (*t.ALL_TOPICS, *(s.status_topic for s in SERVICES))]
-    except keys.BadKey:  # a wildcard (or no name) in the robot's place: every robot's
-        candidates = [keys.pattern(topic) for topic in (*t.ALL_TOPICS, *(s.status_topic for s in SERVICES))]
+        candidates = [keys.pattern(topic, parts[1]) for topic in topics]
+    except (IndexError, keys.BadKey):  # no robot, or a wildcard in its place: every robot's
+        candidates = [keys.pattern(topic) for topic in topics]
     return difflib.get_close_matches(key_expr, candidates, n=3, cutoff=0.6)
 
 
 def refuse_what_no_ptp_key_matches(key_expr: str) -> None:
-    """A ValueError for a key expression that intersects no key of this schema version's topics,
-    statuses and liveliness tokens (a misspelled service or topic, another schema version, no
-    version chunk): listened to, nothing would ever arrive. zenoh.ZError for an invalid one."""
+    """A ValueError for a key expression that intersects no key of this schema version's topics
+    and statuses (a misspelled service or topic, another schema version, no version chunk, only
+    liveliness tokens): listened to, nothing would ever arrive. zenoh.ZError for an invalid one."""
     asked = zenoh.KeyExpr(key_expr)
-    if any(asked.intersects(zenoh.KeyExpr(known)) for known in _key_exprs_of_ptp()):
+    tokens = [zenoh.KeyExpr(keys.liveliness_pattern(s.name)) for s in SERVICES]  # each service's: any
+    # service's would take ptp/*/decodr/estimate/v3 for robot decodr's token
+    robot_chunk = key_expr.split("/")[1:2]
+    if robot_chunk != [keys.LIVELINESS_CHUNK] and any(  # no robot is named so: only tokens are there
+        asked.intersects(zenoh.KeyExpr(known)) for known in _data_key_exprs()
+    ):
         return
-    nearest = _nearest_keys(key_expr)
-    hint = f"did you mean {' or '.join(nearest)}?" if nearest else f"{keys.everything()} matches every one"
+    if robot_chunk == [keys.LIVELINESS_CHUNK] or any(asked.intersects(token) for token in tokens):
+        hint = "liveliness tokens are not messages: `ptp status` lists who is alive"
+    else:
+        nearest = _nearest_keys(key_expr)
+        hint = f"did you mean {' or '.join(nearest)}?" if nearest else f"{keys.everything()} matches every one"
     raise ValueError(
-        f"{key_expr} matches no key of a v{SCHEMA_VERSION} ptp topic, status or liveliness token, "
-        f"so nothing would arrive ({hint})"
+        f"{key_expr} matches no key of a v{SCHEMA_VERSION} ptp topic or status, so nothing would arrive ({hint})"
     )
 
 
@@ -261,23 +257,12 @@ def _operator_header() -> m.Header:
     return m.Header(stamp_ns=0, seq=0, source="operator")
 
 
-def refuse_beyond_the_simulators_limits(vx: float, vy: float, yaw_rate: float) -> None:
-    """A ValueError for a command the simulator would refuse (beyond the A1 controller's limits,
-    the robot falls): refused here, it is not reported as sent."""
-    from services.simulator.command_schedules import COMMAND_LIMITS  # numpy only, not pybullet
-
-    for name, value, limit, unit in zip(
-        ("vx", "vy", "yaw_rate"), (vx, vy, yaw_rate), COMMAND_LIMITS, ("m/s", "m/s", "rad/s"), strict=True
-    ):
-        if abs(value) > limit:
-            raise ValueError(
-                f"{name} {value} is beyond what the simulator's robot can do (|{name}| <= {limit} {unit}): "
-                "the simulator would refuse it; nothing sent"
-            )
-
-
 def cmd_command(args) -> None:
-    refuse_beyond_the_simulators_limits(args.vx, args.vy, args.yaw_rate)
+    from services.simulator.command_schedules import beyond_the_limits  # numpy only, not pybullet
+
+    why = beyond_the_limits(args.vx, args.vy, args.yaw_rate)
+    if why is not None:  # refused here, it is not reported as sent
+        raise ValueError(f"{why}: the simulator would refuse it; nothing sent")
     msg = m.VelocityCommand(header=_operator_header(), vx=args.vx, vy=args.vy, yaw_rate=args.yaw_rate)
     key = _send(t.COMMAND, msg, args.robot)
     print(

@@ -13,8 +13,11 @@ Reason = str | tuple[str, str]
 class RateLimitedLog:
     """At most one line per reason every `period_s`, with how many were suppressed."""
 
-    def __init__(self, logger: logging.Logger, period_s: float = 5.0, clock=time.monotonic):
+    def __init__(self, logger: logging.Logger, period_s: float = 5.0, clock=time.monotonic, max_reasons: int = 1024):
         self._logger, self._period, self._clock = logger, period_s, clock
+        # Bounded, as a reason per source is (a stream of new robot names must not grow it): the
+        # one longest unsaid is dropped, and is said at once should it come back.
+        self._max_reasons = max_reasons
         self._last: dict[Reason, tuple[float, int]] = {}
 
     def forget_source(self, source: str) -> None:
@@ -39,6 +42,9 @@ class RateLimitedLog:
         if now - last >= self._period:
             extra = f" ({suppressed} more suppressed)" if suppressed else ""
             self._logger.log(level, "%s%s", message, extra, exc_info=exc_info)
+            self._last.pop(reason, None)  # re-inserted: the dict runs from longest to most recently said
             self._last[reason] = (now, 0)
+            if len(self._last) > self._max_reasons:
+                del self._last[next(iter(self._last))]
         else:
             self._last[reason] = (last, suppressed + 1)

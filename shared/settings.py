@@ -9,7 +9,7 @@ from contextlib import contextmanager
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from proto.messages import Name
+from proto.messages import RobotName
 from shared import service_logging
 from shared.service_table import SERVICES
 
@@ -26,7 +26,7 @@ class ServiceSettings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="PTP_", extra="forbid")
 
-    robot: Name = DEFAULT_ROBOT
+    robot: RobotName = DEFAULT_ROBOT
     log_level: str = "INFO"
     # The container health check hears a status within what its timeout leaves (healthcheck.py):
     # a longer period would fail it on a healthy service.
@@ -115,7 +115,9 @@ def refuse_unknown_process_environment(environ: Mapping[str, str]) -> None:
         upper = var.upper()
         # Exact: Zenoh's and the log's variables are read as written, in capitals.
         if upper.startswith("PTP_") and not upper.startswith(services) and var not in PROCESS_VARIABLES:
-            close = difflib.get_close_matches(upper, [*sorted(PROCESS_VARIABLES), *_with_a_services_prefix(upper)], n=1)
+            # Cutoff 0.75: the names share PTP_, so the default 0.6 took PTP_ROBOT for PTP_LOG_FORMAT.
+            candidates = [*sorted(PROCESS_VARIABLES), *_with_a_services_prefix(upper)]
+            close = difflib.get_close_matches(upper, candidates, n=1, cutoff=0.75)
             hint = f" (did you mean {close[0]}?)" if close else ""
             raise ValueError(f"{var} names nothing ptp reads{hint}")
     service_logging.log_format(environ)
@@ -129,8 +131,9 @@ def _with_a_services_prefix(var: str) -> list[str]:
         prefix = f"PTP_{s.name.upper()}_"
         # Where the misspelled prefix ends: a letter dropped, added or changed, or two.
         ratio, cut = max((difflib.SequenceMatcher(None, var[:k], prefix).ratio(), k) for k in range(4, len(prefix) + 3))
-        if ratio >= 0.85:
-            mended.append(prefix + var[cut:])
+        rest = var[cut:].lstrip("_-")  # PTP_INFERENCE-BACKEND: the separator was the slip
+        if ratio >= 0.85 and len(rest) >= 3:  # a setting's name, not the end of a longer prefix (PTP_TRAINERS)
+            mended.append(prefix + rest)
     return mended
 
 

@@ -410,7 +410,7 @@ def test_iou_per_period_counts_from_the_first_frame_and_leaves_out_a_sliver_at_t
     [
         ("duration", None, set()),
         ("wall_clock_limit", None, set()),
-        ("cannot_start", None, set()),
+        ("cannot_start", None, {"abl1", "decoder scenarios"}),
         ("interrupted", None, {"abl1", "decoder scenarios"}),
         ("simulator_restarted", 12.0, {"abl1"}),
         ("wall_clock_limit", 12.0, {"abl1"}),  # both at once: the graph still mixes two runs

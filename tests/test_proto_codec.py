@@ -302,6 +302,21 @@ def test_bytes_in_the_json_form_are_standard_base64_as_foxglove_reads_them_and_e
     # The schemas say so, for every bytes field a tool outside Python meets.
     for message_type in ALL:
         text = json.dumps(message_type.model_json_schema())
-        assert "base64url" not in text
+        assert "base64url" not in text and '"format": "binary"' not in text  # a plain bytes field is neither
     assert NDArray.model_json_schema()["properties"]["data"]["contentEncoding"] == "base64"
     assert m.ModelWeights.model_json_schema()["properties"]["state"]["contentEncoding"] == "base64"
+
+
+def test_no_robot_may_take_the_liveliness_chunk_for_its_name():
+    """ptp/alive/decoder/foothold/v3 would read as robot decoder's foothold-service token."""
+    from proto import keys
+    from proto import topics as t
+    from shared.settings import ServiceSettings
+
+    for build in (lambda: keys.key(t.FOOTHOLD, "alive"), lambda: keys.liveliness("alive", "decoder")):
+        with pytest.raises(keys.BadKey, match="'alive' is the liveliness keys' chunk"):
+            build()
+    with pytest.raises(keys.BadKey):
+        keys.topic_of(keys.liveliness("robot0", "decoder"))
+    with pytest.raises(ValueError, match="'alive' is the liveliness keys' chunk, not a robot name"):
+        ServiceSettings(robot="alive")

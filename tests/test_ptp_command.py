@@ -63,13 +63,18 @@ def test_a_key_expression_far_from_every_ptp_key_is_pointed_to_all_of_them(capsy
         *(keys.pattern(topic) for topic in t.ALL_TOPICS),
         *(keys.key(s.status_topic, "robot0") for s in SERVICES),
         keys.status_pattern(),
-        keys.liveliness_pattern(),
-        keys.liveliness("robot0", "decoder"),
-        *(keys.liveliness("robot1", s.name) for s in SERVICES),
     ],
 )
 def test_a_key_expression_some_ptp_key_can_match_is_taken(key_expr):
     ptp_command.refuse_what_no_ptp_key_matches(key_expr)
+
+
+@pytest.mark.parametrize(
+    "key_expr", [keys.liveliness_pattern(), keys.liveliness("robot0", "decoder"), "ptp/alive/*/decodr/**"]
+)
+def test_liveliness_keys_are_pointed_to_ptp_status_for_a_subscriber_never_hears_them(key_expr, capsys):
+    err = _refused(["echo", key_expr, "--timeout", "30"], capsys)
+    assert err.endswith("(liveliness tokens are not messages: `ptp status` lists who is alive)")
 
 
 @pytest.mark.parametrize(
@@ -148,3 +153,13 @@ def test_ptp_status_help_says_what_its_exit_status_means(capsys):
         ptp_command.main(["status", "--help"])
     assert exit_.value.code == 0
     assert "Exits 1 when no ptp service or router is reachable" in " ".join(capsys.readouterr().out.split())
+
+
+@pytest.mark.parametrize(
+    "variable", ["PTP_", "PTP_X", "PTP_INFERENCE", "PTP_TRAINERS", "PTP_ROBOT", "PTP_SELF_STORE_PATH"]
+)
+def test_a_variable_like_no_name_ptp_reads_gets_no_hint(variable):
+    from shared.settings import refuse_unknown_process_environment
+
+    with pytest.raises(ValueError, match=f"^{variable} names nothing ptp reads$"):
+        refuse_unknown_process_environment({variable: "1"})

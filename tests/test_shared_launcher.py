@@ -24,6 +24,15 @@ def test_a_port_of_the_table_that_something_listens_on_is_refused_before_anythin
         with pytest.raises(PortTaken, match=f"^port {port} \\(decoder\\) already taken: another `ptp up`"):
             refuse_taken_ports([decoder], {})
         refuse_taken_ports([decoder], {"PTP_ZENOH_LISTEN": "tcp/127.0.0.1:0"})  # its own ports: not the table's
+        refuse_taken_ports([decoder], {"PTP_ZENOH_MODE": "client"})  # a client listens on none
+        with pytest.raises(PortTaken, match=f"^port {port} \\(decoder\\) already taken"):  # the one it is given
+            refuse_taken_ports([decoder], {"PTP_ZENOH_LISTEN": f"tcp/0.0.0.0:{port}"})
+
+
+def test_one_fixed_listen_port_for_several_services_is_refused():
+    specs = [spec("decoder"), spec("inference")]
+    with pytest.raises(PortTaken, match="PTP_ZENOH_LISTEN gives all 2 services started here port 7999: start one"):
+        refuse_taken_ports(specs, {"PTP_ZENOH_LISTEN": "tcp/127.0.0.1:7999"})
 
 
 def test_ptp_up_beside_a_running_stack_exits_2_at_once_starting_nothing(monkeypatch, capfd):

@@ -627,6 +627,17 @@ def test_rate_limited_log_says_one_line_per_reason_per_period_and_a_forgotten_so
     assert caplog.messages == ["gap:r1", "gap:r2", "gap:r2 again", "gap:r1 later (2 more suppressed)"]
 
 
+def test_rate_limited_log_keeps_at_most_its_bound_of_reasons_dropping_the_longest_unsaid(caplog):
+    from shared.rate_limited_log import RateLimitedLog
+
+    limited = RateLimitedLog(logging.getLogger("probe"), period_s=5.0, clock=lambda: 0.0, max_reasons=2)
+    with caplog.at_level(logging.WARNING):
+        for robot in ("r1", "r2", "r3", "r3", "r2", "r1"):  # r1 dropped for r3, then said again at once
+            limited.warning(("gap", robot), f"gap:{robot}")
+    assert caplog.messages == ["gap:r1", "gap:r2", "gap:r3", "gap:r1"]
+    assert len(limited._last) == 2
+
+
 def test_a_source_starting_over_on_every_message_is_logged_once_a_period_per_key(caplog):
     """A replay beside the live stream restarts a key on each replayed message: each is counted
     and told to the core, but a line per key every few seconds, at info (it is what a relaunch does)."""

@@ -77,6 +77,9 @@ def test_launcher_restarts_a_crashing_service_with_back_off(tmp_path, monkeypatc
     (tmp_path / "decoder.log").write_bytes(b"an old run's lines\n" * 500)  # beyond the cap: set aside at start
     taken = free_port()
     holder = peer(taken, [])  # the decoder's listen port is taken: its session cannot open, exit 1
+    # Taken after the launcher looked (refuse_taken_ports would refuse it before): as a port is
+    # that another program takes while the stack runs.
+    monkeypatch.setattr(launcher_module, "refuse_taken_ports", lambda specs, env: None)
     launcher = Launcher(["decoder"], env=peer_env(taken, []), log_dir=tmp_path)
     th = launcher.start()
     try:
@@ -111,6 +114,7 @@ def test_the_launcher_says_when_it_starts_stopping_and_when_all_have_stopped(tmp
         lambda s: ["python", "-c", (ignore if s.name == "decoder" else "") + script],
     )
     caplog.set_level(logging.INFO, logger="launcher")
+    monkeypatch.setattr(launcher_module, "refuse_taken_ports", lambda specs, env: None)  # stand-ins listen on none
     launcher = Launcher(["decoder", "inference"], log_dir=tmp_path)
     th = launcher.start()
     try:

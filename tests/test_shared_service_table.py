@@ -83,6 +83,7 @@ def test_launcher_runs_the_table_command_for_each_service(monkeypatch, tmp_path)
 
     monkeypatch.setattr(launcher_module.subprocess, "Popen", Started)
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(launcher_module, "refuse_taken_ports", lambda specs, env: None)  # a stack may run here
     for p in Launcher().processes:
         p.start()
     assert [cmd for cmd, _ in started] == [[sys.executable, "-m", s.module] for s in SERVICES]

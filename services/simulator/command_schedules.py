@@ -11,6 +11,16 @@ import numpy as np
 COMMAND_LIMITS = (1.3, 0.6, 1.0)
 
 
+def beyond_the_limits(vx: float, vy: float, yaw_rate: float) -> str | None:
+    """What of a command is beyond COMMAND_LIMITS, said in a phrase; None for one the robot can do."""
+    for name, value, limit, unit in zip(
+        ("vx", "vy", "yaw_rate"), (vx, vy, yaw_rate), COMMAND_LIMITS, ("m/s", "m/s", "rad/s"), strict=True
+    ):
+        if abs(value) > limit:
+            return f"{name} {value} is beyond what the simulator's robot can do (|{name}| <= {limit} {unit})"
+    return None
+
+
 @dataclass(frozen=True)
 class CommandRanges:
     """Uniform sampling ranges of the decoder's training data (paper Sec. IV-A: vx and vy within

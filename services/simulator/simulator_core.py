@@ -30,7 +30,7 @@ from proto.messages import (
     VelocityCommand,
 )
 from services.simulator import onboard_camera
-from services.simulator.command_schedules import COMMAND_LIMITS
+from services.simulator.command_schedules import beyond_the_limits
 from services.simulator.simulation import CONTROL_DT, Simulation, StepResult
 from shared.service_core import Envelope, HeaderFactory, ServiceCore
 
@@ -91,14 +91,10 @@ class SimulatorCore(ServiceCore):
         if not isinstance(msg, VelocityCommand):
             raise TypeError(f"simulator reads velocity commands and their release only, got {type(msg).__name__}")
         command = np.array([msg.vx, msg.vy, msg.yaw_rate])
-        if np.any(np.abs(command) > COMMAND_LIMITS):
+        why = beyond_the_limits(msg.vx, msg.vy, msg.yaw_rate)
+        if why is not None:
             self.commands_rejected += 1
-            log.warning(
-                "rejected velocity command (vx=%.2f, vy=%.2f, yaw_rate=%.2f): beyond the A1's limits "
-                "|vx| <= %.1f m/s, |vy| <= %.1f m/s, |yaw_rate| <= %.1f rad/s; keeping the previous command",
-                *command,
-                *COMMAND_LIMITS,
-            )
+            log.warning("rejected velocity command: %s; keeping the previous command", why)
             return []
         self.commands_received += 1
         if self.override is None:  # a teleop's stream of commands: its start, not every one

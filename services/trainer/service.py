@@ -38,7 +38,7 @@ class Settings(TorchServiceSettings):
     # NoDecode: PTP_TRAINER_HIDDEN reaches _widths_from_text as written, not as JSON only.
     # The paper's sizes, kept with the 14-d filter-bank features too, though its 32 then compresses
     # nothing: trained briefly and with weight decay the network does not reach the identity, and
-    # narrower ones did no better in make bench's vision proxy (GMM mask IoU 0.870 at 128,32,128,
+    # narrower ones did the same, within noise, in make bench's vision proxy (GMM mask IoU 0.870 at 128,32,128,
     # 0.873 at 64,8,64 and at 32,4,32; friction error 0.063, 0.062, 0.064).
     hidden: Annotated[tuple[Width, Width, Width], NoDecode] = Field(
         default=HIDDEN,
