@@ -14,7 +14,7 @@ from pathlib import Path
 from proto import keys
 from proto.messages import ALL_MESSAGES, SCHEMA_VERSION
 from proto.topics import ALL_TOPICS, status_topic
-from proto.wire_format import FRAME_LAYOUT, QUERY_LAYOUT, SCHEMA_FORM
+from proto.wire_format import FRAME_LAYOUT, QUERY_LAYOUT, SCHEMA_FORM, json_schema
 
 SCHEMA_DIR = Path(__file__).resolve().parent / "schema"
 
@@ -22,8 +22,7 @@ SCHEMA_DIR = Path(__file__).resolve().parent / "schema"
 def rendered() -> dict[str, str]:
     """File name -> content, exactly as written."""
     files = {
-        f"{t.__name__}.schema.json": json.dumps(t.model_json_schema(), indent=2, sort_keys=True) + "\n"
-        for t in ALL_MESSAGES
+        f"{t.__name__}.schema.json": json.dumps(json_schema(t), indent=2, sort_keys=True) + "\n" for t in ALL_MESSAGES
     }
     status = status_topic("*")
     index = {

@@ -20,6 +20,9 @@ SCHEMA_VERSION = 3
 NUM_FEET = 4
 FOOT_NAMES = ("FR", "FL", "RR", "RL")
 NUM_JOINTS = 12
+# The order of every per-foot and per-joint list, for readers outside Python (the schemas say it).
+FOOT_ORDER = ", ".join(FOOT_NAMES)
+JOINT_ORDER = f"hip abduction, hip flexion, knee for each foot in turn ({FOOT_ORDER})"
 CONTROL_PERIOD_NS = 20_000_000  # proprioception's stamp step: the robot's 50 Hz control loop
 
 FRICTION_MIN, FRICTION_MAX = 0.0, 1.0
@@ -131,12 +134,16 @@ class Proprioception(Message):
     base_linear_velocity: Vec3 = Field(description="base frame, m/s")
     base_angular_velocity: Vec3 = Field(description="base frame, rad/s")
     projected_gravity: Vec3 = Field(description="unit gravity in the base frame")
-    joint_position: PerJoint
-    joint_velocity: PerJoint
-    joint_target: PerJoint
-    leg_phase: PerFoot = Field(description="gait phase of each leg in [0, 1)")
-    foot_contact: Annotated[list[bool], Field(min_length=NUM_FEET, max_length=NUM_FEET)]
-    foot_position_world: Annotated[list[Vec3], Field(min_length=NUM_FEET, max_length=NUM_FEET)]
+    joint_position: PerJoint = Field(description=f"rad; {JOINT_ORDER}")
+    joint_velocity: PerJoint = Field(description=f"rad/s; {JOINT_ORDER}")
+    joint_target: PerJoint = Field(description=f"the controller's joint position targets, rad; {JOINT_ORDER}")
+    leg_phase: PerFoot = Field(description=f"gait phase of each leg in [0, 1); {FOOT_ORDER}")
+    foot_contact: Annotated[list[bool], Field(min_length=NUM_FEET, max_length=NUM_FEET)] = Field(
+        description=f"each foot touching the ground; {FOOT_ORDER}"
+    )
+    foot_position_world: Annotated[list[Vec3], Field(min_length=NUM_FEET, max_length=NUM_FEET)] = Field(
+        description=f"each foot's sole in the world frame (header frame_id), m; {FOOT_ORDER}"
+    )
     segment_start: bool = Field(
         default=False,
         description="the robot (re)started here (a start; in simulation also a fall reset or a relocation): "
@@ -147,7 +154,7 @@ class Proprioception(Message):
 class HeightSamples(Message):
     """Terrain height around each foot, relative to the foot (so sinkage is visible)."""
 
-    heights: NDArray = Field(description="float32 (4, N): terrain z minus foot z, m; NaN = no hit")
+    heights: NDArray = Field(description=f"float32 (4, N): terrain z minus foot z, m; NaN = no hit; feet {FOOT_ORDER}")
     pattern_xy: NDArray = Field(description="float32 (N, 2): sample offsets around the foot, m")
 
     @model_validator(mode="after")
@@ -243,9 +250,11 @@ class CameraFrame(Message):
 class GroundTruthFeet(Message):
     """Terrain parameters under each foot (in swing: under the foot's projection)."""
 
-    friction: FrictionPerFoot
-    stiffness: StiffnessPerFoot
-    material_id: Annotated[list[int], Field(min_length=NUM_FEET, max_length=NUM_FEET)]
+    friction: FrictionPerFoot = Field(description=f"{FOOT_ORDER}")
+    stiffness: StiffnessPerFoot = Field(description=f"{FOOT_ORDER}")
+    material_id: Annotated[list[int], Field(min_length=NUM_FEET, max_length=NUM_FEET)] = Field(
+        description=f"{FOOT_ORDER}"
+    )
 
 
 class GroundTruthImage(Message):
@@ -270,16 +279,16 @@ class GroundTruthImage(Message):
 
 
 class DecoderEstimate(Message):
-    friction: FrictionPerFoot
-    stiffness: StiffnessPerFoot
+    friction: FrictionPerFoot = Field(description=f"{FOOT_ORDER}")
+    stiffness: StiffnessPerFoot = Field(description=f"{FOOT_ORDER}")
     valid: bool = Field(description="false until the history window holds data")
-    gate_friction: PerFoot = Field(description="weight of the proprioception-only path, per foot")
-    gate_stiffness: PerFoot
+    gate_friction: PerFoot = Field(description=f"weight of the proprioception-only path; {FOOT_ORDER}")
+    gate_stiffness: PerFoot = Field(description=f"weight of the proprioception-only path; {FOOT_ORDER}")
 
 
 class FootholdLabel(Message):
-    foot: Annotated[int, Field(ge=0, lt=NUM_FEET)]
-    position_world: Vec3
+    foot: Annotated[int, Field(ge=0, lt=NUM_FEET)] = Field(description=f"index into {FOOT_ORDER}")
+    position_world: Vec3 = Field(description="the foot's sole in the world frame (header frame_id), m")
     friction: Friction
     stiffness: Stiffness
     radius: Annotated[float, Field(gt=0.0, le=0.5)] = Field(description="contact footprint radius, m")

@@ -28,6 +28,7 @@ from mcap.writer import MCAP0_MAGIC, Writer
 from proto import keys
 from proto.messages import Message, ServiceStatus
 from proto.topics import Topic
+from proto.wire_format import json_schema
 from shared.bus import Bus
 from shared.codec import DecodeError, Frame, decode_envelope, encode
 
@@ -196,7 +197,7 @@ class McapRecorder:
 
     def _channel(self, key: str, message_type: type[Message]) -> int:
         if message_type not in self._schemas:
-            schema = json.dumps(message_type.model_json_schema()).encode()
+            schema = json.dumps(json_schema(message_type)).encode()
             self._schemas[message_type] = self._writer.register_schema(
                 name=message_type.__name__, encoding="jsonschema", data=schema
             )

@@ -63,7 +63,14 @@ def one_line_reason(exc: BaseException) -> str:
 
 
 def _cannot_start(name: str, exc: BaseException, code: int):
-    print(f"{name}: cannot start: {one_line_reason(exc)}", file=sys.stderr, flush=True)
+    # "cannot start" is for what a restart cannot mend (exit 2); a session that cannot open yet (a
+    # router not up, a port still held) may open on the restart its launcher or Docker makes.
+    what = (
+        "cannot start"
+        if code == service_table.EXIT_CANNOT_START
+        else "cannot open its Zenoh session yet (exit 1: to be restarted)"
+    )
+    print(f"{name}: {what}: {one_line_reason(exc)}", file=sys.stderr, flush=True)
     log.debug("%s: startup failure", name, exc_info=exc)
     raise SystemExit(code)
 

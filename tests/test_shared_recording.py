@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import itertools
+import json
 import time
 
 import pytest
@@ -13,6 +14,7 @@ from mcap.reader import make_reader
 from proto import keys
 from proto import messages as m
 from proto import topics as t
+from proto.export_schema import SCHEMA_DIR
 from proto.topics import ALL_TOPICS, status_topic
 from shared.bus import InMemoryBus
 from shared.codec import decode_envelope, encode
@@ -54,6 +56,10 @@ def test_record_and_read_back_every_topic_in_order(tmp_path):
         summary = make_reader(f).get_summary()
     schemas = {s.name: s.encoding for s in summary.schemas.values()}
     assert schemas["CameraFrame"] == "jsonschema"  # Foxglove decodes JSON with a JSON Schema
+    # The schemas a recording embeds are those proto/schema/ ships, their draft named.
+    for schema in summary.schemas.values():
+        shipped = json.loads((SCHEMA_DIR / f"{schema.name}.schema.json").read_text())
+        assert json.loads(schema.data) == shipped and shipped["$schema"].endswith("/draft/2020-12/schema")
     assert {c.message_encoding for c in summary.channels.values()} == {"json"}
 
 

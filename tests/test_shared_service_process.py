@@ -90,7 +90,8 @@ def test_launcher_restarts_a_crashing_service_with_back_off(tmp_path, monkeypatc
         p = launcher.processes[0]
         assert p.backoff_s >= 4.0 and not p.given_up  # doubled after each crash
         log = (tmp_path / "decoder.log").read_text()
-        assert "decoder: cannot start" in log and "is another decoder running?" in log
+        assert "decoder: cannot open its Zenoh session yet (exit 1: to be restarted)" in log
+        assert "is another decoder running?" in log
         assert "an old run's lines" not in log and (tmp_path / "decoder.log.1").read_bytes().count(b"old run") == 500
     finally:
         launcher.request_stop()
