@@ -5,7 +5,7 @@ MAGIC = b"PTP\x01"  # "PTP" and the frame layout's version
 # The layout in one line.
 FRAME_LAYOUT = (
     "Zenoh payload: the bytes of the message's largest array alone (empty without arrays; which array that is "
-    "depends on the sizes: a CameraFrame's float32 depth, not its uint8 image, so find it by offset -1); "
+    "depends on the sizes: a CameraFrame's float32 depth where it has one, not its uint8 image, so find it by offset -1); "
     f"Zenoh attachment: {MAGIC!r} | u32 LE body length | msgpack [type name, fields] | the other arrays' bytes; "
     "fields is a msgpack map of field name to value, nested models maps too, every field written (a writer may "
     "leave out those with a default in the schema); floats are msgpack float64, within float32's range; "

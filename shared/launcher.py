@@ -159,14 +159,30 @@ class PortTaken(RuntimeError):
     use" and be restarted without end (each restart reloading torch on shared cores)."""
 
 
-def _tcp_port(endpoint: str) -> tuple[str, int] | None:
-    """(host, port) of a TCP listen endpoint (tcp/0.0.0.0:7451#...), its wildcard host probed on
-    loopback; None for another protocol or host form (not probed)."""
-    found = re.fullmatch(r"tcp/([0-9.]+|localhost):([0-9]+)(#.*)?", endpoint)
+def _listen_port(endpoint: str) -> tuple[int | None, tuple[int, str] | None]:
+    """The port of a listen endpoint (None for a form without one), and where to probe it on this
+    host: (address family, address) for a loopback or wildcard host, None for any other (a probe of
+    another address may be answered by something on the way, not by a listener here)."""
+    found = re.fullmatch(r"(tcp|udp|quic|tls)/(.+):([0-9]+)(#.*)?", endpoint)
     if found is None:
-        return None
-    host = LOOPBACK if found.group(1) in ("0.0.0.0", "localhost") else found.group(1)
-    return host, int(found.group(2))
+        return None, None
+    protocol, host, port = found.group(1), found.group(2), int(found.group(3))
+    if protocol != "tcp":
+        return port, None
+    if host in ("0.0.0.0", "localhost") or host.startswith("127."):
+        return port, (socket.AF_INET, LOOPBACK)
+    if host in ("[::]", "[::1]"):
+        return port, (socket.AF_INET6, "::1")
+    return port, None
+
+
+def _listening(family: int, address: str, port: int) -> bool:
+    with socket.socket(family) as probe:
+        probe.settimeout(0.5)
+        try:
+            return probe.connect_ex((address, port)) == 0
+        except OSError:  # no IPv6 here, say: nothing listens there
+            return False
 
 
 def refuse_taken_ports(specs: Sequence[ServiceSpec], env: Mapping[str, str]) -> None:
@@ -174,20 +190,19 @@ def refuse_taken_ports(specs: Sequence[ServiceSpec], env: Mapping[str, str]) -> 
     its session will have them: the table's port, or PTP_ZENOH_LISTEN's; none for a client), or
     if PTP_ZENOH_LISTEN gives several of them one fixed port. A connect, not a bind: a port a
     stopped stack left in TIME_WAIT is free to take."""
-    listen = {s.name: [p for e in session_settings(s.port, env)["listen"] or [] if (p := _tcp_port(e))] for s in specs}
-    fixed = sorted({port for ports in listen.values() for _, port in ports if port})
+    listen = {s.name: [_listen_port(e) for e in session_settings(s.port, env)["listen"] or []] for s in specs}
+    fixed = sorted({port for ports in listen.values() for port, _ in ports if port})
     if "PTP_ZENOH_LISTEN" in env and len(specs) > 1 and fixed:
         raise PortTaken(
             f"PTP_ZENOH_LISTEN gives all {len(specs)} services started here port {', '.join(map(str, fixed))}: "
             "start one service per `ptp up` with it, or leave it unset for the table's ports"
         )
-    taken = []
-    for name, ports in listen.items():
-        for host, port in ports:
-            with socket.socket() as probe:
-                probe.settimeout(0.5)
-                if port and probe.connect_ex((host, port)) == 0:
-                    taken.append(f"{port} ({name})")
+    taken = [
+        f"{port} ({name})"
+        for name, ports in listen.items()
+        for port, where in ports
+        if port and where is not None and _listening(*where, port)
+    ]
     if taken:
         raise PortTaken(
             f"port {', '.join(taken)} already taken: another `ptp up`, or a service run alone? (`ptp status` "
@@ -281,7 +296,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     service_logging.configure("launcher")
     try:
         launcher = Launcher(args.services, log_dir=args.log_dir)
-    except PortTaken as exc:
+    except (PortTaken, ValueError) as exc:  # ValueError: a PTP_ZENOH_MODE the services would refuse too
         log.error("cannot start: %s", exc)
         raise SystemExit(EXIT_CANNOT_START) from None
     signal.signal(signal.SIGTERM, lambda *_: launcher.request_stop())

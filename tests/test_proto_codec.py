@@ -316,7 +316,7 @@ def test_no_robot_may_take_the_liveliness_chunk_for_its_name():
     for build in (lambda: keys.key(t.FOOTHOLD, "alive"), lambda: keys.liveliness("alive", "decoder")):
         with pytest.raises(keys.BadKey, match="'alive' is the liveliness keys' chunk"):
             build()
-    with pytest.raises(keys.BadKey):
-        keys.topic_of(keys.liveliness("robot0", "decoder"))
+    with pytest.raises(keys.BadKey, match="'alive' is the liveliness keys' chunk"):
+        keys.topic_of("ptp/alive/decoder/foothold/v3")  # before, robot alive's foothold
     with pytest.raises(ValueError, match="'alive' is the liveliness keys' chunk, not a robot name"):
         ServiceSettings(robot="alive")

@@ -29,10 +29,33 @@ def test_a_port_of_the_table_that_something_listens_on_is_refused_before_anythin
             refuse_taken_ports([decoder], {"PTP_ZENOH_LISTEN": f"tcp/0.0.0.0:{port}"})
 
 
-def test_one_fixed_listen_port_for_several_services_is_refused():
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1:7999", "tcp/[::]:7999", "tcp/myhost:7999#iface=lo"])
+def test_one_fixed_listen_port_for_several_services_is_refused(endpoint):
     specs = [spec("decoder"), spec("inference")]
     with pytest.raises(PortTaken, match="PTP_ZENOH_LISTEN gives all 2 services started here port 7999: start one"):
-        refuse_taken_ports(specs, {"PTP_ZENOH_LISTEN": "tcp/127.0.0.1:7999"})
+        refuse_taken_ports(specs, {"PTP_ZENOH_LISTEN": endpoint})
+
+
+@pytest.mark.parametrize(
+    "endpoint", ["tcp/999.1.1.1:7999", "tcp/10.255.255.1:7999", "tcp/[::1]:7999", "udp/0.0.0.0:7999"]
+)
+def test_a_listen_endpoint_that_is_not_this_hosts_loopback_is_not_probed_and_raises_nothing(endpoint):
+    refuse_taken_ports([spec("decoder")], {"PTP_ZENOH_LISTEN": endpoint})  # nothing listens on ::1:7999 either
+
+
+def test_ptp_up_with_a_zenoh_mode_the_services_refuse_says_so_in_a_line(monkeypatch, capfd):
+    monkeypatch.setenv("PTP_ZENOH_MODE", "router")
+    root = logging.getLogger()
+    saved = root.handlers[:], root.level
+    try:
+        with pytest.raises(SystemExit) as exit_:
+            launcher_module.main(["decoder", "--no-status"])
+    finally:
+        root.handlers[:], _ = saved
+        root.setLevel(saved[1])
+    assert exit_.value.code == EXIT_CANNOT_START
+    err = capfd.readouterr().err
+    assert "msg=cannot start: PTP_ZENOH_MODE must be 'peer' or 'client', not 'router'" in err and "Traceback" not in err
 
 
 def test_ptp_up_beside_a_running_stack_exits_2_at_once_starting_nothing(monkeypatch, capfd):
