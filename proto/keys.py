@@ -10,7 +10,7 @@ import functools
 import re
 from dataclasses import dataclass
 
-from proto.messages import LIVELINESS_CHUNK, NAME_CHARS, SCHEMA_VERSION
+from proto.messages import LIVELINESS_CHUNK, NAME_CHARS, SCHEMA_VERSION, not_the_liveliness_chunk
 from proto.topics import ALL_TOPICS, Topic, status_topic
 
 ROOT = "ptp"
@@ -38,8 +38,10 @@ def _chunk(value: str, what: str) -> str:
 
 
 def _robot_chunk(robot: str) -> str:
-    if robot == LIVELINESS_CHUNK:  # its data keys would read as other robots' liveliness tokens
-        raise BadKey(f"robot {robot!r} is the liveliness keys' chunk, not a robot name")
+    try:  # the rule RobotName checks in settings: its data keys would read as other robots' tokens
+        not_the_liveliness_chunk(robot)
+    except ValueError as exc:
+        raise BadKey(f"robot {exc}") from None
     return _chunk(robot, "robot")
 
 

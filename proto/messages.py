@@ -49,13 +49,13 @@ Name = Annotated[str, Field(min_length=1, max_length=64, pattern=f"^{NAME_CHARS}
 LIVELINESS_CHUNK = "alive"
 
 
-def _not_the_liveliness_chunk(name: str) -> str:
+def not_the_liveliness_chunk(name: str) -> str:
     if name == LIVELINESS_CHUNK:
         raise ValueError(f"{LIVELINESS_CHUNK!r} is the liveliness keys' chunk, not a robot name")
     return name
 
 
-RobotName = Annotated[Name, AfterValidator(_not_the_liveliness_chunk)]
+RobotName = Annotated[Name, AfterValidator(not_the_liveliness_chunk)]
 
 
 INT64_MAX = 2**63 - 1  # stamps and counters fit a signed 64-bit integer (SQLite, MCAP, numpy)

@@ -46,20 +46,17 @@ def _summary(message: m.Message) -> dict:
     return walk(message.model_dump())
 
 
-def _data_key_exprs() -> list[str]:
-    """Every key a ptp topic or status can have, as key expressions (any robot): what a subscriber
-    can hear. Liveliness tokens are not samples: `ptp status` lists them."""
-    return [*(keys.pattern(topic) for topic in t.ALL_TOPICS), *(keys.pattern(s.status_topic) for s in SERVICES)]
+# What a subscriber can hear: every topic and status. Liveliness tokens are not samples (`ptp status` lists them).
+_HEARD_TOPICS = (*t.ALL_TOPICS, *(s.status_topic for s in SERVICES))
 
 
 def _nearest_keys(key_expr: str) -> list[str]:
     """The topic and status keys most like `key_expr`, of its robot where it names one."""
-    topics = (*t.ALL_TOPICS, *(s.status_topic for s in SERVICES))
     parts = key_expr.split("/")
     try:
-        candidates = [keys.pattern(topic, parts[1]) for topic in topics]
+        candidates = [keys.pattern(topic, parts[1]) for topic in _HEARD_TOPICS]
     except (IndexError, keys.BadKey):  # no robot, or a wildcard in its place: every robot's
-        candidates = [keys.pattern(topic) for topic in topics]
+        candidates = [keys.pattern(topic) for topic in _HEARD_TOPICS]
     return difflib.get_close_matches(key_expr, candidates, n=3, cutoff=0.6)
 
 
@@ -72,7 +69,7 @@ def refuse_what_no_ptp_key_matches(key_expr: str) -> None:
     # service's would take ptp/*/decodr/estimate/v3 for robot decodr's token
     robot_chunk = key_expr.split("/")[1:2]
     if robot_chunk != [keys.LIVELINESS_CHUNK] and any(  # no robot is named so: only tokens are there
-        asked.intersects(zenoh.KeyExpr(known)) for known in _data_key_exprs()
+        asked.intersects(zenoh.KeyExpr(keys.pattern(topic))) for topic in _HEARD_TOPICS
     ):
         return
     if robot_chunk == [keys.LIVELINESS_CHUNK] or any(asked.intersects(token) for token in tokens):

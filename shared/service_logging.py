@@ -41,7 +41,11 @@ class _JsonFormatter(logging.Formatter):
 
 def configure(service: str, level: str = "INFO") -> None:
     handler = logging.StreamHandler(sys.stderr)
-    if os.environ.get("PTP_LOG_FORMAT") == "json":  # else text; a service refuses other values (log_format)
+    try:  # a value a service refuses (at start, with log_format's line) is written as text until then
+        json_lines = log_format(os.environ) == "json"
+    except ValueError:
+        json_lines = False
+    if json_lines:
         handler.setFormatter(_JsonFormatter(service))
     else:
         fmt = logging.Formatter(f"%(asctime)s level=%(levelname)s service={service} logger=%(name)s msg=%(message)s")
