@@ -29,7 +29,7 @@ from services.simulator.scenarios import SCENARIOS
 from shared.argument_types import bounded
 from shared.codec import through_the_wire
 from shared.service_core import Envelope, InputDelivery, ServiceCore
-from shared.service_main import CANNOT_START_ERRORS, load_service, load_settings, one_line_reason
+from shared.service_main import CANNOT_START_ERRORS, cannot_start_line, load_service, load_settings
 from shared.service_runner import RESYNC_BEHIND_S, next_tick_due, tick_period_s
 from shared.service_table import SERVICES, ServiceSpec, unknown_services
 from shared.settings import TorchServiceSettings
@@ -78,7 +78,7 @@ class LockstepMission:
             try:
                 self._settings[spec.name] = load_settings(spec, self._modules[spec.name], **settings.get(spec.name, {}))
             except ValueError as exc:
-                raise CannotStart(f"{spec.name}: cannot start: {one_line_reason(exc)}") from exc
+                raise CannotStart(cannot_start_line(spec.name, exc)) from exc
         self.robot = self._settings["simulator"].robot  # the robot the mission simulates
         # One process stands in for all of them: it gives torch the most threads any of them asks
         # for, until close() gives the caller theirs back.
@@ -100,7 +100,7 @@ class LockstepMission:
         try:
             core = self._modules[spec.name].build_core(settings)
         except CANNOT_START_ERRORS as exc:  # a missing checkpoint, an unusable store
-            raise CannotStart(f"{spec.name}: cannot start: {one_line_reason(exc)}") from exc
+            raise CannotStart(cannot_start_line(spec.name, exc)) from exc
         period_s = tick_period_s(spec, settings)
         # As fast as possible (tick_hz 0) is once per simulator step here; a service launched (or
         # relaunched) mid-mission ticks first now, as the runner does, then on its own schedule.
@@ -179,8 +179,6 @@ def _parse_overrides(pairs: list[str]) -> dict[str, dict]:
         service, dot, setting = name.partition(".")
         if not sep or not dot:
             raise ValueError(f"--set takes service.field=value, got {pair!r}")
-        if (service, setting) in (("simulator", "scenario"), ("simulator", "seed")):
-            raise ValueError(f"--set {name}: the mission's own, --{setting}, sets it")
         try:  # JSON for numbers, lists and booleans; anything else is a string setting
             out[service][setting] = json.loads(value)
         except json.JSONDecodeError:
@@ -203,6 +201,9 @@ def run_lockstep(
     ablation = None
     with tempfile.TemporaryDirectory(prefix="ptp-lockstep-") as state:
         merged = {name: dict(values) for name, values in (settings or {}).items()}
+        for own in ("scenario", "seed"):  # the mission's own arguments set these: not overwritten silently
+            if own in merged.get("simulator", {}):
+                raise CannotStart(f"simulator.{own}: the mission's own argument, --{own}, sets it")
         merged.setdefault("simulator", {}).update(scenario=scenario, seed=seed)
         merged.setdefault("self_supervision", {}).setdefault("store_path", str(Path(state) / "graph.sqlite"))
         merged.setdefault("trainer", {}).setdefault("checkpoint_path", str(Path(state) / "trainer.pt"))

@@ -205,9 +205,9 @@ def run_mission(
                     ),
                 )
                 break
-            if any(p.given_up for p in launcher.processes):
-                names = ", ".join(p.spec.name for p in launcher.processes if p.given_up)
-                stopped, stopped_because = "cannot_start", f"{names} cannot start"
+            if launcher.given_up():
+                names = ", ".join(launcher.given_up())
+                stopped, stopped_because = "cannot_start", f"{names} cannot start (their logs in `logs/` say why)"
                 break
             if now >= next_progress:
                 print(progress_line(observer, now - wall_start), flush=True)
@@ -244,7 +244,7 @@ def run_mission(
             if v
         },
         "restarts": {p.spec.name: p.restarts for p in launcher.processes},
-        "cannot_start": [p.spec.name for p in launcher.processes if p.given_up],
+        "cannot_start": launcher.given_up(),
         "simulator_restarted_at_s": observer.simulator_restarted_at_s,
         "rejected_by_observer": observer.rejected,
         "service_status": {n: st.model_dump(mode="json") for n, st in scorer.status.items()},

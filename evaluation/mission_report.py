@@ -240,7 +240,7 @@ def _markdown(report: dict) -> str:
         *([f"**The mission stopped early**: {f['stopped_because']}.", ""] if f["stopped"] != "duration" else []),
         *(
             [f"**Could not start**: {', '.join(f['cannot_start'])} (their logs in `logs/`).", ""]
-            if f.get("cannot_start")
+            if f.get("cannot_start") and f["stopped"] != "cannot_start"  # else the line above says it
             else []
         ),
         "## Targets",

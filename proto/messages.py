@@ -24,6 +24,7 @@ NUM_JOINTS = 12
 FOOT_ORDER = ", ".join(FOOT_NAMES)
 JOINT_ORDER = f"hip abduction, hip flexion, knee for each foot in turn ({FOOT_ORDER})"
 CONTROL_PERIOD_NS = 20_000_000  # proprioception's stamp step: the robot's 50 Hz control loop
+CONTROL_DT = CONTROL_PERIOD_NS / 1e9  # the same in seconds: a command is tracked once per step
 
 FRICTION_MIN, FRICTION_MAX = 0.0, 1.0
 STIFFNESS_MIN, STIFFNESS_MAX = 1.0, 10.0

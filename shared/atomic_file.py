@@ -61,8 +61,12 @@ def write_replacing(path: Path, write: Callable[[BinaryIO], object], *, durable:
         write(f)
 
 
-def file_in_the_way(path: Path) -> Path | None:
-    """The regular file among `path`'s folders, which makes `path` unwritable for good; None if
-    there is none. Below a regular file nothing exists: the nearest path that does is the one."""
-    nearest = next(p for p in Path(path).parents if p.exists())
-    return None if nearest.is_dir() else nearest
+def why_no_file_can_be_at(path: Path, what: str = "file") -> str | None:
+    """Why no `what` can ever be written at `path`, or None if one can: `path` is a folder, or a
+    regular file lies among its folders. Below a regular file nothing exists: the nearest path
+    that does is the one in the way."""
+    path = Path(path)
+    if path.is_dir():
+        return f"a folder, not a {what}"
+    nearest = next(p for p in path.parents if p.exists())
+    return None if nearest.is_dir() else f"{nearest} is a file, not a folder"

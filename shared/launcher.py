@@ -233,7 +233,7 @@ class Launcher:
                 now = time.monotonic()
                 for p in self.processes:
                     p.poll(now)
-                given_up = [p.spec.name for p in self.processes if p.given_up]
+                given_up = self.given_up()
                 if given_up:  # the others would run on without it (no trainer: nothing learns)
                     if len(given_up) < len(self.processes):
                         log.error("%s cannot start: stopping the others", ", ".join(given_up))
@@ -241,6 +241,10 @@ class Launcher:
                 until.wait(poll_s)
         finally:
             self.stop()
+
+    def given_up(self) -> list[str]:
+        """The services that cannot start (exited EXIT_CANNOT_START), by name."""
+        return [p.spec.name for p in self.processes if p.given_up]
 
     def start(self) -> threading.Thread:
         th = threading.Thread(target=self.run, name="launcher", daemon=True)
@@ -312,7 +316,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     finally:
         if monitor is not None:
             monitor.close()
-    if any(p.given_up for p in launcher.processes):
+    if launcher.given_up():
         raise SystemExit(EXIT_CANNOT_START)
 
 

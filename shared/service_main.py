@@ -62,15 +62,20 @@ def one_line_reason(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {what}"
 
 
+def cannot_start_line(name: str, exc: BaseException) -> str:
+    """What a service that cannot start says, in one line (the lockstep mission says it the same way)."""
+    return f"{name}: cannot start: {one_line_reason(exc)}"
+
+
 def _cannot_start(name: str, exc: BaseException, code: int):
     # "cannot start" is for what a restart cannot mend (exit 2); a session that cannot open yet (a
     # router not up, a port still held) may open on the restart its launcher or Docker makes.
-    what = (
-        "cannot start"
+    line = (
+        cannot_start_line(name, exc)
         if code == service_table.EXIT_CANNOT_START
-        else "cannot open its Zenoh session yet (exit 1: to be restarted)"
+        else f"{name}: cannot open its Zenoh session yet (exit 1: to be restarted): {one_line_reason(exc)}"
     )
-    print(f"{name}: {what}: {one_line_reason(exc)}", file=sys.stderr, flush=True)
+    print(line, file=sys.stderr, flush=True)
     log.debug("%s: startup failure", name, exc_info=exc)
     raise SystemExit(code)
 

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import torch
 
+from proto.messages import CONTROL_DT
 from services.decoder import data_curve, evaluate, train
 from services.decoder.dataset import FRICTION_EDGES, IntervalWeights, WindowSet, load_split
 from services.decoder.episode_replay import episode_messages
 from services.decoder.observation import live_fields, observation, proprio_dim
 from services.decoder.physical_decoder import Checkpoint, RunningNorm
 from services.decoder.synthetic_dataset import SAMPLES_PER_FOOT, write_dataset
-from services.simulator.trot_controller import CONTROL_DT
 
 torch.set_num_threads(1)
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from evaluation.lockstep_mission import (
+    CannotStart,
     LockstepMission,
     _parse_overrides,
     argument_parser,
@@ -20,10 +21,18 @@ def test_overrides_take_json_values_and_plain_strings():
     assert parsed == {"trainer": {"updates_per_step": 8, "hidden": [64, 4, 64]}, "simulator": {"robot": "r2"}}
     with pytest.raises(ValueError, match="service.field=value"):
         _parse_overrides(["updates_per_step=8"])
-    # The mission sets these from its own arguments, which would overwrite them without a word.
-    for setting in ("seed", "scenario"):
-        with pytest.raises(ValueError, match=f"--set simulator.{setting}: the mission's own, --{setting}, sets it"):
-            _parse_overrides([f"simulator.{setting}=3"])
+
+
+@pytest.mark.parametrize("setting", ["seed", "scenario"])
+def test_the_missions_own_settings_are_refused_however_they_come(setting, capsys):
+    """run_lockstep sets these from its own arguments, which would overwrite them without a word:
+    from --set, and from a caller's settings (the benchmark's, a test's)."""
+    with pytest.raises(CannotStart, match=f"^simulator.{setting}: the mission's own argument, --{setting}, sets it$"):
+        run_lockstep(1.0, {"simulator": {setting: 3}})
+    with pytest.raises(SystemExit) as exit_:
+        main(["--set", f"simulator.{setting}=3", "--duration", "1"])
+    assert exit_.value.code == 2
+    assert f"simulator.{setting}: the mission's own argument, --{setting}, sets it" in capsys.readouterr().err
 
 
 def test_a_file_a_service_cannot_start_with_ends_the_mission_in_one_line(tmp_path, capsys):

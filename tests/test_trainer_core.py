@@ -280,6 +280,9 @@ def test_a_checkpoint_path_below_a_regular_file_is_refused_at_start(tmp_path):
     for path in (blocker / "x.pt", blocker / "deeper" / "x.pt"):
         with pytest.raises(NotADirectoryError, match=f"^checkpoint_path {path}: {blocker} is a file, not a folder$"):
             build_core(Settings(robot="r1", checkpoint_path=path))
+    # A folder: before, torch's "[Errno 21] Is a directory" when it was read.
+    with pytest.raises(IsADirectoryError, match=f"^checkpoint_path {tmp_path}: a folder, not a checkpoint file$"):
+        build_core(Settings(robot="r1", checkpoint_path=tmp_path))
 
 
 @pytest.mark.parametrize("hidden", [(0, 32, 128), (128, -1, 128), (128, 32, MAX_WIDTH + 1)])

@@ -16,8 +16,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from proto.messages import CONTROL_DT
 from services.decoder.observation import observation
-from services.simulator.trot_controller import CONTROL_DT
 
 DATASET_ROOT = Path("data/decoder_dataset")  # where `make dataset` records one, the tools' default --data
 

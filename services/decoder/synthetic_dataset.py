@@ -13,10 +13,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from proto.messages import CONTROL_DT
 from services.simulator.height_sampler import circular_pattern
 from services.simulator.materials import BY_NAME
 from services.simulator.scenarios import DECODER_SCENARIOS
-from services.simulator.trot_controller import CONTROL_DT
 
 SAMPLES_PER_FOOT = 8
 

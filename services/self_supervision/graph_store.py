@@ -30,7 +30,7 @@ import numpy as np
 
 from proto.messages import DEFAULT_FRAME, CameraModel, Pose
 from services.self_supervision.foothold_projector import camera_position
-from shared.atomic_file import file_in_the_way
+from shared.atomic_file import why_no_file_can_be_at
 
 # Version 1 had no frame_id: its rows were in the one frame every producer then published, the
 # default one (the column's default), which no current simulator frame is. The last column, so
@@ -161,11 +161,9 @@ class GraphStore:
     def _connect(self) -> sqlite3.Connection:
         """A connection to the store file, its folder made if need be; StoreError where no store
         file can be (SQLite's own error says only "unable to open database file")."""
-        if self.path.is_dir():
-            raise StoreError(f"{self.path}: a folder, not a store file; point store_path at a file")
-        blocking = file_in_the_way(self.path)
-        if blocking is not None:
-            raise StoreError(f"{self.path}: {blocking} is a file, not a folder; point store_path elsewhere")
+        why = why_no_file_can_be_at(self.path, "store file")
+        if why is not None:
+            raise StoreError(f"{self.path}: {why}; point store_path at a file elsewhere")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             # isolation_level=None: transactions are explicit (BEGIN IMMEDIATE ... COMMIT).

@@ -225,10 +225,14 @@ class MissionGraph:
     def supervised_nodes(self) -> list[MissionNode]:
         return [n for n in self.nodes.values() if n.supervised]
 
+    def newest_node(self) -> MissionNode | None:
+        """The node stored last: the highest id (SQLite gives a row one more than the highest present)."""
+        return self.nodes[max(self.nodes)] if self.nodes else None
+
     def feature_width(self) -> int:
-        """The newest node's feature dimension (0 with no node). The newest has the highest id
-        (SQLite gives a row one more than the highest present)."""
-        return self.nodes[max(self.nodes)].features.shape[1] if self.nodes else 0
+        """The newest node's feature dimension (0 with no node)."""
+        newest = self.newest_node()
+        return newest.features.shape[1] if newest is not None else 0
 
     def readable_nodes(self) -> list[MissionNode]:
         """The nodes of the newest node's feature dimension: after a backbone change the older

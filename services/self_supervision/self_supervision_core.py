@@ -37,7 +37,8 @@ class SelfSupervisionCore(ServiceCore):
         # from its restart); before any input, the stamp of the node stored last. Not the largest
         # stamp: each run of the mission counts from 0, and an earlier, longer one's nodes may stay.
         self._newest: dict[Topic, int] = {}
-        self._stored_ns = max(graph.nodes.values(), key=lambda n: n.id).stamp_ns if graph.nodes else 0
+        newest = graph.newest_node()
+        self._stored_ns = newest.stamp_ns if newest is not None else 0
         self._served = 0
         if graph.nodes:  # what a restart goes on from, as the trainer says of its checkpoint
             log.info(

@@ -12,13 +12,13 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as pb
 
-from proto.messages import CONTROL_PERIOD_NS
+from proto.messages import CONTROL_DT, CONTROL_PERIOD_NS
 from services.simulator import onboard_camera
 from services.simulator.a1_robot import A1Robot, RobotState
 from services.simulator.height_sampler import HeightSampler
 from services.simulator.scenarios import Scenario, build_scenario
 from services.simulator.terrain import BuiltTerrain
-from services.simulator.trot_controller import CONTROL_DT, TrotController
+from services.simulator.trot_controller import TrotController
 
 SUBSTEPS = 5
 PHYSICS_DT = CONTROL_DT / SUBSTEPS

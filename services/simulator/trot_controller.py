@@ -12,12 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from proto.messages import CONTROL_PERIOD_NS
 from services.simulator import leg_kinematics as kin
-
-# The control step (s): a command is tracked once per step. Here, in a module free of pybullet,
-# so the decoder's dataset code can read it too.
-CONTROL_DT = CONTROL_PERIOD_NS / 1e9
 
 
 @dataclass(frozen=True)

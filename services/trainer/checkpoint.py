@@ -11,7 +11,7 @@ from typing import Any
 
 import torch
 
-from shared.atomic_file import file_in_the_way, write_replacing
+from shared.atomic_file import why_no_file_can_be_at, write_replacing
 from shared.torch_file import load_tensors
 
 log = logging.getLogger(__name__)
@@ -25,9 +25,10 @@ class CheckpointFile:
     refused at start, not at the first checkpoint, minutes into training."""
 
     def __init__(self, path: Path):
-        blocking = file_in_the_way(path)
-        if blocking is not None:
-            raise NotADirectoryError(f"checkpoint_path {path}: {blocking} is a file, not a folder")
+        why = why_no_file_can_be_at(path, "checkpoint file")
+        if why is not None:  # both are OSErrors a restart cannot mend: the trainer cannot start
+            error = IsADirectoryError if Path(path).is_dir() else NotADirectoryError
+            raise error(f"checkpoint_path {path}: {why}")
         self.path = Path(path)
         self._run_record = self.path.with_name(self.path.name + ".run_id")
 

@@ -350,12 +350,14 @@ class TrainerCore(ServiceCore):
             self._checkpoint_or_count(f"at step {self.step_count}")
         return out
 
-    def _checkpoint_or_count(self, when: str) -> None:
+    def _checkpoint_or_count(self, when: str, then: str = "training goes on") -> None:
+        """A checkpoint that cannot be written (a full disk) is counted and said, not raised: this
+        step's weights and stats still go out, and a closing service still closes its session."""
         try:
             self.checkpoint()
-        except OSError as exc:  # a full disk: training goes on, this step's weights and stats still go out
+        except OSError as exc:
             self.checkpoint_failures += 1
-            log.error("checkpoint %s not written (%s); training goes on", when, exc)
+            log.error("checkpoint %s not written (%s): %s", when, exc, then)
 
     @torch.no_grad()
     def _measure_errors(self, features: torch.Tensor, context: torch.Tensor) -> None:
@@ -393,11 +395,4 @@ class TrainerCore(ServiceCore):
         return detail
 
     def close(self) -> None:
-        try:
-            self.checkpoint()
-        except OSError as exc:  # the service still stops (its session closes); what is lost is said
-            log.error(
-                "checkpoint on close not written (%s): a resume starts from the last one written, not step %d",
-                exc,
-                self.step_count,
-            )
+        self._checkpoint_or_count("on close", f"a resume starts from the last one written, not step {self.step_count}")
