@@ -420,3 +420,18 @@ def test_the_way_a_mission_ended_decides_the_stages_after_it(stopped, restarted_
     from evaluation.mission_demo import stages_ruled_out
 
     assert set(stages_ruled_out({"stopped": stopped, "simulator_restarted_at_s": restarted_at_s})) == ruled_out
+
+
+def test_the_demo_beside_a_running_stack_exits_2_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    from evaluation import mission_demo
+    from shared.launcher import PortTaken
+    from shared.service_table import EXIT_CANNOT_START
+
+    def taken(**_kwargs):
+        raise PortTaken("port 7451 (simulator) already taken")
+
+    monkeypatch.setattr(mission_demo, "Launcher", taken)
+    out = tmp_path / "run"
+    assert mission_demo.main(["--out", str(out), "--duration", "5"]) == EXIT_CANNOT_START
+    assert "make demo: cannot start: port 7451 (simulator) already taken" in capsys.readouterr().err
+    assert not out.exists()

@@ -27,6 +27,7 @@ def _no_bus(monkeypatch):
         raise AssertionError("a Zenoh session was opened")
 
     monkeypatch.setattr(ptp_command, "ZenohBus", no_session)
+    monkeypatch.setattr("shared.status_monitor.ZenohBus", no_session)  # ptp status opens its session there
 
 
 @pytest.mark.parametrize(

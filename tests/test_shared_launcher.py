@@ -37,10 +37,29 @@ def test_one_fixed_listen_port_for_several_services_is_refused(endpoint):
 
 
 @pytest.mark.parametrize(
-    "endpoint", ["tcp/999.1.1.1:7999", "tcp/10.255.255.1:7999", "tcp/[::1]:7999", "udp/0.0.0.0:7999"]
+    "endpoint", ["tcp/999.1.1.1:7999", "tcp/10.255.255.1:7999", "udp/0.0.0.0:7999", "tcp/myhost:7999"]
 )
-def test_a_listen_endpoint_that_is_not_this_hosts_loopback_is_not_probed_and_raises_nothing(endpoint):
-    refuse_taken_ports([spec("decoder")], {"PTP_ZENOH_LISTEN": endpoint})  # nothing listens on ::1:7999 either
+def test_a_listen_endpoint_that_is_not_this_hosts_loopback_is_not_probed(endpoint, monkeypatch):
+    # A probe of another address may be answered by something on the way, not by a listener here.
+    def probed(*where):
+        raise AssertionError(f"probed {where}")
+
+    monkeypatch.setattr(launcher_module, "_listening", probed)
+    refuse_taken_ports([spec("decoder")], {"PTP_ZENOH_LISTEN": endpoint})
+
+
+@pytest.mark.parametrize("host", ["[::1]", "[::]"])
+def test_a_port_taken_on_ipv6_loopback_is_refused(host):
+    try:
+        holder = socket.socket(socket.AF_INET6)
+        holder.bind(("::1", 0))
+    except OSError:
+        pytest.skip("no IPv6 loopback here")
+    with holder:
+        holder.listen()
+        port = holder.getsockname()[1]
+        with pytest.raises(PortTaken, match=f"^port {port} \\(decoder\\) already taken"):
+            refuse_taken_ports([spec("decoder")], {"PTP_ZENOH_LISTEN": f"tcp/{host}:{port}"})
 
 
 def test_ptp_up_with_a_zenoh_mode_the_services_refuse_says_so_in_a_line(monkeypatch, capfd):

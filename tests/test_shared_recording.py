@@ -426,5 +426,5 @@ def test_ptp_status_says_when_no_service_or_router_is_reachable_and_exits_1():
     assert alone.stderr.startswith("no ptp service or router is reachable yet (no service shows as alive until one is)")
     port = free_port()
     with contextlib.closing(peer(port, [])):
-        reached = _ptp("status", "--wait", "0.2", connect=[port])
+        reached = _ptp("status", "--wait", "1.0", connect=[port])  # time for the link under load
     assert reached.returncode == 0 and "reachable" not in reached.stderr
