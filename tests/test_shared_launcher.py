@@ -64,14 +64,8 @@ def test_a_port_taken_on_ipv6_loopback_is_refused(host):
 
 def test_ptp_up_with_a_zenoh_mode_the_services_refuse_says_so_in_a_line(monkeypatch, capfd):
     monkeypatch.setenv("PTP_ZENOH_MODE", "router")
-    root = logging.getLogger()
-    saved = root.handlers[:], root.level
-    try:
-        with pytest.raises(SystemExit) as exit_:
-            launcher_module.main(["decoder", "--no-status"])
-    finally:
-        root.handlers[:], _ = saved
-        root.setLevel(saved[1])
+    with pytest.raises(SystemExit) as exit_:
+        launcher_module.main(["decoder", "--no-status"])
     assert exit_.value.code == EXIT_CANNOT_START
     err = capfd.readouterr().err
     assert "msg=cannot start: PTP_ZENOH_MODE must be 'peer' or 'client', not 'router'" in err and "Traceback" not in err
@@ -86,14 +80,8 @@ def test_ptp_up_beside_a_running_stack_exits_2_at_once_starting_nothing(monkeypa
     with socket.socket() as holder:
         holder.bind(("127.0.0.1", port))
         holder.listen()
-        root = logging.getLogger()
-        saved = root.handlers[:], root.level
-        try:
-            with pytest.raises(SystemExit) as exit_:
-                launcher_module.main(["decoder", "--no-status"])
-        finally:  # main() logs to this test's captured stderr: later tests must not write to it
-            root.handlers[:], _ = saved
-            root.setLevel(saved[1])
+        with pytest.raises(SystemExit) as exit_:
+            launcher_module.main(["decoder", "--no-status"])
     assert exit_.value.code == EXIT_CANNOT_START and not started
     assert f"msg=cannot start: port {port} (decoder) already taken" in capfd.readouterr().err
 
